@@ -1,0 +1,142 @@
+//! The models behind small traits: depth estimation, open-vocabulary
+//! detection and the VLM agents. Each is optional; the runner falls back
+//! when one is absent or fails.
+
+use std::sync::Arc;
+
+use async_trait::async_trait;
+use image::{GrayImage, RgbImage};
+use thiserror::Error;
+
+use crate::pipeline::hazards::Detection;
+use crate::pipeline::Plane;
+
+/// What went wrong with a backend, without secrets.
+#[derive(Debug, Error, Clone, PartialEq)]
+pub enum BackendError {
+    /// Not configured, or its library or model could not be loaded.
+    #[error("{0}")]
+    Unavailable(String),
+    /// The upstream did not answer in time.
+    #[error("{service} did not answer within {seconds:.1} s")]
+    Timeout { service: String, seconds: f64 },
+    /// The upstream answered with an error status or code.
+    #[error("{service} answered {status}: {message}")]
+    Upstream {
+        service: String,
+        status: String,
+        message: String,
+    },
+    /// The upstream answered something that is not what its protocol promises.
+    #[error("{service} answered something unusable: {message}")]
+    InvalidAnswer { service: String, message: String },
+    /// The VLM declined to answer.
+    #[error("{service} refused: {message}")]
+    Refused { service: String, message: String },
+    /// Local inference failed.
+    #[error("{0}")]
+    Inference(String),
+}
+
+/// Relative depth from one RGB frame. Blocking: call on a CPU worker.
+pub trait DepthEstimator: Send + Sync {
+    /// A short description for readiness and warnings (e.g. the model file's name).
+    fn describe(&self) -> String;
+    /// Raw relative depth (larger = nearer for Depth-Anything), at the frame's size.
+    fn estimate(&self, frame: &RgbImage) -> Result<Plane, BackendError>;
+}
+
+/// Open-vocabulary detection from text prompts.
+#[async_trait]
+pub trait Detector: Send + Sync {
+    fn describe(&self) -> String;
+    /// Objects in `frame` matching any of `prompts`, in pixels of `frame`.
+    async fn detect(
+        &self,
+        frame: Arc<RgbImage>,
+        prompts: &[String],
+    ) -> Result<Vec<Detection>, BackendError>;
+}
+
+/// What VLM agent 1 sees (METHOD.md, step 5).
+#[derive(Debug, Clone)]
+pub struct PadAssessmentRequest {
+    /// RGB frames, oldest first (only the decision frame in single-frame mode).
+    pub frames: Vec<Arc<RgbImage>>,
+    /// Their 8-bit depth views, nearer brighter.
+    pub depth_views: Vec<Arc<GrayImage>>,
+    /// The fusion overlay of the decision frame (green safe, red unsafe).
+    pub overlay: Arc<RgbImage>,
+    /// The current prompt list.
+    pub prompts: Vec<String>,
+}
+
+impl PadAssessmentRequest {
+    pub fn single_frame(&self) -> bool {
+        self.frames.len() == 1
+    }
+}
+
+/// VLM agent 1's answer, validated.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PadAssessment {
+    pub landing_pad_safe: Option<bool>,
+    pub reasoning: String,
+    pub future_prediction: String,
+    pub updated_prompt_list: Vec<String>,
+}
+
+/// A candidate as agent 2 sees it: coordinates normalised by the frame size.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct CandidateForRanking {
+    pub index: usize,
+    pub cx_norm: f64,
+    pub cy_norm: f64,
+    pub r_norm_w: f64,
+    pub r_norm_h: f64,
+    pub safe_ratio: f64,
+}
+
+/// What VLM agent 2 sees (METHOD.md, step 7).
+#[derive(Debug, Clone)]
+pub struct RankingRequest {
+    pub frames: Vec<Arc<RgbImage>>,
+    /// The final overlay with every candidate drawn and numbered.
+    pub candidates_overlay: Arc<RgbImage>,
+    pub candidates: Vec<CandidateForRanking>,
+    pub preference: Option<String>,
+    pub top_n: usize,
+}
+
+/// An unsafe box from the plain-VLM baseline, `[xmin, ymin, xmax, ymax]` in pixels.
+#[derive(Debug, Clone, PartialEq)]
+pub struct UnsafeBox {
+    pub label: String,
+    pub bbox: [f64; 4],
+}
+
+/// A vision-language model playing the agents of See&Say.
+#[async_trait]
+pub trait Vlm: Send + Sync {
+    fn describe(&self) -> String;
+    /// Agent 1: pad verdict and refined prompt list.
+    async fn assess_pad(
+        &self,
+        request: &PadAssessmentRequest,
+    ) -> Result<PadAssessment, BackendError>;
+    /// Agent 2: `(index, reason)` best first; may be invalid or short, the caller checks.
+    async fn rank_zones(
+        &self,
+        request: &RankingRequest,
+    ) -> Result<Vec<(usize, String)>, BackendError>;
+    /// The plain-VLM baseline: boxes of unsafe zones in the decision frame.
+    async fn unsafe_boxes(&self, frame: Arc<RgbImage>) -> Result<Vec<UnsafeBox>, BackendError>;
+}
+
+/// The backends a process has configured; any may be absent.
+#[derive(Clone, Default)]
+pub struct Backends {
+    pub depth: Option<Arc<dyn DepthEstimator>>,
+    pub detector: Option<Arc<dyn Detector>>,
+    pub vlm: Option<Arc<dyn Vlm>>,
+}

@@ -1,0 +1,350 @@
+//! The command line: one clap struct per subcommand, every flag also read
+//! from `SEESAY_<FLAG>` in the environment.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use clap::{Args, Parser, Subcommand, ValueEnum};
+
+/// seesay: where a delivery drone can safely drop its parcel (See&Say method).
+#[derive(Debug, Parser)]
+#[command(name = "seesay", version, about, propagate_version = true)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+    /// Log format on stderr.
+    #[arg(long, env = "SEESAY_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text, global = true)]
+    pub log_format: LogFormat,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum LogFormat {
+    Text,
+    Json,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Run the HTTP and WebSocket service.
+    Serve(ServeArgs),
+    /// Run one batch offline and write its result and pictures to a folder.
+    Run(RunArgs),
+    /// Evaluate methods on a labelled dataset and write metrics and a report.
+    Eval(EvalArgs),
+    /// Generate a labelled synthetic dataset.
+    Synth(SynthArgs),
+    /// Make one synthetic batch, run it and print what came out.
+    Demo(DemoArgs),
+    /// Print the OpenAPI document.
+    Openapi,
+}
+
+/// Which open-vocabulary detector to call.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum DetectorKind {
+    None,
+    /// DINO-X cloud API v2 (token from DINOX_API_TOKEN).
+    Dinox,
+    /// Roboflow Inference server, SAM3 text-prompted masks.
+    #[value(name = "roboflow-sam3")]
+    RoboflowSam3,
+    /// Roboflow Inference server, Grounding DINO boxes.
+    #[value(name = "roboflow-gdino")]
+    RoboflowGdino,
+}
+
+/// Which VLM to call.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum VlmKind {
+    None,
+    /// An OpenAI-compatible chat-completions server (OpenAI, vLLM, Ollama, llama.cpp).
+    Openai,
+}
+
+/// The name of the token-limit field in a chat-completions request.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum TokenLimitField {
+    /// OpenAI reasoning models (o3) and vLLM.
+    #[value(name = "max_completion_tokens")]
+    MaxCompletionTokens,
+    /// Ollama and older servers.
+    #[value(name = "max_tokens")]
+    MaxTokens,
+}
+
+/// The models and upstream services; shared by `serve`, `run`, `eval` and `demo`.
+#[derive(Debug, Clone, Args)]
+pub struct BackendArgs {
+    /// Depth-Anything-V2-style ONNX model (image in, relative depth out). None: depth must be given.
+    #[arg(long, env = "SEESAY_DEPTH_MODEL")]
+    pub depth_model: Option<PathBuf>,
+    /// ONNX Runtime shared library (libonnxruntime.so, 1.31.x); also read from ORT_DYLIB_PATH.
+    #[arg(long, env = "SEESAY_ORT_LIB")]
+    pub ort_lib: Option<PathBuf>,
+    /// Short side of the depth model's input in pixels (rounded to a multiple of 14).
+    #[arg(long, env = "SEESAY_DEPTH_INPUT", default_value_t = 518)]
+    pub depth_input: u32,
+    /// Threads ONNX Runtime may use for one inference.
+    #[arg(long, env = "SEESAY_DEPTH_THREADS", default_value_t = 1)]
+    pub depth_threads: usize,
+
+    /// Open-vocabulary detector.
+    #[arg(long, env = "SEESAY_DETECTOR", value_enum, default_value_t = DetectorKind::None)]
+    pub detector: DetectorKind,
+    /// Base URL of the detector (default: the DINO-X cloud, or a Roboflow server on 127.0.0.1:9001).
+    #[arg(long, env = "SEESAY_DETECTOR_URL")]
+    pub detector_url: Option<String>,
+    /// Longest wait for one detection pass, polling included (e.g. 60s).
+    #[arg(long, env = "SEESAY_DETECTOR_TIMEOUT", value_parser = humantime::parse_duration, default_value = "60s")]
+    pub detector_timeout: Duration,
+    /// Detections scoring below this are ignored.
+    #[arg(long, env = "SEESAY_DETECTOR_THRESHOLD", default_value_t = 0.25)]
+    pub detector_threshold: f32,
+    /// The prompt that finds the landing pad.
+    #[arg(long, env = "SEESAY_PAD_PROMPT", default_value = "landing pad with H")]
+    pub pad_prompt: String,
+    /// DINO-X API token.
+    #[arg(
+        long = "dinox-api-token",
+        env = "DINOX_API_TOKEN",
+        hide_env_values = true,
+        hide = true
+    )]
+    pub dinox_api_token: Option<String>,
+    /// Roboflow API key (sent as api_key).
+    #[arg(
+        long = "roboflow-api-key",
+        env = "ROBOFLOW_API_KEY",
+        hide_env_values = true,
+        hide = true
+    )]
+    pub roboflow_api_key: Option<String>,
+
+    /// Vision-language model for the two agents.
+    #[arg(long, env = "SEESAY_VLM", value_enum, default_value_t = VlmKind::None)]
+    pub vlm: VlmKind,
+    /// Base URL of the OpenAI-compatible server.
+    #[arg(
+        long,
+        env = "SEESAY_VLM_URL",
+        default_value = "https://api.openai.com/v1"
+    )]
+    pub vlm_url: String,
+    /// Model name.
+    #[arg(long, env = "SEESAY_VLM_MODEL", default_value = "o3")]
+    pub vlm_model: String,
+    /// Longest wait for one VLM answer (e.g. 60s).
+    #[arg(long, env = "SEESAY_VLM_TIMEOUT", value_parser = humantime::parse_duration, default_value = "60s")]
+    pub vlm_timeout: Duration,
+    /// Name of the token-limit field sent.
+    #[arg(long, env = "SEESAY_VLM_TOKEN_FIELD", value_enum, default_value_t = TokenLimitField::MaxCompletionTokens)]
+    pub vlm_token_field: TokenLimitField,
+    /// Token limit of one answer.
+    #[arg(long, env = "SEESAY_VLM_MAX_TOKENS", default_value_t = 8192)]
+    pub vlm_max_tokens: u32,
+    /// Temperature to send; none for reasoning models (o3 only allows 1).
+    #[arg(long, env = "SEESAY_VLM_TEMPERATURE")]
+    pub vlm_temperature: Option<f32>,
+    /// Reasoning effort for o-series models (low, medium, high); none: not sent.
+    #[arg(long, env = "SEESAY_VLM_REASONING_EFFORT")]
+    pub vlm_reasoning_effort: Option<String>,
+    /// Long side, in pixels, of the images sent to the VLM.
+    #[arg(long, env = "SEESAY_VLM_IMAGE_SIZE", default_value_t = 1024)]
+    pub vlm_image_size: u32,
+    /// OpenAI API key.
+    #[arg(
+        long = "openai-api-key",
+        env = "OPENAI_API_KEY",
+        hide_env_values = true,
+        hide = true
+    )]
+    pub openai_api_key: Option<String>,
+}
+
+/// `seesay serve`.
+#[derive(Debug, Clone, Args)]
+pub struct ServeArgs {
+    /// Address to listen on.
+    #[arg(long, env = "SEESAY_BIND", default_value = "127.0.0.1:8080")]
+    pub bind: SocketAddr,
+    /// Folder of the SQLite file and the stored pictures.
+    #[arg(long, env = "SEESAY_DATA_DIR", default_value = "./data")]
+    pub data_dir: PathBuf,
+    /// CPU workers (default: the number of cores).
+    #[arg(long, env = "SEESAY_WORKERS")]
+    pub workers: Option<usize>,
+    /// The most runs accepted and not yet finished; one more is answered 429.
+    #[arg(long, env = "SEESAY_QUEUE_CAPACITY", default_value_t = 64)]
+    pub queue_capacity: usize,
+    /// Largest request body in bytes (suffixes KiB, MiB, GiB allowed).
+    #[arg(long, env = "SEESAY_MAX_BODY", value_parser = parse_size, default_value = "64MiB")]
+    pub max_body: usize,
+    /// The most pixels one frame may have.
+    #[arg(long, env = "SEESAY_MAX_FRAME_PIXELS", default_value_t = 40_000_000)]
+    pub max_frame_pixels: u64,
+    /// Comma-separated API keys; none: the API is open.
+    #[arg(long, env = "SEESAY_API_KEYS", hide_env_values = true)]
+    pub api_keys: Option<String>,
+    /// Delete runs older than this (e.g. 7d); none: keep all.
+    #[arg(long, env = "SEESAY_RETENTION", value_parser = humantime::parse_duration)]
+    pub retention: Option<Duration>,
+    /// How long running stages may finish after SIGTERM or Ctrl-C.
+    #[arg(long, env = "SEESAY_SHUTDOWN_GRACE", value_parser = humantime::parse_duration, default_value = "10s")]
+    pub shutdown_grace: Duration,
+    /// Comma-separated origins allowed by CORS; none: CORS closed.
+    #[arg(long, env = "SEESAY_CORS_ORIGINS")]
+    pub cors_origins: Option<String>,
+    #[command(flatten)]
+    pub backends: BackendArgs,
+}
+
+/// `seesay run`.
+#[derive(Debug, Clone, Args)]
+pub struct RunArgs {
+    /// Frames, oldest first; the last is the decision frame (repeat the flag).
+    #[arg(long = "frame", required = true, num_args = 1)]
+    pub frames: Vec<PathBuf>,
+    /// Depth maps, one per frame (8- or 16-bit grayscale PNG).
+    #[arg(long = "depth", num_args = 1)]
+    pub depth: Vec<PathBuf>,
+    /// Semantic hazard mask of the decision frame (PNG, >= 128 = unsafe), instead of a detector.
+    #[arg(long)]
+    pub hazard_mask: Option<PathBuf>,
+    /// Run options as JSON, or @file.json.
+    #[arg(long)]
+    pub options: Option<String>,
+    /// Output folder for result.json and the pictures.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// The most pixels one frame may have.
+    #[arg(long, env = "SEESAY_MAX_FRAME_PIXELS", default_value_t = 40_000_000)]
+    pub max_frame_pixels: u64,
+    #[command(flatten)]
+    pub backends: BackendArgs,
+}
+
+/// `seesay eval`.
+#[derive(Debug, Clone, Args)]
+pub struct EvalArgs {
+    /// Dataset folder: one folder per batch (frame_N.png, depth_N.png, gt_unsafe.png, scene.json).
+    #[arg(long)]
+    pub dataset: PathBuf,
+    /// Methods, comma-separated (e.g. gradient,seesay).
+    #[arg(long, value_delimiter = ',', required = true)]
+    pub method: Vec<String>,
+    /// Runs per batch for stochastic methods (VLM, detector).
+    #[arg(long, default_value_t = 1)]
+    pub runs: u32,
+    /// Batches evaluated at once.
+    #[arg(long, env = "SEESAY_EVAL_JOBS")]
+    pub jobs: Option<usize>,
+    /// Run options applied to every batch (JSON or @file.json).
+    #[arg(long)]
+    pub options: Option<String>,
+    /// Output folder.
+    #[arg(long)]
+    pub out: PathBuf,
+    #[command(flatten)]
+    pub backends: BackendArgs,
+}
+
+/// `seesay synth`.
+#[derive(Debug, Clone, Args)]
+pub struct SynthArgs {
+    /// Output folder (one folder per batch).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Number of batches.
+    #[arg(long, default_value_t = 24)]
+    pub scenes: usize,
+    /// Seed; the same seed gives the same files.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Frame size, WxH.
+    #[arg(long, default_value = "640x360", value_parser = parse_frame_size)]
+    pub size: (u32, u32),
+    /// Frames per batch.
+    #[arg(long, default_value_t = 5)]
+    pub frames: usize,
+}
+
+/// `seesay demo`.
+#[derive(Debug, Clone, Args)]
+pub struct DemoArgs {
+    /// Where to keep the batch and its pictures (default: a new temporary folder).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Seed of the synthetic batch.
+    #[arg(long, default_value_t = 7)]
+    pub seed: u64,
+    #[command(flatten)]
+    pub backends: BackendArgs,
+}
+
+/// Parses `1048576`, `512KiB`, `64MiB`, `1GiB` (also KB/MB/GB as powers of 1024).
+pub fn parse_size(text: &str) -> Result<usize, String> {
+    let t = text.trim();
+    let split = t.find(|c: char| !c.is_ascii_digit()).unwrap_or(t.len());
+    let (digits, unit) = t.split_at(split);
+    let n: usize = digits
+        .parse()
+        .map_err(|_| format!("{text:?} is not a size like 64MiB"))?;
+    let factor: usize = match unit.trim().to_ascii_lowercase().as_str() {
+        "" | "b" => 1,
+        "k" | "kb" | "kib" => 1 << 10,
+        "m" | "mb" | "mib" => 1 << 20,
+        "g" | "gb" | "gib" => 1 << 30,
+        other => return Err(format!("unknown size unit {other:?} (use KiB, MiB or GiB)")),
+    };
+    n.checked_mul(factor)
+        .ok_or_else(|| format!("{text:?} is too large"))
+}
+
+/// Parses `WxH`.
+pub fn parse_frame_size(text: &str) -> Result<(u32, u32), String> {
+    let (w, h) = text
+        .split_once(['x', 'X'])
+        .ok_or_else(|| format!("{text:?} is not WxH"))?;
+    let w: u32 = w
+        .trim()
+        .parse()
+        .map_err(|_| format!("{text:?} is not WxH"))?;
+    let h: u32 = h
+        .trim()
+        .parse()
+        .map_err(|_| format!("{text:?} is not WxH"))?;
+    if !(16..=8192).contains(&w) || !(16..=8192).contains(&h) {
+        return Err(format!(
+            "{text:?}: width and height must be from 16 to 8192"
+        ));
+    }
+    Ok((w, h))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sizes_parse_with_binary_suffixes() {
+        assert_eq!(parse_size("64MiB").unwrap(), 64 << 20);
+        assert_eq!(parse_size("1024").unwrap(), 1024);
+        assert_eq!(parse_size("2 GiB").unwrap(), 2 << 30);
+        assert!(parse_size("lots").is_err());
+        assert!(parse_size("3 parsecs").is_err());
+    }
+
+    #[test]
+    fn frame_sizes_parse_as_w_by_h() {
+        assert_eq!(parse_frame_size("640x360").unwrap(), (640, 360));
+        assert!(parse_frame_size("640").is_err());
+        assert!(parse_frame_size("1x1").is_err());
+    }
+
+    #[test]
+    fn the_command_line_is_consistent() {
+        use clap::CommandFactory;
+        Cli::command().debug_assert();
+    }
+}

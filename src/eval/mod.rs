@@ -1,0 +1,1 @@
+//! Metrics, the dataset evaluator and the synthetic scene generator.

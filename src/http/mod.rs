@@ -1,0 +1,1 @@
+//! The REST and WebSocket API of API.md: a thin layer over the runner and the store.

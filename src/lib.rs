@@ -1,0 +1,17 @@
+//! seesay: safe drop-zone detection for package-delivery drones.
+//!
+//! The layers, each depending only on the ones above it in this list:
+//! - [`pipeline`]: pure maths on image buffers (METHOD.md, steps 1-7 without models).
+//! - [`backends`]: the models behind small traits (ONNX depth, detectors, VLM).
+//! - [`runner`]: one run from start to end, its events, and the worker pool.
+//! - [`store`]: SQLite and the stored pictures.
+//! - [`http`]: the REST and WebSocket API.
+//! - [`eval`]: metrics, the dataset evaluator and the synthetic scene generator.
+
+pub mod backends;
+pub mod config;
+pub mod eval;
+pub mod http;
+pub mod pipeline;
+pub mod runner;
+pub mod store;

@@ -1,0 +1,144 @@
+//! Flat, row-major image buffers the pipeline computes on.
+
+/// A single-channel `f32` image (depth, smoothed depth), row-major.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Plane {
+    pub width: usize,
+    pub height: usize,
+    pub data: Vec<f32>,
+}
+
+impl Plane {
+    /// A plane of `width × height` pixels, all `value`.
+    pub fn filled(width: usize, height: usize, value: f32) -> Self {
+        Self {
+            width,
+            height,
+            data: vec![value; width * height],
+        }
+    }
+
+    /// Wraps row-major data; `data.len()` must be `width * height`.
+    pub fn from_vec(width: usize, height: usize, data: Vec<f32>) -> Self {
+        assert_eq!(
+            data.len(),
+            width * height,
+            "plane data does not match its size"
+        );
+        Self {
+            width,
+            height,
+            data,
+        }
+    }
+
+    pub fn get(&self, x: usize, y: usize) -> f32 {
+        self.data[y * self.width + x]
+    }
+}
+
+/// A binary mask, one byte a pixel, row-major: 1 = set, 0 = clear.
+///
+/// What "set" means is named by the variable holding it (`unsafe_mask`,
+/// `flat_mask`); masks are stored as PNG with 255 = set.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Mask {
+    pub width: usize,
+    pub height: usize,
+    pub data: Vec<u8>,
+}
+
+impl Mask {
+    /// A mask of `width × height` pixels, all clear.
+    pub fn empty(width: usize, height: usize) -> Self {
+        Self {
+            width,
+            height,
+            data: vec![0; width * height],
+        }
+    }
+
+    /// A mask of `width × height` pixels, all set.
+    pub fn full(width: usize, height: usize) -> Self {
+        Self {
+            width,
+            height,
+            data: vec![1; width * height],
+        }
+    }
+
+    /// Wraps row-major 0/1 data; `data.len()` must be `width * height`.
+    pub fn from_vec(width: usize, height: usize, data: Vec<u8>) -> Self {
+        assert_eq!(
+            data.len(),
+            width * height,
+            "mask data does not match its size"
+        );
+        Self {
+            width,
+            height,
+            data,
+        }
+    }
+
+    pub fn get(&self, x: usize, y: usize) -> bool {
+        self.data[y * self.width + x] != 0
+    }
+
+    pub fn set(&mut self, x: usize, y: usize, value: bool) {
+        self.data[y * self.width + x] = value as u8;
+    }
+
+    /// Number of set pixels.
+    pub fn count(&self) -> usize {
+        self.data.iter().map(|&v| v as usize).sum()
+    }
+
+    /// Fraction of set pixels (0 for an empty image).
+    pub fn fraction(&self) -> f64 {
+        if self.data.is_empty() {
+            0.0
+        } else {
+            self.count() as f64 / self.data.len() as f64
+        }
+    }
+
+    /// The complement: set where this is clear.
+    pub fn inverted(&self) -> Self {
+        Self {
+            width: self.width,
+            height: self.height,
+            data: self.data.iter().map(|&v| 1 - v).collect(),
+        }
+    }
+
+    /// Pixel-wise OR (the pessimistic fusion of METHOD.md).
+    pub fn or(&self, other: &Mask) -> Mask {
+        assert_eq!(
+            (self.width, self.height),
+            (other.width, other.height),
+            "mask sizes differ"
+        );
+        let data = self
+            .data
+            .iter()
+            .zip(&other.data)
+            .map(|(&a, &b)| a | b)
+            .collect();
+        Mask {
+            width: self.width,
+            height: self.height,
+            data,
+        }
+    }
+
+    /// Fills the axis-aligned box `[x0, y0, x1, y1)` (pixel coordinates, clipped to the image).
+    pub fn fill_box(&mut self, x0: f64, y0: f64, x1: f64, y1: f64) {
+        let clip = |v: f64, max: usize| -> usize { v.round().clamp(0.0, max as f64) as usize };
+        let (x0, x1) = (clip(x0, self.width), clip(x1, self.width));
+        let (y0, y1) = (clip(y0, self.height), clip(y1, self.height));
+        for y in y0..y1 {
+            self.data[y * self.width + x0..y * self.width + x1].fill(1);
+        }
+    }
+}

@@ -1,0 +1,17 @@
+//! The deterministic heart of See&Say: every step of METHOD.md that needs no
+//! model, as pure functions over image buffers. No I/O, no async, no HTTP.
+
+pub mod buffers;
+pub mod candidates;
+pub mod decode;
+pub mod depth;
+mod error;
+pub mod flatness;
+pub mod hazards;
+pub mod options;
+pub mod ranking;
+pub mod render;
+pub mod result;
+
+pub use buffers::{Mask, Plane};
+pub use error::PipelineError;

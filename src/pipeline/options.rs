@@ -1,0 +1,416 @@
+//! The options of a run (API.md, "Options"), their defaults and validation.
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use super::PipelineError;
+
+/// The initial hazard vocabulary of METHOD.md: the VisDrone-10 classes.
+pub const VISDRONE_PROMPTS: [&str; 10] = [
+    "person",
+    "pedestrian",
+    "people",
+    "bicycle",
+    "car",
+    "van",
+    "truck",
+    "awning-tricycle",
+    "bus",
+    "motor",
+];
+
+/// The most labels a run may carry, and the longest label key or value.
+pub const MAX_LABELS: usize = 16;
+pub const MAX_LABEL_LEN: usize = 128;
+/// The longest preference text, in bytes.
+pub const MAX_PREFERENCE_LEN: usize = 2000;
+/// The most prompts, and the longest prompt, in bytes.
+pub const MAX_PROMPTS: usize = 64;
+pub const MAX_PROMPT_LEN: usize = 200;
+
+/// Which method (METHOD.md presets) a run uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, ToSchema)]
+pub enum Method {
+    /// The full See&Say method: detector, gradient, both VLM agents.
+    #[serde(rename = "seesay")]
+    Seesay,
+    /// Geometric hazards from depth only.
+    #[serde(rename = "gradient")]
+    Gradient,
+    /// Semantic hazards from the detector only (initial prompt list).
+    #[serde(rename = "detector")]
+    Detector,
+    /// Detector OR gradient, no VLM.
+    #[serde(rename = "detector+gradient")]
+    DetectorGradient,
+    /// The detector prompted with "flat_ground": its mask is the safe area.
+    #[serde(rename = "flat-ground")]
+    FlatGround,
+    /// A VLM alone, asked for boxes of unsafe zones.
+    #[serde(rename = "vlm-boxes")]
+    VlmBoxes,
+}
+
+impl Method {
+    pub const ALL: [Method; 6] = [
+        Method::Seesay,
+        Method::Gradient,
+        Method::Detector,
+        Method::DetectorGradient,
+        Method::FlatGround,
+        Method::VlmBoxes,
+    ];
+
+    /// The name used in options, results and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Seesay => "seesay",
+            Method::Gradient => "gradient",
+            Method::Detector => "detector",
+            Method::DetectorGradient => "detector+gradient",
+            Method::FlatGround => "flat-ground",
+            Method::VlmBoxes => "vlm-boxes",
+        }
+    }
+
+    /// Parses a method name as written in options.
+    pub fn parse(name: &str) -> Option<Method> {
+        Method::ALL.into_iter().find(|m| m.name() == name)
+    }
+}
+
+impl std::fmt::Display for Method {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// How to read a depth map's values.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "kebab-case")]
+pub enum DepthConvention {
+    /// Larger values are nearer the camera (Depth-Anything's relative inverse depth).
+    #[default]
+    LargerIsNearer,
+    /// Larger values are farther away (metric depth, range sensors).
+    LargerIsFarther,
+}
+
+/// Parameters of the geometric-hazard step (METHOD.md, step 2).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct GradientParams {
+    /// Gaussian σ in pixels (kernel radius 4σ).
+    pub sigma: f32,
+    /// The normalised depth is scaled by this before gradients (255: 8-bit levels).
+    pub depth_levels: f32,
+    /// Gradient magnitude strictly below this is "flat enough".
+    pub tau_g: f32,
+    /// Side of the square window of the flat fraction (odd).
+    pub window: usize,
+    /// A pixel is flat when at least this fraction of its window is sub-threshold.
+    pub gamma: f32,
+    /// Side of the square kernel of the opening and closing (odd).
+    pub morph_kernel: usize,
+    /// Flat components smaller than this become unsafe; default `round(0.001·W·H)`.
+    pub min_flat_area_px: Option<usize>,
+}
+
+impl Default for GradientParams {
+    fn default() -> Self {
+        Self {
+            sigma: 1.0,
+            depth_levels: 255.0,
+            tau_g: 1.0,
+            window: 3,
+            gamma: 0.4,
+            morph_kernel: 5,
+            min_flat_area_px: None,
+        }
+    }
+}
+
+impl GradientParams {
+    /// The minimum flat component area for a frame of `width × height` pixels.
+    pub fn min_flat_area(&self, width: usize, height: usize) -> usize {
+        self.min_flat_area_px
+            .unwrap_or_else(|| (0.001 * width as f64 * height as f64).round() as usize)
+    }
+
+    fn validate(&self) -> Result<(), String> {
+        if !(self.sigma.is_finite() && self.sigma > 0.0 && self.sigma <= 20.0) {
+            return Err(format!(
+                "gradient.sigma must be in (0, 20], got {}",
+                self.sigma
+            ));
+        }
+        if !(self.depth_levels.is_finite()
+            && self.depth_levels > 0.0
+            && self.depth_levels <= 65535.0)
+        {
+            return Err(format!(
+                "gradient.depth_levels must be in (0, 65535], got {}",
+                self.depth_levels
+            ));
+        }
+        if !(self.tau_g.is_finite() && self.tau_g >= 0.0) {
+            return Err(format!(
+                "gradient.tau_g must be a finite number >= 0, got {}",
+                self.tau_g
+            ));
+        }
+        if self.window == 0 || self.window % 2 == 0 || self.window > 101 {
+            return Err(format!(
+                "gradient.window must be an odd number from 1 to 101, got {}",
+                self.window
+            ));
+        }
+        if !(self.gamma.is_finite() && (0.0..=1.0).contains(&self.gamma)) {
+            return Err(format!(
+                "gradient.gamma must be in [0, 1], got {}",
+                self.gamma
+            ));
+        }
+        if self.morph_kernel == 0 || self.morph_kernel % 2 == 0 || self.morph_kernel > 101 {
+            return Err(format!(
+                "gradient.morph_kernel must be an odd number from 1 to 101, got {}",
+                self.morph_kernel
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// The options of a run. Unknown keys are an error; every field has a default.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct RunOptions {
+    /// The user's drop-zone preference, free text (e.g. "close to the garage door").
+    pub preference: Option<String>,
+    /// The method; when absent, the best the configured backends allow.
+    pub method: Option<Method>,
+    /// Initial hazard vocabulary; default VisDrone-10.
+    pub prompts: Option<Vec<String>>,
+    /// Minimum safe ratio of a feasible candidate.
+    pub eta: f64,
+    /// Candidate radius in pixels when no pad is found.
+    pub radius_px: f64,
+    /// Feasible candidates kept (and shown to the ranking agent).
+    pub top_k: usize,
+    /// Zones returned.
+    pub top_n: usize,
+    /// VLM refinement rounds.
+    pub refine_rounds: u32,
+    /// Where the pad is, `[x, y, w, h]` in pixels of the decision frame, when the client knows.
+    pub pad_bbox: Option<[f64; 4]>,
+    /// Parameters of the geometric-hazard step.
+    pub gradient: GradientParams,
+    /// Free labels, e.g. `drone_id`, `mission_id` (at most 16).
+    pub labels: BTreeMap<String, String>,
+    /// How depth values are read; only pictures and the VLM's depth images depend on it.
+    pub depth_convention: DepthConvention,
+    /// How many times agent 1 is asked (1-5); the majority verdict wins.
+    pub vlm_samples: u32,
+}
+
+impl Default for RunOptions {
+    fn default() -> Self {
+        Self {
+            preference: None,
+            method: None,
+            prompts: None,
+            eta: 0.95,
+            radius_px: 100.0,
+            top_k: 30,
+            top_n: 3,
+            refine_rounds: 1,
+            pad_bbox: None,
+            gradient: GradientParams::default(),
+            labels: BTreeMap::new(),
+            depth_convention: DepthConvention::default(),
+            vlm_samples: 1,
+        }
+    }
+}
+
+impl RunOptions {
+    /// Parses and validates the JSON of run options.
+    pub fn from_json(text: &str) -> Result<Self, PipelineError> {
+        let options: RunOptions = serde_json::from_str(text)
+            .map_err(|e| PipelineError::InvalidOptions(format!("options are not valid: {e}")))?;
+        options.validate()?;
+        Ok(options)
+    }
+
+    /// The initial prompt list in effect.
+    pub fn initial_prompts(&self) -> Vec<String> {
+        match &self.prompts {
+            Some(list) => list.clone(),
+            None => VISDRONE_PROMPTS.iter().map(|s| s.to_string()).collect(),
+        }
+    }
+
+    /// Checks every range; the message names the option and what is allowed.
+    pub fn validate(&self) -> Result<(), PipelineError> {
+        self.check().map_err(PipelineError::InvalidOptions)
+    }
+
+    fn check(&self) -> Result<(), String> {
+        if let Some(p) = &self.preference {
+            if p.len() > MAX_PREFERENCE_LEN {
+                return Err(format!(
+                    "preference is {} bytes long; at most {MAX_PREFERENCE_LEN} are allowed",
+                    p.len()
+                ));
+            }
+        }
+        if let Some(prompts) = &self.prompts {
+            if prompts.is_empty() || prompts.len() > MAX_PROMPTS {
+                return Err(format!(
+                    "prompts must hold 1 to {MAX_PROMPTS} entries, got {}",
+                    prompts.len()
+                ));
+            }
+            for p in prompts {
+                if p.trim().is_empty() || p.len() > MAX_PROMPT_LEN {
+                    return Err(format!(
+                        "each prompt must be 1 to {MAX_PROMPT_LEN} bytes of text, got {p:?}"
+                    ));
+                }
+            }
+        }
+        if !(self.eta.is_finite() && self.eta > 0.0 && self.eta <= 1.0) {
+            return Err(format!("eta must be in (0, 1], got {}", self.eta));
+        }
+        if !(self.radius_px.is_finite() && self.radius_px >= 1.0 && self.radius_px <= 10_000.0) {
+            return Err(format!(
+                "radius_px must be in [1, 10000], got {}",
+                self.radius_px
+            ));
+        }
+        if self.top_k == 0 || self.top_k > 1000 {
+            return Err(format!("top_k must be from 1 to 1000, got {}", self.top_k));
+        }
+        if self.top_n == 0 || self.top_n > 100 {
+            return Err(format!("top_n must be from 1 to 100, got {}", self.top_n));
+        }
+        if self.top_n > self.top_k {
+            return Err(format!(
+                "top_n ({}) must not exceed top_k ({})",
+                self.top_n, self.top_k
+            ));
+        }
+        if self.refine_rounds > 5 {
+            return Err(format!(
+                "refine_rounds must be from 0 to 5, got {}",
+                self.refine_rounds
+            ));
+        }
+        if let Some([x, y, w, h]) = self.pad_bbox {
+            if ![x, y, w, h].iter().all(|v| v.is_finite())
+                || x < 0.0
+                || y < 0.0
+                || w <= 0.0
+                || h <= 0.0
+            {
+                return Err(format!(
+                    "pad_bbox must be [x, y, w, h] with x, y >= 0 and w, h > 0, got {:?}",
+                    [x, y, w, h]
+                ));
+            }
+        }
+        self.gradient.validate()?;
+        if self.labels.len() > MAX_LABELS {
+            return Err(format!(
+                "labels may hold at most {MAX_LABELS} pairs, got {}",
+                self.labels.len()
+            ));
+        }
+        for (k, v) in &self.labels {
+            if k.is_empty() || k.len() > MAX_LABEL_LEN || v.len() > MAX_LABEL_LEN || k.contains(':')
+            {
+                return Err(format!(
+                    "label keys must be 1 to {MAX_LABEL_LEN} bytes without ':', values at most {MAX_LABEL_LEN} bytes; got {k:?}"
+                ));
+            }
+        }
+        if !(1..=5).contains(&self.vlm_samples) {
+            return Err(format!(
+                "vlm_samples must be from 1 to 5, got {}",
+                self.vlm_samples
+            ));
+        }
+        Ok(())
+    }
+
+    /// Checks what depends on the frame size: the pad box must lie inside the frame.
+    pub fn validate_for_frame(&self, width: usize, height: usize) -> Result<(), PipelineError> {
+        if let Some([x, y, w, h]) = self.pad_bbox {
+            if x + w > width as f64 || y + h > height as f64 {
+                return Err(PipelineError::InvalidOptions(format!(
+                    "pad_bbox {:?} reaches outside the {width}x{height} frame",
+                    [x, y, w, h]
+                )));
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn empty_object_gives_the_defaults_of_method_md() {
+        let o = RunOptions::from_json("{}").unwrap();
+        assert_eq!(o, RunOptions::default());
+        assert_eq!(o.initial_prompts().len(), 10);
+        assert_eq!(o.gradient.min_flat_area(1280, 720), 922);
+    }
+
+    #[test]
+    fn unknown_keys_are_refused_with_their_name() {
+        let err = RunOptions::from_json(r#"{"etaa": 0.9}"#)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("etaa"), "{err}");
+        let err = RunOptions::from_json(r#"{"gradient": {"sigmaa": 1}}"#)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("sigmaa"), "{err}");
+    }
+
+    #[test]
+    fn methods_parse_by_their_names() {
+        let o = RunOptions::from_json(r#"{"method": "detector+gradient"}"#).unwrap();
+        assert_eq!(o.method, Some(Method::DetectorGradient));
+        assert!(RunOptions::from_json(r#"{"method": "magic"}"#).is_err());
+        for m in Method::ALL {
+            assert_eq!(Method::parse(m.name()), Some(m));
+        }
+    }
+
+    #[test]
+    fn out_of_range_values_name_the_option() {
+        for (json, key) in [
+            (r#"{"eta": 1.5}"#, "eta"),
+            (r#"{"top_n": 0}"#, "top_n"),
+            (r#"{"gradient": {"window": 4}}"#, "gradient.window"),
+            (r#"{"vlm_samples": 9}"#, "vlm_samples"),
+            (r#"{"pad_bbox": [1, 2, -3, 4]}"#, "pad_bbox"),
+        ] {
+            let err = RunOptions::from_json(json).unwrap_err().to_string();
+            assert!(err.contains(key), "{json}: {err}");
+        }
+    }
+
+    #[test]
+    fn pad_box_outside_the_frame_is_refused() {
+        let o = RunOptions::from_json(r#"{"pad_bbox": [1200, 10, 100, 50]}"#).unwrap();
+        assert!(o.validate_for_frame(1280, 720).is_err());
+        assert!(o.validate_for_frame(1300, 720).is_ok());
+    }
+}

@@ -1,0 +1,10 @@
+//! One run from start to end: the stages of METHOD.md in order, their
+//! events and timings, and the fallbacks when a backend is absent or fails.
+
+mod cpu;
+pub mod events;
+mod execute;
+
+pub use cpu::CpuPool;
+pub use events::{EventSink, NoEvents, Stage, StageState};
+pub use execute::{Artifact, RunError, RunOutput, Runner};

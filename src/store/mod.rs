@@ -1,0 +1,1 @@
+//! SQLite through sqlx: runs, their events and their stored pictures.
