@@ -125,11 +125,7 @@ pub struct BackendArgs {
     #[arg(long, env = "SEESAY_VLM", value_enum, default_value_t = VlmKind::None)]
     pub vlm: VlmKind,
     /// Base URL of the OpenAI-compatible server.
-    #[arg(
-        long,
-        env = "SEESAY_VLM_URL",
-        default_value = "https://api.openai.com/v1"
-    )]
+    #[arg(long, env = "SEESAY_VLM_URL", default_value = "https://api.openai.com/v1")]
     pub vlm_url: String,
     /// Model name.
     #[arg(long, env = "SEESAY_VLM_MODEL", default_value = "o3")]
@@ -153,12 +149,7 @@ pub struct BackendArgs {
     #[arg(long, env = "SEESAY_VLM_IMAGE_SIZE", default_value_t = 1024)]
     pub vlm_image_size: u32,
     /// OpenAI API key.
-    #[arg(
-        long = "openai-api-key",
-        env = "OPENAI_API_KEY",
-        hide_env_values = true,
-        hide = true
-    )]
+    #[arg(long = "openai-api-key", env = "OPENAI_API_KEY", hide_env_values = true, hide = true)]
     pub openai_api_key: Option<String>,
 }
 
@@ -297,8 +288,7 @@ pub fn parse_size(text: &str) -> Result<usize, String> {
         "g" | "gb" | "gib" => 1 << 30,
         other => return Err(format!("unknown size unit {other:?} (use KiB, MiB or GiB)")),
     };
-    n.checked_mul(factor)
-        .ok_or_else(|| format!("{text:?} is too large"))
+    n.checked_mul(factor).ok_or_else(|| format!("{text:?} is too large"))
 }
 
 /// Parses `WxH`.
@@ -306,18 +296,10 @@ pub fn parse_frame_size(text: &str) -> Result<(u32, u32), String> {
     let (w, h) = text
         .split_once(['x', 'X'])
         .ok_or_else(|| format!("{text:?} is not WxH"))?;
-    let w: u32 = w
-        .trim()
-        .parse()
-        .map_err(|_| format!("{text:?} is not WxH"))?;
-    let h: u32 = h
-        .trim()
-        .parse()
-        .map_err(|_| format!("{text:?} is not WxH"))?;
+    let w: u32 = w.trim().parse().map_err(|_| format!("{text:?} is not WxH"))?;
+    let h: u32 = h.trim().parse().map_err(|_| format!("{text:?} is not WxH"))?;
     if !(16..=8192).contains(&w) || !(16..=8192).contains(&h) {
-        return Err(format!(
-            "{text:?}: width and height must be from 16 to 8192"
-        ));
+        return Err(format!("{text:?}: width and height must be from 16 to 8192"));
     }
     Ok((w, h))
 }

@@ -20,16 +20,8 @@ impl Plane {
 
     /// Wraps row-major data; `data.len()` must be `width * height`.
     pub fn from_vec(width: usize, height: usize, data: Vec<f32>) -> Self {
-        assert_eq!(
-            data.len(),
-            width * height,
-            "plane data does not match its size"
-        );
-        Self {
-            width,
-            height,
-            data,
-        }
+        assert_eq!(data.len(), width * height, "plane data does not match its size");
+        Self { width, height, data }
     }
 
     pub fn get(&self, x: usize, y: usize) -> f32 {
@@ -69,16 +61,8 @@ impl Mask {
 
     /// Wraps row-major 0/1 data; `data.len()` must be `width * height`.
     pub fn from_vec(width: usize, height: usize, data: Vec<u8>) -> Self {
-        assert_eq!(
-            data.len(),
-            width * height,
-            "mask data does not match its size"
-        );
-        Self {
-            width,
-            height,
-            data,
-        }
+        assert_eq!(data.len(), width * height, "mask data does not match its size");
+        Self { width, height, data }
     }
 
     pub fn get(&self, x: usize, y: usize) -> bool {
@@ -119,12 +103,7 @@ impl Mask {
             (other.width, other.height),
             "mask sizes differ"
         );
-        let data = self
-            .data
-            .iter()
-            .zip(&other.data)
-            .map(|(&a, &b)| a | b)
-            .collect();
+        let data = self.data.iter().zip(&other.data).map(|(&a, &b)| a | b).collect();
         Mask {
             width: self.width,
             height: self.height,

@@ -36,13 +36,7 @@ pub fn score_lattice(unsafe_mask: &Mask, r: f64) -> Vec<Candidate> {
 }
 
 /// The feasible candidates (`safe_ratio >= eta`) in the heuristic order, at most `top_k`.
-pub fn feasible_in_order(
-    scored: &[Candidate],
-    eta: f64,
-    top_k: usize,
-    width: usize,
-    height: usize,
-) -> Vec<Candidate> {
+pub fn feasible_in_order(scored: &[Candidate], eta: f64, top_k: usize, width: usize, height: usize) -> Vec<Candidate> {
     let _ = (scored, eta, top_k, width, height);
     todo!("pipeline helper")
 }

@@ -18,9 +18,7 @@ pub struct DecodeLimits {
 
 impl Default for DecodeLimits {
     fn default() -> Self {
-        Self {
-            max_pixels: 40_000_000,
-        }
+        Self { max_pixels: 40_000_000 }
     }
 }
 
@@ -58,21 +56,13 @@ impl Batch {
 }
 
 /// Decodes one RGB frame (PNG, JPEG or WebP; alpha and gray are converted).
-pub fn decode_frame(
-    bytes: &[u8],
-    what: &str,
-    limits: DecodeLimits,
-) -> Result<RgbImage, PipelineError> {
+pub fn decode_frame(bytes: &[u8], what: &str, limits: DecodeLimits) -> Result<RgbImage, PipelineError> {
     let _ = (bytes, what, limits);
     todo!("pipeline helper")
 }
 
 /// Decodes a depth map: an 8- or 16-bit grayscale PNG, values as they are.
-pub fn decode_depth(
-    bytes: &[u8],
-    what: &str,
-    limits: DecodeLimits,
-) -> Result<Plane, PipelineError> {
+pub fn decode_depth(bytes: &[u8], what: &str, limits: DecodeLimits) -> Result<Plane, PipelineError> {
     let _ = (bytes, what, limits);
     todo!("pipeline helper")
 }

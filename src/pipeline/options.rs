@@ -141,15 +141,9 @@ impl GradientParams {
 
     fn validate(&self) -> Result<(), String> {
         if !(self.sigma.is_finite() && self.sigma > 0.0 && self.sigma <= 20.0) {
-            return Err(format!(
-                "gradient.sigma must be in (0, 20], got {}",
-                self.sigma
-            ));
+            return Err(format!("gradient.sigma must be in (0, 20], got {}", self.sigma));
         }
-        if !(self.depth_levels.is_finite()
-            && self.depth_levels > 0.0
-            && self.depth_levels <= 65535.0)
-        {
+        if !(self.depth_levels.is_finite() && self.depth_levels > 0.0 && self.depth_levels <= 65535.0) {
             return Err(format!(
                 "gradient.depth_levels must be in (0, 65535], got {}",
                 self.depth_levels
@@ -168,10 +162,7 @@ impl GradientParams {
             ));
         }
         if !(self.gamma.is_finite() && (0.0..=1.0).contains(&self.gamma)) {
-            return Err(format!(
-                "gradient.gamma must be in [0, 1], got {}",
-                self.gamma
-            ));
+            return Err(format!("gradient.gamma must be in [0, 1], got {}", self.gamma));
         }
         if self.morph_kernel == 0 || self.morph_kernel % 2 == 0 || self.morph_kernel > 101 {
             return Err(format!(
@@ -285,10 +276,7 @@ impl RunOptions {
             return Err(format!("eta must be in (0, 1], got {}", self.eta));
         }
         if !(self.radius_px.is_finite() && self.radius_px >= 1.0 && self.radius_px <= 10_000.0) {
-            return Err(format!(
-                "radius_px must be in [1, 10000], got {}",
-                self.radius_px
-            ));
+            return Err(format!("radius_px must be in [1, 10000], got {}", self.radius_px));
         }
         if self.top_k == 0 || self.top_k > 1000 {
             return Err(format!("top_k must be from 1 to 1000, got {}", self.top_k));
@@ -297,24 +285,13 @@ impl RunOptions {
             return Err(format!("top_n must be from 1 to 100, got {}", self.top_n));
         }
         if self.top_n > self.top_k {
-            return Err(format!(
-                "top_n ({}) must not exceed top_k ({})",
-                self.top_n, self.top_k
-            ));
+            return Err(format!("top_n ({}) must not exceed top_k ({})", self.top_n, self.top_k));
         }
         if self.refine_rounds > 5 {
-            return Err(format!(
-                "refine_rounds must be from 0 to 5, got {}",
-                self.refine_rounds
-            ));
+            return Err(format!("refine_rounds must be from 0 to 5, got {}", self.refine_rounds));
         }
         if let Some([x, y, w, h]) = self.pad_bbox {
-            if ![x, y, w, h].iter().all(|v| v.is_finite())
-                || x < 0.0
-                || y < 0.0
-                || w <= 0.0
-                || h <= 0.0
-            {
+            if ![x, y, w, h].iter().all(|v| v.is_finite()) || x < 0.0 || y < 0.0 || w <= 0.0 || h <= 0.0 {
                 return Err(format!(
                     "pad_bbox must be [x, y, w, h] with x, y >= 0 and w, h > 0, got {:?}",
                     [x, y, w, h]
@@ -329,18 +306,14 @@ impl RunOptions {
             ));
         }
         for (k, v) in &self.labels {
-            if k.is_empty() || k.len() > MAX_LABEL_LEN || v.len() > MAX_LABEL_LEN || k.contains(':')
-            {
+            if k.is_empty() || k.len() > MAX_LABEL_LEN || v.len() > MAX_LABEL_LEN || k.contains(':') {
                 return Err(format!(
                     "label keys must be 1 to {MAX_LABEL_LEN} bytes without ':', values at most {MAX_LABEL_LEN} bytes; got {k:?}"
                 ));
             }
         }
         if !(1..=5).contains(&self.vlm_samples) {
-            return Err(format!(
-                "vlm_samples must be from 1 to 5, got {}",
-                self.vlm_samples
-            ));
+            return Err(format!("vlm_samples must be from 1 to 5, got {}", self.vlm_samples));
         }
         Ok(())
     }
@@ -373,9 +346,7 @@ mod tests {
 
     #[test]
     fn unknown_keys_are_refused_with_their_name() {
-        let err = RunOptions::from_json(r#"{"etaa": 0.9}"#)
-            .unwrap_err()
-            .to_string();
+        let err = RunOptions::from_json(r#"{"etaa": 0.9}"#).unwrap_err().to_string();
         assert!(err.contains("etaa"), "{err}");
         let err = RunOptions::from_json(r#"{"gradient": {"sigmaa": 1}}"#)
             .unwrap_err()

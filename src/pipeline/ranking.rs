@@ -31,12 +31,7 @@ pub struct RankedZone {
 }
 
 /// The first `top_n` feasible candidates, each with a short reason.
-pub fn heuristic_zones(
-    ordered: &[Candidate],
-    top_n: usize,
-    width: usize,
-    height: usize,
-) -> Vec<RankedZone> {
+pub fn heuristic_zones(ordered: &[Candidate], top_n: usize, width: usize, height: usize) -> Vec<RankedZone> {
     let _ = (ordered, top_n, width, height);
     todo!("pipeline helper")
 }

@@ -21,11 +21,7 @@ impl CpuPool {
 
     /// One worker per core.
     pub fn per_core() -> Self {
-        Self::new(
-            std::thread::available_parallelism()
-                .map(|n| n.get())
-                .unwrap_or(1),
-        )
+        Self::new(std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1))
     }
 
     pub fn workers(&self) -> usize {

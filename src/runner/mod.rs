@@ -4,6 +4,7 @@
 mod cpu;
 pub mod events;
 mod execute;
+pub mod offline;
 
 pub use cpu::CpuPool;
 pub use events::{EventSink, NoEvents, Stage, StageState};
