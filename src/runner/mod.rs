@@ -5,6 +5,7 @@ mod cpu;
 pub mod events;
 mod execute;
 pub mod offline;
+pub mod pool;
 
 pub use cpu::CpuPool;
 pub use events::{EventSink, NoEvents, Stage, StageState};

@@ -1,0 +1,55 @@
+-- Runs, their input batches, their labels and their progress events.
+
+CREATE TABLE runs (
+    -- Insertion order: newest first in listings, and the cursor of a page.
+    seq            INTEGER PRIMARY KEY AUTOINCREMENT,
+    id             TEXT    NOT NULL UNIQUE,
+    status         TEXT    NOT NULL CHECK (status IN ('queued', 'running', 'succeeded', 'failed', 'canceled')),
+    created_at_ms  INTEGER NOT NULL,
+    started_at_ms  INTEGER,
+    finished_at_ms INTEGER,
+    -- How many times a worker started the run (a restart re-runs an interrupted one).
+    attempts       INTEGER NOT NULL DEFAULT 0,
+    -- The effective options as JSON (method filled in).
+    options        TEXT    NOT NULL,
+    frame_count    INTEGER NOT NULL,
+    width          INTEGER NOT NULL,
+    height         INTEGER NOT NULL,
+    -- The `result` object as JSON once the run succeeded.
+    result         TEXT,
+    error_code     TEXT,
+    error_message  TEXT,
+    -- Names of the stored pictures, as a JSON array.
+    artifacts      TEXT    NOT NULL DEFAULT '[]'
+);
+
+CREATE INDEX runs_by_status ON runs (status, seq);
+CREATE INDEX runs_by_created ON runs (created_at_ms);
+
+CREATE TABLE run_labels (
+    run_id TEXT NOT NULL REFERENCES runs (id) ON DELETE CASCADE,
+    key    TEXT NOT NULL,
+    value  TEXT NOT NULL,
+    PRIMARY KEY (run_id, key)
+);
+
+CREATE INDEX run_labels_by_pair ON run_labels (key, value);
+
+-- The encoded images of a batch exactly as they were posted. Context frames
+-- are dropped once the run has ended; the decision frame stays.
+CREATE TABLE run_inputs (
+    run_id   TEXT    NOT NULL REFERENCES runs (id) ON DELETE CASCADE,
+    kind     TEXT    NOT NULL CHECK (kind IN ('frame', 'depth')),
+    position INTEGER NOT NULL,
+    bytes    BLOB    NOT NULL,
+    PRIMARY KEY (run_id, kind, position)
+);
+
+-- Status and stage events of a run's last attempt, in order. The final
+-- `result` or `error` event is derived from the run row itself.
+CREATE TABLE events (
+    run_id TEXT    NOT NULL REFERENCES runs (id) ON DELETE CASCADE,
+    seq    INTEGER NOT NULL,
+    body   TEXT    NOT NULL,
+    PRIMARY KEY (run_id, seq)
+);
