@@ -1,13 +1,23 @@
+use std::collections::BTreeMap;
+use std::future::Future;
 use std::sync::Arc;
+use std::time::Instant;
 
+use image::{GrayImage, RgbImage};
 use thiserror::Error;
 
-use super::{CpuPool, EventSink};
-use crate::backends::Backends;
+use super::{CpuPool, EventSink, Stage, StageState};
+use crate::backends::{Backends, CandidateForRanking, PadAssessment, PadAssessmentRequest, RankingRequest};
+use crate::pipeline::candidates::{self, Candidate};
 use crate::pipeline::decode::Batch;
+use crate::pipeline::hazards::{self, Detection};
 use crate::pipeline::options::{Method, RunOptions};
-use crate::pipeline::result::RunResult;
-use crate::pipeline::PipelineError;
+use crate::pipeline::ranking::{self, RankedZone};
+use crate::pipeline::result::{ArtifactRef, PadSource, PadVerdict, Prompts, RunResult};
+use crate::pipeline::{depth, flatness, render, Mask, PipelineError, Plane};
+
+/// The prompt of the `flat-ground` baseline; its mask is the safe area.
+pub const FLAT_GROUND_PROMPT: &str = "flat_ground";
 
 /// A picture a run made, PNG-encoded.
 #[derive(Debug, Clone)]
@@ -22,6 +32,8 @@ pub struct Artifact {
 pub struct RunOutput {
     pub result: RunResult,
     pub artifacts: Vec<Artifact>,
+    /// The final unsafe mask of the decision frame (the `safety_map` picture, unencoded).
+    pub safety_map: Mask,
 }
 
 #[derive(Debug, Error)]
@@ -52,6 +64,30 @@ impl Runner {
         }
     }
 
+    /// The method that can actually run for `asked` with these backends, and
+    /// a warning when it had to fall back.
+    fn runnable_method(&self, asked: Method) -> (Method, Option<String>) {
+        let detector = self.backends.detector.is_some();
+        let vlm = self.backends.vlm.is_some();
+        let fallback = |to: Method, missing: &str| {
+            (
+                to,
+                Some(format!(
+                    "method {asked} needs {missing}, which is not configured; ran {to} instead"
+                )),
+            )
+        };
+        match asked {
+            Method::Seesay if !detector => fallback(Method::Gradient, "a detector"),
+            Method::Seesay if !vlm => fallback(Method::DetectorGradient, "a VLM"),
+            Method::Detector | Method::DetectorGradient | Method::FlatGround if !detector => {
+                fallback(Method::Gradient, "a detector")
+            }
+            Method::VlmBoxes if !vlm => fallback(Method::Gradient, "a VLM"),
+            _ => (asked, None),
+        }
+    }
+
     /// Runs one decoded batch through every stage the method needs.
     /// `decode_ms` is the wall time the caller spent decoding it.
     pub async fn execute(
@@ -61,7 +97,657 @@ impl Runner {
         options: &RunOptions,
         events: &dyn EventSink,
     ) -> Result<RunOutput, RunError> {
-        let _ = (batch, decode_ms, options, events);
-        todo!("runner")
+        let started = Instant::now();
+        let (width, height) = (batch.width(), batch.height());
+        options.validate()?;
+        options.validate_for_frame(width, height)?;
+
+        let mut run = RunState::new(events);
+        events.stage(Stage::Decode, StageState::Started, 0.0, 0.0);
+        run.finish(Stage::Decode, decode_ms);
+
+        let (method, fallback) = self.runnable_method(options.method.unwrap_or_else(|| self.default_method()));
+        run.warnings.extend(fallback);
+        let uses_gradient = matches!(method, Method::Gradient | Method::DetectorGradient | Method::Seesay);
+        let uses_agents = method == Method::Seesay;
+        let decision = Arc::new(batch.decision_frame().clone());
+        let initial_prompts = options.initial_prompts();
+        let mut pad_bbox = options.pad_bbox;
+
+        // 1. Depth: all frames when agent 1 will see them, else the decision frame only.
+        let needs_depth = uses_gradient || uses_agents;
+        let depth_frames: Vec<usize> = if !needs_depth {
+            Vec::new()
+        } else if uses_agents {
+            (0..batch.frames.len()).collect()
+        } else {
+            vec![batch.frames.len() - 1]
+        };
+        let normalized_depth = run.timed(Stage::Depth, self.depth_maps(&batch, &depth_frames)).await;
+        let normalized_depth = match normalized_depth {
+            Ok(maps) => maps,
+            Err(warning) => {
+                run.warnings.push(warning);
+                BTreeMap::new()
+            }
+        };
+        let decision_depth = normalized_depth.get(&(batch.frames.len() - 1)).cloned();
+        if needs_depth && decision_depth.is_none() {
+            run.warnings.push(
+                "no depth for the decision frame (none given and no depth model configured): \
+                 geometric hazards were skipped, only semantic hazards count"
+                    .into(),
+            );
+        }
+
+        // 2. Geometric hazards.
+        let gradient_unsafe = match (&decision_depth, uses_gradient) {
+            (Some(depth_map), true) => {
+                let (depth_map, params) = (depth_map.clone(), options.gradient.clone());
+                let mask = run
+                    .timed(
+                        Stage::Gradient,
+                        self.cpu(move || flatness::geometric_hazards(&depth_map, &params)),
+                    )
+                    .await?;
+                Some(mask)
+            }
+            _ => None,
+        };
+
+        // 3. Semantic hazards.
+        let client_hazards = batch.hazard_mask.clone();
+        let mut detector_unsafe: Option<Mask> = client_hazards.clone();
+        match method {
+            Method::Detector | Method::DetectorGradient | Method::Seesay => {
+                let mut prompts = initial_prompts.clone();
+                if pad_bbox.is_none() {
+                    prompts.push(self.pad_prompt.clone());
+                }
+                match run.timed(Stage::Detect, self.detect(&decision, &prompts)).await {
+                    Ok(detections) => {
+                        let (pad, hazards) = self.split_pad(detections);
+                        pad_bbox = pad_bbox.or(pad);
+                        let found = hazards::detector_mask(&hazards, width, height);
+                        detector_unsafe = Some(or_optional(found, client_hazards.as_ref()));
+                    }
+                    Err(warning) => run.warnings.push(warning),
+                }
+            }
+            Method::FlatGround => {
+                let prompts = vec![FLAT_GROUND_PROMPT.to_string()];
+                match run.timed(Stage::Detect, self.detect(&decision, &prompts)).await {
+                    Ok(detections) => {
+                        let safe = hazards::detector_mask(&detections, width, height);
+                        detector_unsafe = Some(or_optional(safe.inverted(), client_hazards.as_ref()));
+                    }
+                    Err(warning) => run.warnings.push(warning),
+                }
+            }
+            Method::VlmBoxes => {
+                let vlm = self.backends.vlm.clone().expect("runnable_method checked the VLM");
+                match run.timed(Stage::Detect, vlm.unsafe_boxes(decision.clone())).await {
+                    Ok(boxes) => {
+                        let mut mask = Mask::empty(width, height);
+                        for b in &boxes {
+                            mask.fill_box(b.bbox[0], b.bbox[1], b.bbox[2], b.bbox[3]);
+                        }
+                        detector_unsafe = Some(or_optional(mask, client_hazards.as_ref()));
+                    }
+                    Err(error) => run
+                        .warnings
+                        .push(format!("the VLM's unsafe boxes failed ({error}); none were used")),
+                }
+            }
+            Method::Gradient => {}
+        }
+
+        // 4. Initial fusion, 5. agent 1 and refined detection.
+        let initial_unsafe = fuse(gradient_unsafe.as_ref(), detector_unsafe.as_ref(), width, height);
+        let mut current_unsafe = initial_unsafe.clone();
+        let mut refined_unsafe: Option<Mask> = None;
+        let mut refined_prompts: Option<Vec<String>> = None;
+        let mut assessment: Option<(PadAssessment, f64)> = None;
+        if uses_agents && options.refine_rounds > 0 {
+            let depth_views: Vec<Arc<GrayImage>> = normalized_depth
+                .values()
+                .map(|d| Arc::new(depth::depth_view(d, options.depth_convention)))
+                .collect();
+            let frames: Vec<Arc<RgbImage>> = batch.frames.iter().map(|f| Arc::new(f.clone())).collect();
+            let mut prompts = initial_prompts.clone();
+            for round in 1..=options.refine_rounds {
+                let overlay = Arc::new(render::safety_overlay(&decision, &current_unsafe));
+                let request = PadAssessmentRequest {
+                    frames: frames.clone(),
+                    depth_views: depth_views.clone(),
+                    overlay,
+                    prompts: prompts.clone(),
+                };
+                let answer = run
+                    .timed(Stage::Refine, self.assess_pad(&request, options.vlm_samples))
+                    .await;
+                let (answer, agreement) = match answer {
+                    Ok(found) => found,
+                    Err(warning) => {
+                        run.warnings.push(format!("refinement round {round}: {warning}"));
+                        break;
+                    }
+                };
+                prompts = answer.updated_prompt_list.clone();
+                refined_prompts = Some(prompts.clone());
+                assessment = Some((answer, agreement));
+                if prompts.is_empty() {
+                    // Nothing left to detect: the refined semantic map is empty.
+                    let mask = or_optional(Mask::empty(width, height), client_hazards.as_ref());
+                    current_unsafe = fuse(gradient_unsafe.as_ref(), Some(&mask), width, height);
+                    refined_unsafe = Some(mask);
+                    continue;
+                }
+                match run.timed(Stage::DetectRefined, self.detect(&decision, &prompts)).await {
+                    Ok(detections) => {
+                        let (_, hazards) = self.split_pad_keeping_listed(detections, &prompts);
+                        let mask =
+                            or_optional(hazards::detector_mask(&hazards, width, height), client_hazards.as_ref());
+                        current_unsafe = fuse(gradient_unsafe.as_ref(), Some(&mask), width, height);
+                        refined_unsafe = Some(mask);
+                    }
+                    Err(warning) => {
+                        run.warnings.push(format!(
+                            "refinement round {round}: {warning}; kept the earlier hazard map"
+                        ));
+                        break;
+                    }
+                }
+            }
+        }
+
+        // 6. Final fusion and candidates.
+        let final_unsafe = run
+            .timed(Stage::Fuse, async {
+                match &refined_unsafe {
+                    Some(refined) => fuse(gradient_unsafe.as_ref(), Some(refined), width, height),
+                    None => current_unsafe.clone(),
+                }
+            })
+            .await;
+        let radius = pad_bbox.map(candidates::radius_from_pad).unwrap_or(options.radius_px);
+        let (eta, top_k) = (options.eta, options.top_k);
+        let scored_mask = Arc::new(final_unsafe.clone());
+        let feasible = run
+            .timed(
+                Stage::Zones,
+                self.cpu(move || {
+                    let scored = candidates::score_lattice(&scored_mask, radius);
+                    candidates::feasible_in_order(&scored, eta, top_k, width, height)
+                }),
+            )
+            .await?;
+
+        let pad = pad_verdict(pad_bbox, assessment.as_ref(), &final_unsafe, eta);
+
+        // 7. Ranking.
+        let final_overlay = render::safety_overlay(&decision, &final_unsafe);
+        let candidates_overlay = render::candidates_overlay(&final_overlay, &feasible);
+        let zones = run
+            .timed(
+                Stage::Rank,
+                self.rank(
+                    &batch,
+                    &feasible,
+                    &candidates_overlay,
+                    options,
+                    width,
+                    height,
+                    uses_agents,
+                ),
+            )
+            .await;
+        let zones = match zones {
+            Ok(zones) => zones,
+            Err((warning, zones)) => {
+                run.warnings.push(warning);
+                zones
+            }
+        };
+
+        // Pictures.
+        let pictures = Pictures {
+            decision: decision.clone(),
+            depth: decision_depth.clone(),
+            depth_convention: options.depth_convention,
+            gradient_unsafe: gradient_unsafe.clone(),
+            detector_unsafe: detector_unsafe.clone(),
+            refined_unsafe: refined_unsafe.clone(),
+            initial_unsafe,
+            final_unsafe: final_unsafe.clone(),
+            final_overlay,
+            candidates_overlay,
+            zones: zones.clone(),
+        };
+        let artifacts = run.timed(Stage::Render, self.cpu(move || pictures.render())).await?;
+
+        let (scene_description, future_prediction, reasoning) = match &assessment {
+            Some((a, _)) => (
+                Some(a.reasoning.clone()),
+                Some(a.future_prediction.clone()),
+                Some(a.reasoning.clone()),
+            ),
+            None => (None, None, None),
+        };
+        run.timings
+            .insert("total".into(), decode_ms + started.elapsed().as_secs_f64() * 1000.0);
+        let result = RunResult {
+            method,
+            pad,
+            scene_description,
+            future_prediction,
+            reasoning,
+            prompts: Prompts {
+                initial: initial_prompts,
+                refined: refined_prompts,
+            },
+            unsafe_fraction: final_unsafe.fraction(),
+            radius_px: radius,
+            candidates: feasible,
+            zones,
+            artifacts: artifacts
+                .iter()
+                .map(|a| ArtifactRef {
+                    name: a.name.to_string(),
+                    url: format!("{}.png", a.name),
+                })
+                .collect(),
+            timings_ms: run.timings,
+            warnings: run.warnings,
+        };
+        Ok(RunOutput {
+            result,
+            artifacts,
+            safety_map: final_unsafe,
+        })
+    }
+
+    /// Runs CPU work on a worker; a panic becomes an internal error.
+    async fn cpu<F, R>(&self, work: F) -> Result<R, RunError>
+    where
+        F: FnOnce() -> R + Send + 'static,
+        R: Send + 'static,
+    {
+        self.cpu.run(work).await.map_err(RunError::Internal)
+    }
+
+    /// Normalised depth of the frames asked for: given maps win over the model.
+    /// Err is a warning: no depth at all.
+    async fn depth_maps(&self, batch: &Arc<Batch>, frames: &[usize]) -> Result<BTreeMap<usize, Plane>, String> {
+        let mut maps = BTreeMap::new();
+        if frames.is_empty() {
+            return Ok(maps);
+        }
+        if let Some(given) = &batch.depth {
+            for &i in frames {
+                let raw = given[i].clone();
+                let map = self
+                    .cpu(move || depth::normalize(&raw))
+                    .await
+                    .map_err(|e| e.to_string())?;
+                maps.insert(i, map);
+            }
+            return Ok(maps);
+        }
+        let Some(model) = self.backends.depth.clone() else {
+            return Ok(maps);
+        };
+        for &i in frames {
+            let (model, batch) = (model.clone(), batch.clone());
+            let estimated = self
+                .cpu(move || model.estimate(&batch.frames[i]).map(|raw| depth::normalize(&raw)))
+                .await
+                .map_err(|e| e.to_string())?;
+            match estimated {
+                Ok(map) => {
+                    maps.insert(i, map);
+                }
+                Err(error) => {
+                    return Err(format!(
+                        "depth estimation failed ({error}); geometric hazards were skipped"
+                    ));
+                }
+            }
+        }
+        Ok(maps)
+    }
+
+    /// One detection pass; Err is a warning.
+    async fn detect(&self, frame: &Arc<RgbImage>, prompts: &[String]) -> Result<Vec<Detection>, String> {
+        let detector = self.backends.detector.as_ref().ok_or("no detector is configured")?;
+        detector
+            .detect(frame.clone(), prompts)
+            .await
+            .map_err(|e| format!("the detector failed ({e}); its hazards are missing from this pass"))
+    }
+
+    /// Separates the pad from the hazards: the best-scoring pad box `[x, y, w, h]`.
+    fn split_pad(&self, detections: Vec<Detection>) -> (Option<[f64; 4]>, Vec<Detection>) {
+        let pad_label = self.pad_prompt.trim().to_lowercase();
+        let (pads, hazards): (Vec<Detection>, Vec<Detection>) =
+            detections.into_iter().partition(|d| d.label == pad_label);
+        let best = pads.into_iter().max_by(|a, b| a.score.total_cmp(&b.score));
+        (
+            best.map(|d| [d.bbox[0], d.bbox[1], d.bbox[2] - d.bbox[0], d.bbox[3] - d.bbox[1]]),
+            hazards,
+        )
+    }
+
+    /// Like [`Self::split_pad`], but the pad stays a hazard when the VLM listed it.
+    fn split_pad_keeping_listed(
+        &self,
+        detections: Vec<Detection>,
+        prompts: &[String],
+    ) -> (Option<[f64; 4]>, Vec<Detection>) {
+        let pad_label = self.pad_prompt.trim().to_lowercase();
+        if prompts.iter().any(|p| p.trim().to_lowercase() == pad_label) {
+            (None, detections)
+        } else {
+            self.split_pad(detections)
+        }
+    }
+
+    /// Agent 1, asked `samples` times at once; the majority verdict wins.
+    /// Returns the first answer agreeing with the majority and the share agreeing.
+    async fn assess_pad(&self, request: &PadAssessmentRequest, samples: u32) -> Result<(PadAssessment, f64), String> {
+        let vlm = self.backends.vlm.as_ref().ok_or("no VLM is configured")?;
+        let asks = (0..samples.max(1)).map(|_| vlm.assess_pad(request));
+        let answers = futures_util::future::join_all(asks).await;
+        let mut good = Vec::new();
+        let mut errors = Vec::new();
+        for answer in answers {
+            match answer {
+                Ok(a) => good.push(a),
+                Err(e) => errors.push(e.to_string()),
+            }
+        }
+        if good.is_empty() {
+            return Err(format!(
+                "the VLM's pad assessment failed ({}); kept the initial prompts and judged the pad by geometry",
+                errors.join("; ")
+            ));
+        }
+        let count = |v: Option<bool>| good.iter().filter(|a| a.landing_pad_safe == v).count();
+        // Ties go to "unsafe", then to "unknown": the pessimistic choice.
+        let mut majority = Some(false);
+        for verdict in [None, Some(true)] {
+            if count(verdict) > count(majority) {
+                majority = verdict;
+            }
+        }
+        let agreement = count(majority) as f64 / good.len() as f64;
+        let chosen = good
+            .into_iter()
+            .find(|a| a.landing_pad_safe == majority)
+            .expect("majority has a member");
+        Ok((chosen, agreement))
+    }
+
+    /// Agent 2 when the method uses it, else the heuristic ranking.
+    /// Err carries a warning and the heuristic ranking to use instead.
+    #[allow(clippy::too_many_arguments)]
+    async fn rank(
+        &self,
+        batch: &Arc<Batch>,
+        feasible: &[Candidate],
+        candidates_overlay: &RgbImage,
+        options: &RunOptions,
+        width: usize,
+        height: usize,
+        uses_agents: bool,
+    ) -> Result<Vec<RankedZone>, (String, Vec<RankedZone>)> {
+        let heuristic = || ranking::heuristic_zones(feasible, options.top_n, width, height);
+        let vlm = match &self.backends.vlm {
+            Some(vlm) if uses_agents && !feasible.is_empty() => vlm,
+            _ => return Ok(heuristic()),
+        };
+        let request = RankingRequest {
+            frames: batch.frames.iter().map(|f| Arc::new(f.clone())).collect(),
+            candidates_overlay: Arc::new(candidates_overlay.clone()),
+            candidates: feasible
+                .iter()
+                .map(|c| CandidateForRanking {
+                    index: c.index,
+                    cx_norm: c.cx / width as f64,
+                    cy_norm: c.cy / height as f64,
+                    r_norm_w: c.r / width as f64,
+                    r_norm_h: c.r / height as f64,
+                    safe_ratio: c.safe_ratio,
+                })
+                .collect(),
+            preference: options.preference.clone(),
+            top_n: options.top_n,
+        };
+        match vlm.rank_zones(&request).await {
+            Ok(chosen) => {
+                let zones = ranking::merge_ranking(&chosen, feasible, options.top_n, width, height);
+                let from_vlm = zones.iter().filter(|z| z.source == ranking::ZoneSource::Vlm).count();
+                if from_vlm < zones.len() {
+                    Err((
+                        format!(
+                            "the VLM ranked {from_vlm} valid zones of {}; the rest come from the heuristic order",
+                            zones.len()
+                        ),
+                        zones,
+                    ))
+                } else {
+                    Ok(zones)
+                }
+            }
+            Err(error) => Err((
+                format!("the VLM's ranking failed ({error}); zones are in the heuristic order"),
+                heuristic(),
+            )),
+        }
+    }
+}
+
+/// `a ∨ b`, where a missing map counts as all safe.
+fn fuse(a: Option<&Mask>, b: Option<&Mask>, width: usize, height: usize) -> Mask {
+    match (a, b) {
+        (Some(a), Some(b)) => a.or(b),
+        (Some(m), None) | (None, Some(m)) => m.clone(),
+        (None, None) => Mask::empty(width, height),
+    }
+}
+
+fn or_optional(mask: Mask, other: Option<&Mask>) -> Mask {
+    match other {
+        Some(other) => mask.or(other),
+        None => mask,
+    }
+}
+
+/// The pad verdict: the VLM's when it answered; else geometry (the pad box is
+/// safe when at least `eta` of its pixels are safe); else unknown.
+fn pad_verdict(
+    pad_bbox: Option<[f64; 4]>,
+    assessment: Option<&(PadAssessment, f64)>,
+    final_unsafe: &Mask,
+    eta: f64,
+) -> PadVerdict {
+    if let Some((answer, agreement)) = assessment {
+        return PadVerdict {
+            safe: answer.landing_pad_safe,
+            source: PadSource::Vlm,
+            bbox: pad_bbox,
+            confidence: Some(*agreement),
+        };
+    }
+    match pad_bbox {
+        Some(bbox) => {
+            let safe = box_safe_ratio(final_unsafe, bbox).map(|ratio| ratio >= eta);
+            PadVerdict {
+                safe,
+                source: PadSource::Geometry,
+                bbox: Some(bbox),
+                confidence: None,
+            }
+        }
+        None => PadVerdict {
+            safe: None,
+            source: PadSource::Unknown,
+            bbox: None,
+            confidence: None,
+        },
+    }
+}
+
+/// Share of safe pixels inside `[x, y, w, h]` (pixel centres inside the box), if any.
+fn box_safe_ratio(unsafe_mask: &Mask, [x, y, w, h]: [f64; 4]) -> Option<f64> {
+    let x0 = x.ceil().max(0.0) as usize;
+    let y0 = y.ceil().max(0.0) as usize;
+    let x1 = ((x + w).floor() as usize).min(unsafe_mask.width.saturating_sub(1));
+    let y1 = ((y + h).floor() as usize).min(unsafe_mask.height.saturating_sub(1));
+    if x0 > x1 || y0 > y1 {
+        return None;
+    }
+    let mut unsafe_count = 0usize;
+    for row in y0..=y1 {
+        let start = row * unsafe_mask.width;
+        unsafe_count += unsafe_mask.data[start + x0..=start + x1]
+            .iter()
+            .map(|&v| v as usize)
+            .sum::<usize>();
+    }
+    let total = (x1 - x0 + 1) * (y1 - y0 + 1);
+    Some(1.0 - unsafe_count as f64 / total as f64)
+}
+
+/// Everything the render stage turns into PNG files.
+struct Pictures {
+    decision: Arc<RgbImage>,
+    depth: Option<Plane>,
+    depth_convention: crate::pipeline::options::DepthConvention,
+    gradient_unsafe: Option<Mask>,
+    detector_unsafe: Option<Mask>,
+    refined_unsafe: Option<Mask>,
+    initial_unsafe: Mask,
+    final_unsafe: Mask,
+    final_overlay: RgbImage,
+    candidates_overlay: RgbImage,
+    zones: Vec<RankedZone>,
+}
+
+impl Pictures {
+    fn render(self) -> Vec<Artifact> {
+        let mut out = Vec::new();
+        let mut mask = |name: &'static str, m: &Mask| {
+            out.push(Artifact {
+                name,
+                png: render::encode_png(&render::mask_image(m)),
+            })
+        };
+        mask("safety_map", &self.final_unsafe);
+        if let Some(m) = &self.gradient_unsafe {
+            mask("gradient_mask", m);
+        }
+        if let Some(m) = &self.detector_unsafe {
+            mask("detector_mask", m);
+        }
+        if let Some(m) = &self.refined_unsafe {
+            mask("detector_mask_refined", m);
+        }
+        if let Some(d) = &self.depth {
+            out.push(Artifact {
+                name: "depth",
+                png: render::encode_png(&depth::depth_view(d, self.depth_convention)),
+            });
+        }
+        let initial_overlay = render::safety_overlay(&self.decision, &self.initial_unsafe);
+        out.push(Artifact {
+            name: "overlay_initial",
+            png: render::encode_png(&initial_overlay),
+        });
+        out.push(Artifact {
+            name: "overlay",
+            png: render::encode_png(&self.final_overlay),
+        });
+        out.push(Artifact {
+            name: "candidates_overlay",
+            png: render::encode_png(&self.candidates_overlay),
+        });
+        if self.zones.is_empty() {
+            out.push(Artifact {
+                name: "no_candidate_overlay",
+                png: render::encode_png(&self.final_overlay),
+            });
+        } else {
+            let ranked = render::ranked_overlay(&self.final_overlay, &self.zones);
+            out.push(Artifact {
+                name: "ranked_overlay",
+                png: render::encode_png(&ranked),
+            });
+        }
+        out
+    }
+}
+
+/// Stage events and timings of one run.
+struct RunState<'a> {
+    events: &'a dyn EventSink,
+    timings: BTreeMap<String, f64>,
+    warnings: Vec<String>,
+}
+
+impl<'a> RunState<'a> {
+    fn new(events: &'a dyn EventSink) -> Self {
+        Self {
+            events,
+            timings: BTreeMap::new(),
+            warnings: Vec::new(),
+        }
+    }
+
+    /// Runs one stage, sending its events and adding its wall time (a stage
+    /// that runs in several rounds adds up).
+    async fn timed<T>(&mut self, stage: Stage, work: impl Future<Output = T>) -> T {
+        let previous = Stage::ALL.iter().position(|s| *s == stage).unwrap_or(0) as f64 / Stage::ALL.len() as f64;
+        self.events.stage(stage, StageState::Started, 0.0, previous);
+        let started = Instant::now();
+        let out = work.await;
+        self.finish(stage, started.elapsed().as_secs_f64() * 1000.0);
+        out
+    }
+
+    fn finish(&mut self, stage: Stage, elapsed_ms: f64) {
+        *self.timings.entry(stage.name().to_string()).or_insert(0.0) += elapsed_ms;
+        self.events
+            .stage(stage, StageState::Finished, elapsed_ms, stage.progress_after());
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_pad_box_with_hazards_inside_is_unsafe_by_geometry() {
+        let mut mask = Mask::empty(100, 100);
+        mask.fill_box(10.0, 10.0, 20.0, 20.0);
+        let verdict = pad_verdict(Some([5.0, 5.0, 20.0, 20.0]), None, &mask, 0.95);
+        assert_eq!(verdict.safe, Some(false));
+        assert_eq!(verdict.source, PadSource::Geometry);
+        let verdict = pad_verdict(Some([50.0, 50.0, 20.0, 20.0]), None, &mask, 0.95);
+        assert_eq!(verdict.safe, Some(true));
+    }
+
+    #[test]
+    fn without_a_pad_box_or_vlm_the_pad_is_unknown() {
+        let verdict = pad_verdict(None, None, &Mask::empty(10, 10), 0.95);
+        assert_eq!((verdict.safe, verdict.source), (None, PadSource::Unknown));
+    }
+
+    #[test]
+    fn box_safe_ratio_counts_pixel_centres_inside_the_box() {
+        let mut mask = Mask::empty(10, 10);
+        mask.set(2, 2, true);
+        // Pixels 0..=3 × 0..=3: 16 pixels, one unsafe.
+        assert_eq!(box_safe_ratio(&mask, [0.0, 0.0, 3.0, 3.0]), Some(15.0 / 16.0));
     }
 }

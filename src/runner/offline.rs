@@ -1,9 +1,78 @@
 //! `seesay run`: one batch from files to a folder.
 
+use std::path::Path;
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::Context;
+use bytes::Bytes;
+
+use super::{CpuPool, NoEvents, Runner};
 use crate::config::RunArgs;
+use crate::pipeline::decode::{decode_batch, DecodeLimits, EncodedBatch};
+use crate::pipeline::options::RunOptions;
 
 /// Runs one batch offline and writes `result.json` and the pictures.
 pub async fn run_command(args: RunArgs) -> anyhow::Result<()> {
-    let _ = args;
-    anyhow::bail!("run is not built yet")
+    let options = load_options(args.options.as_deref())?;
+    let read = |path: &Path| -> anyhow::Result<Bytes> {
+        Ok(Bytes::from(
+            std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?,
+        ))
+    };
+    let input = EncodedBatch {
+        frames: args.frames.iter().map(|p| read(p)).collect::<anyhow::Result<_>>()?,
+        depth: args.depth.iter().map(|p| read(p)).collect::<anyhow::Result<_>>()?,
+        hazard_mask: args.hazard_mask.as_deref().map(read).transpose()?,
+    };
+    let limits = DecodeLimits {
+        max_pixels: args.max_frame_pixels,
+    };
+    let runner = Runner {
+        backends: crate::backends::build(&args.backends)?,
+        cpu: CpuPool::per_core(),
+        pad_prompt: args.backends.pad_prompt.clone(),
+    };
+
+    let started = Instant::now();
+    let batch = runner
+        .cpu
+        .run(move || decode_batch(&input, limits))
+        .await
+        .map_err(anyhow::Error::msg)??;
+    let decode_ms = started.elapsed().as_secs_f64() * 1000.0;
+    let output = runner.execute(Arc::new(batch), decode_ms, &options, &NoEvents).await?;
+
+    std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
+    for artifact in &output.artifacts {
+        let path = args.out.join(format!("{}.png", artifact.name));
+        std::fs::write(&path, &artifact.png).with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    let json = serde_json::to_string_pretty(&output.result)?;
+    let path = args.out.join("result.json");
+    std::fs::write(&path, json + "\n").with_context(|| format!("cannot write {}", path.display()))?;
+
+    for warning in &output.result.warnings {
+        eprintln!("warning: {warning}");
+    }
+    eprintln!(
+        "{} zones, {} feasible candidates, unsafe fraction {:.3}; wrote {}",
+        output.result.zones.len(),
+        output.result.candidates.len(),
+        output.result.unsafe_fraction,
+        args.out.display()
+    );
+    Ok(())
+}
+
+/// `--options`: inline JSON or `@file.json`; absent means the defaults.
+pub fn load_options(text: Option<&str>) -> anyhow::Result<RunOptions> {
+    let Some(text) = text else {
+        return Ok(RunOptions::default());
+    };
+    let json = match text.strip_prefix('@') {
+        Some(path) => std::fs::read_to_string(path).with_context(|| format!("cannot read options file {path}"))?,
+        None => text.to_string(),
+    };
+    Ok(RunOptions::from_json(&json)?)
 }
