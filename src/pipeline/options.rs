@@ -384,4 +384,28 @@ mod tests {
         assert!(o.validate_for_frame(1280, 720).is_err());
         assert!(o.validate_for_frame(1300, 720).is_ok());
     }
+
+    proptest::proptest! {
+        #[test]
+        fn any_text_parses_or_fails_cleanly(text in ".{0,200}") {
+            let _ = RunOptions::from_json(&text);
+        }
+
+        #[test]
+        fn any_numbers_in_known_keys_parse_or_fail_cleanly(
+            eta in proptest::num::f64::ANY,
+            radius in proptest::num::f64::ANY,
+            top_k in proptest::num::i64::ANY,
+            sigma in proptest::num::f32::ANY,
+            window in proptest::num::i64::ANY,
+        ) {
+            let json = format!(
+                r#"{{"eta": {eta}, "radius_px": {radius}, "top_k": {top_k}, "gradient": {{"sigma": {sigma}, "window": {window}}}}}"#
+            );
+            if let Ok(options) = RunOptions::from_json(&json) {
+                proptest::prop_assert!(options.eta > 0.0 && options.eta <= 1.0);
+                proptest::prop_assert!(options.gradient.window % 2 == 1);
+            }
+        }
+    }
 }
