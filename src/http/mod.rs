@@ -1,14 +1,277 @@
 //! The REST and WebSocket API of API.md: a thin layer over the runner and the store.
 
+mod auth;
+mod error;
+mod events;
+mod openapi;
+mod runs;
+mod service;
+
+use std::sync::{Arc, OnceLock};
+use std::time::{Duration, Instant};
+
+use anyhow::Context as _;
+use axum::extract::{DefaultBodyLimit, MatchedPath, Request};
+use axum::http::{header, HeaderValue, Method};
+use axum::middleware::{self, Next};
+use axum::response::Response;
+use axum::routing::get;
+use axum::Router;
+use metrics_exporter_prometheus::{PrometheusBuilder, PrometheusHandle};
+use tokio::sync::watch;
+use tower_http::cors::CorsLayer;
+use tower_http::trace::TraceLayer;
+
+pub use error::{ApiError, Problem};
+pub use openapi::ApiDoc;
+
 use crate::config::ServeArgs;
+use crate::pipeline::decode::DecodeLimits;
+use crate::runner::pool::{EventHub, Job, Pool, PoolConfig};
+use crate::runner::{CpuPool, Runner};
+use crate::store::Store;
+
+/// What every handler shares.
+#[derive(Clone)]
+struct AppState(Arc<Shared>);
+
+struct Shared {
+    store: Store,
+    pool: Arc<Pool>,
+    runner: Arc<Runner>,
+    limits: DecodeLimits,
+    keys: auth::ApiKeys,
+    metrics: PrometheusHandle,
+    /// Turns true when the service begins to shut down.
+    shutdown: watch::Receiver<bool>,
+}
+
+impl std::ops::Deref for AppState {
+    type Target = Shared;
+    fn deref(&self) -> &Shared {
+        &self.0
+    }
+}
+
+impl Shared {
+    fn hub(&self) -> &Arc<EventHub> {
+        self.pool.hub()
+    }
+
+    fn shutting_down(&self) -> bool {
+        *self.shutdown.borrow()
+    }
+}
 
 /// `seesay serve`: runs the service until SIGTERM or Ctrl-C.
 pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
-    let _ = args;
-    anyhow::bail!("the service is not built yet")
+    let store = Store::open(&args.data_dir)
+        .await
+        .with_context(|| format!("opening the data folder {}", args.data_dir.display()))?;
+    let backends = crate::backends::build(&args.backends).context("setting up the backends")?;
+    let cpu = match args.workers {
+        Some(workers) => CpuPool::new(workers),
+        None => CpuPool::per_core(),
+    };
+    let workers = cpu.workers();
+    let runner = Arc::new(Runner {
+        backends,
+        cpu,
+        pad_prompt: args.backends.pad_prompt.clone(),
+    });
+    let limits = DecodeLimits {
+        max_pixels: args.max_frame_pixels,
+    };
+    let (stop, shutdown) = watch::channel(false);
+    let hub = Arc::new(EventHub::new(args.queue_capacity));
+    let recovery = store.recover().await.context("recovering runs from the database")?;
+    for id in &recovery.failed {
+        tracing::warn!(run_id = %id, "failed: interrupted too often");
+    }
+    for (id, _) in &recovery.queued {
+        hub.reserve_recovered(*id);
+    }
+    // Runs wait for upstreams without holding a CPU worker, so more runs than workers
+    // may be under way; the queue capacity bounds them all.
+    let run_slots = (workers * 4).max(4).min(args.queue_capacity.max(1));
+    let (pool, dispatcher) = Pool::start(
+        hub,
+        runner.clone(),
+        Arc::new(store.clone()),
+        PoolConfig {
+            run_slots,
+            limits,
+            shutdown_grace: args.shutdown_grace,
+        },
+        shutdown.clone(),
+    );
+    if !recovery.queued.is_empty() {
+        tracing::info!(runs = recovery.queued.len(), "queued again after restart");
+    }
+    for (id, options) in recovery.queued {
+        pool.enqueue(Job {
+            id,
+            options,
+            decoded: None,
+        });
+    }
+    if let Some(age) = args.retention {
+        tokio::spawn(retention(store.clone(), age, shutdown.clone()));
+    }
+    let state = AppState(Arc::new(Shared {
+        store,
+        pool,
+        runner,
+        limits,
+        keys: auth::ApiKeys::parse(args.api_keys.as_deref()),
+        metrics: prometheus()?,
+        shutdown: shutdown.clone(),
+    }));
+    let app = router(state.clone(), args.max_body, args.cors_origins.as_deref())?;
+    let listener = tokio::net::TcpListener::bind(args.bind)
+        .await
+        .with_context(|| format!("binding {}", args.bind))?;
+    let address = listener.local_addr()?;
+    // Tests and scripts read this line to find the port of `--bind 127.0.0.1:0`.
+    println!("listening on {address}");
+    tracing::info!(%address, workers, run_slots, queue_capacity = args.queue_capacity,
+        api_keys = state.keys.count(), "seesay is serving");
+    axum::serve(listener, app)
+        .with_graceful_shutdown(async move {
+            shutdown_signal().await;
+            tracing::info!("shutting down: no new requests; running runs may finish");
+            let _ = stop.send(true);
+        })
+        .await
+        .context("serving HTTP")?;
+    // The dispatcher lets running runs finish within the grace and queues the rest again.
+    match tokio::time::timeout(args.shutdown_grace + Duration::from_secs(5), dispatcher).await {
+        Ok(_) => tracing::info!("stopped"),
+        Err(_) => tracing::warn!("stopped before every run was put back; they are re-run at the next start"),
+    }
+    Ok(())
 }
 
 /// The OpenAPI document, as pretty JSON.
 pub fn openapi_json() -> String {
-    "{}".to_string()
+    use utoipa::OpenApi;
+    ApiDoc::openapi()
+        .to_pretty_json()
+        .unwrap_or_else(|e| format!("{{\"error\": \"{e}\"}}"))
+}
+
+/// The whole API: `/v1` behind the keys, service routes open, problem+json for everything else.
+fn router(state: AppState, max_body: usize, cors_origins: Option<&str>) -> anyhow::Result<Router> {
+    let v1 = Router::new()
+        .route("/v1/runs", get(runs::list_runs).post(runs::create_run))
+        .route("/v1/runs/{id}", get(runs::get_run).delete(runs::delete_run))
+        .route("/v1/runs/{id}/artifacts/{name}", get(runs::get_artifact))
+        .route("/v1/runs/{id}/events", get(events::run_events))
+        .route("/v1/events", get(events::all_events))
+        .route_layer(middleware::from_fn_with_state(state.clone(), auth::require_key));
+    let swagger: Router<AppState> = utoipa_swagger_ui::SwaggerUi::new("/docs")
+        .url("/openapi.json", <ApiDoc as utoipa::OpenApi>::openapi())
+        .into();
+    let mut app = Router::new()
+        .merge(v1)
+        .route("/healthz", get(service::healthz))
+        .route("/readyz", get(service::readyz))
+        .route("/metrics", get(service::metrics))
+        .merge(swagger)
+        .fallback(service::not_found)
+        .method_not_allowed_fallback(service::method_not_allowed)
+        .layer(DefaultBodyLimit::max(max_body))
+        .layer(middleware::from_fn(track_http))
+        .layer(TraceLayer::new_for_http().make_span_with(|request: &Request| {
+            // The path only: a query may hold an access token.
+            tracing::info_span!("http", method = %request.method(), path = %request.uri().path())
+        }));
+    if let Some(origins) = cors_origins {
+        app = app.layer(cors(origins)?);
+    }
+    Ok(app.with_state(state))
+}
+
+fn cors(origins: &str) -> anyhow::Result<CorsLayer> {
+    let origins = origins
+        .split(',')
+        .map(str::trim)
+        .filter(|o| !o.is_empty())
+        .map(|o| HeaderValue::from_str(o).with_context(|| format!("CORS origin {o:?}")))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    Ok(CorsLayer::new()
+        .allow_origin(origins)
+        .allow_methods([Method::GET, Method::POST, Method::DELETE])
+        .allow_headers([header::AUTHORIZATION, header::CONTENT_TYPE])
+        .expose_headers([header::LOCATION, header::RETRY_AFTER]))
+}
+
+/// Counts requests by route and status, and times them.
+async fn track_http(request: Request, next: Next) -> Response {
+    let route = request
+        .extensions()
+        .get::<MatchedPath>()
+        .map(|p| p.as_str().to_string())
+        .unwrap_or_else(|| "unmatched".to_string());
+    let method = request.method().to_string();
+    let started = Instant::now();
+    let response = next.run(request).await;
+    let status = response.status().as_u16().to_string();
+    metrics::counter!("seesay_http_requests_total", "method" => method.clone(), "route" => route.clone(), "status" => status)
+        .increment(1);
+    metrics::histogram!("seesay_http_request_duration_seconds", "method" => method, "route" => route)
+        .record(started.elapsed().as_secs_f64());
+    response
+}
+
+/// The process-wide Prometheus recorder (installed once, also when `serve` runs twice in one process).
+fn prometheus() -> anyhow::Result<PrometheusHandle> {
+    static HANDLE: OnceLock<PrometheusHandle> = OnceLock::new();
+    if let Some(handle) = HANDLE.get() {
+        return Ok(handle.clone());
+    }
+    let buckets = [0.001, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0];
+    let handle = PrometheusBuilder::new()
+        .set_buckets(&buckets)?
+        .install_recorder()
+        .context("installing the metrics recorder")?;
+    Ok(HANDLE.get_or_init(|| handle).clone())
+}
+
+async fn retention(store: Store, age: Duration, mut shutdown: watch::Receiver<bool>) {
+    let every = (age / 10).clamp(Duration::from_secs(1), Duration::from_secs(3600));
+    loop {
+        match store.delete_older_than(age).await {
+            Ok(0) => {}
+            Ok(deleted) => tracing::info!(deleted, "deleted runs past the retention"),
+            Err(error) => tracing::error!(%error, "retention sweep failed"),
+        }
+        tokio::select! {
+            _ = tokio::time::sleep(every) => {}
+            _ = crate::runner::pool::stopped(&mut shutdown) => return,
+        }
+    }
+}
+
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        if tokio::signal::ctrl_c().await.is_err() {
+            std::future::pending::<()>().await;
+        }
+    };
+    #[cfg(unix)]
+    let terminate = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut signal) => {
+                signal.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let terminate = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {}
+        _ = terminate => {}
+    }
 }

@@ -403,6 +403,12 @@ impl ActiveRun {
     }
 }
 
+/// Resolves once `shutdown` turns true (or its sender is gone).
+pub async fn stopped(shutdown: &mut watch::Receiver<bool>) {
+    // The guard `wait_for` returns is not Send: drop it here, not in the caller's future.
+    let _ = shutdown.wait_for(|stop| *stop).await.map(|_| ());
+}
+
 /// A run waiting for a run task.
 pub struct Job {
     pub id: Uuid,
@@ -498,12 +504,12 @@ async fn dispatch(
         while tasks.try_join_next().is_some() {}
         let permit = tokio::select! {
             permit = slots.clone().acquire_owned() => permit,
-            _ = shutdown.wait_for(|stop| *stop) => break,
+            _ = stopped(&mut shutdown) => break,
         };
         let Ok(permit) = permit else { break };
         let job = tokio::select! {
             job = jobs.recv() => job,
-            _ = shutdown.wait_for(|stop| *stop) => break,
+            _ = stopped(&mut shutdown) => break,
         };
         let Some(job) = job else { break };
         let context = context.clone();

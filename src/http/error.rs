@@ -1,0 +1,199 @@
+//! The one error type of the API and its mapping to `application/problem+json`.
+
+use axum::http::{header, HeaderValue, StatusCode};
+use axum::response::{IntoResponse, Response};
+use serde::Serialize;
+use utoipa::ToSchema;
+
+use crate::pipeline::PipelineError;
+use crate::store::StoreError;
+
+/// Every way a request can fail, each with what the caller can do about it.
+#[derive(Debug, thiserror::Error)]
+pub enum ApiError {
+    /// The request is malformed (not an image, sizes differ, a bad parameter).
+    #[error("{0}")]
+    BadRequest(String),
+    /// No key, or a key that is not configured.
+    #[error("this route needs an API key: send `Authorization: Bearer KEY` (WebSocket clients may use ?access_token=KEY)")]
+    Unauthorized,
+    #[error("{0}")]
+    NotFound(String),
+    #[error("{method} is not allowed here")]
+    MethodNotAllowed { method: String },
+    #[error("{0}")]
+    PayloadTooLarge(String),
+    #[error("{0}")]
+    UnsupportedMediaType(String),
+    /// The options are not valid.
+    #[error("{0}")]
+    InvalidOptions(String),
+    #[error("the run queue is full ({capacity} runs accepted and not finished); retry after {retry_after_s} s")]
+    QueueFull { capacity: usize, retry_after_s: u64 },
+    #[error("{0}")]
+    NotReady(String),
+    /// A bug or a broken disk: logged in full, answered in general terms.
+    #[error("{0}")]
+    Internal(String),
+}
+
+/// An error as RFC 9457 problem details.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct Problem {
+    /// A URI naming the kind of problem, e.g. `urn:seesay:problem:queue-full`.
+    #[serde(rename = "type")]
+    pub kind: String,
+    pub title: String,
+    pub status: u16,
+    /// What was wrong with the request, in words a caller can act on.
+    pub detail: String,
+}
+
+impl ApiError {
+    pub fn status(&self) -> StatusCode {
+        match self {
+            ApiError::BadRequest(_) => StatusCode::BAD_REQUEST,
+            ApiError::Unauthorized => StatusCode::UNAUTHORIZED,
+            ApiError::NotFound(_) => StatusCode::NOT_FOUND,
+            ApiError::MethodNotAllowed { .. } => StatusCode::METHOD_NOT_ALLOWED,
+            ApiError::PayloadTooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
+            ApiError::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            ApiError::InvalidOptions(_) => StatusCode::UNPROCESSABLE_ENTITY,
+            ApiError::QueueFull { .. } => StatusCode::TOO_MANY_REQUESTS,
+            ApiError::NotReady(_) => StatusCode::SERVICE_UNAVAILABLE,
+            ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
+        }
+    }
+
+    fn slug(&self) -> &'static str {
+        match self {
+            ApiError::BadRequest(_) => "bad-request",
+            ApiError::Unauthorized => "unauthorized",
+            ApiError::NotFound(_) => "not-found",
+            ApiError::MethodNotAllowed { .. } => "method-not-allowed",
+            ApiError::PayloadTooLarge(_) => "payload-too-large",
+            ApiError::UnsupportedMediaType(_) => "unsupported-media-type",
+            ApiError::InvalidOptions(_) => "invalid-options",
+            ApiError::QueueFull { .. } => "queue-full",
+            ApiError::NotReady(_) => "not-ready",
+            ApiError::Internal(_) => "internal",
+        }
+    }
+
+    /// The problem document answered for this error.
+    pub fn problem(&self) -> Problem {
+        let status = self.status();
+        let detail = match self {
+            ApiError::Internal(_) => "the service failed to handle the request; it has been logged".to_string(),
+            other => other.to_string(),
+        };
+        Problem {
+            kind: format!("urn:seesay:problem:{}", self.slug()),
+            title: status.canonical_reason().unwrap_or("error").to_string(),
+            status: status.as_u16(),
+            detail,
+        }
+    }
+
+    /// Maps one of axum's extractor rejections, keeping its status and its words.
+    pub fn from_rejection(status: StatusCode, text: String) -> Self {
+        match status {
+            StatusCode::PAYLOAD_TOO_LARGE => ApiError::PayloadTooLarge(format!(
+                "the request body is larger than the limit (--max-body): {text}"
+            )),
+            StatusCode::UNSUPPORTED_MEDIA_TYPE => ApiError::UnsupportedMediaType(text),
+            StatusCode::UNPROCESSABLE_ENTITY => ApiError::InvalidOptions(text),
+            status if status.is_server_error() => ApiError::Internal(text),
+            _ => ApiError::BadRequest(text),
+        }
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        if let ApiError::Internal(message) = &self {
+            tracing::error!(%message, "internal error");
+        }
+        let problem = self.problem();
+        let body = serde_json::to_vec(&problem).unwrap_or_default();
+        let mut response = (self.status(), body).into_response();
+        let headers = response.headers_mut();
+        headers.insert(header::CONTENT_TYPE, HeaderValue::from_static("application/problem+json"));
+        match &self {
+            ApiError::QueueFull { retry_after_s, .. } => {
+                headers.insert(header::RETRY_AFTER, HeaderValue::from(*retry_after_s));
+            }
+            ApiError::Unauthorized => {
+                headers.insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
+            }
+            _ => {}
+        }
+        response
+    }
+}
+
+impl From<PipelineError> for ApiError {
+    fn from(error: PipelineError) -> Self {
+        match error {
+            PipelineError::InvalidOptions(message) => ApiError::InvalidOptions(message),
+            other => ApiError::BadRequest(other.to_string()),
+        }
+    }
+}
+
+impl From<StoreError> for ApiError {
+    fn from(error: StoreError) -> Self {
+        ApiError::Internal(error.to_string())
+    }
+}
+
+macro_rules! from_rejection {
+    ($($rejection:ty),* $(,)?) => {
+        $(impl From<$rejection> for ApiError {
+            fn from(rejection: $rejection) -> Self {
+                ApiError::from_rejection(rejection.status(), rejection.body_text())
+            }
+        })*
+    };
+}
+
+from_rejection!(
+    axum::extract::rejection::QueryRejection,
+    axum::extract::rejection::PathRejection,
+    axum::extract::rejection::BytesRejection,
+    axum::extract::multipart::MultipartRejection,
+    axum::extract::multipart::MultipartError,
+    axum::extract::ws::rejection::WebSocketUpgradeRejection,
+);
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn internal_errors_do_not_leak_their_message() {
+        let problem = ApiError::Internal("disk /secret/path is full".into()).problem();
+        assert_eq!(problem.status, 500);
+        assert!(!problem.detail.contains("/secret"));
+    }
+
+    #[test]
+    fn invalid_options_are_422_and_bad_images_400() {
+        let options: ApiError = PipelineError::InvalidOptions("eta must be in (0, 1]".into()).into();
+        assert_eq!(options.status(), StatusCode::UNPROCESSABLE_ENTITY);
+        let image: ApiError = PipelineError::Count("no frames".into()).into();
+        assert_eq!(image.status(), StatusCode::BAD_REQUEST);
+    }
+
+    #[test]
+    fn a_full_queue_answers_retry_after() {
+        let response = ApiError::QueueFull {
+            capacity: 1,
+            retry_after_s: 2,
+        }
+        .into_response();
+        assert_eq!(response.status(), StatusCode::TOO_MANY_REQUESTS);
+        assert_eq!(response.headers()[header::RETRY_AFTER], "2");
+        assert_eq!(response.headers()[header::CONTENT_TYPE], "application/problem+json");
+    }
+}

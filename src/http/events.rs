@@ -1,0 +1,206 @@
+//! Progress over WebSocket: one run's events (replay, then live), or every run's live events.
+
+use axum::extract::rejection::PathRejection;
+use axum::extract::ws::{close_code, CloseFrame, Message, Utf8Bytes, WebSocket, WebSocketUpgrade};
+use axum::extract::ws::rejection::WebSocketUpgradeRejection;
+use axum::extract::{Path, State};
+use axum::response::Response;
+use tokio::sync::broadcast::error::RecvError;
+use uuid::Uuid;
+
+use super::runs::{no_run, run_id};
+use super::{ApiError, AppState, Problem};
+use crate::runner::pool::{RunEvent, RunStatus, SentEvent};
+
+/// A run's events over WebSocket: what happened, then live, closing after `result` or `error`.
+#[utoipa::path(
+    get,
+    path = "/v1/runs/{id}/events",
+    tag = "events",
+    params(("id" = Uuid, Path, description = "The run's id"), ("access_token" = Option<String>, Query, description = "An API key, for WebSocket clients that cannot set the Authorization header")),
+    responses(
+        (status = 101, description = "WebSocket; one JSON EventMessage per text message", body = crate::runner::pool::EventMessage),
+        (status = 400, description = "Not a WebSocket upgrade", body = Problem, content_type = "application/problem+json"),
+        (status = 401, description = "Missing or wrong key", body = Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such run", body = Problem, content_type = "application/problem+json"),
+    ),
+    security((), ("bearer" = []))
+)]
+pub async fn run_events(
+    State(state): State<AppState>,
+    path: Result<Path<String>, PathRejection>,
+    upgrade: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
+) -> Result<Response, ApiError> {
+    let id = run_id(&path?.0)?;
+    if state.hub().done(id).is_none() && state.store.get_run(id).await?.is_none() {
+        return Err(no_run(id));
+    }
+    let upgrade = upgrade?;
+    Ok(upgrade.on_upgrade(move |socket| follow_run(state, id, socket)))
+}
+
+/// Every run's live events over WebSocket, for dashboards.
+#[utoipa::path(
+    get,
+    path = "/v1/events",
+    tag = "events",
+    params(("access_token" = Option<String>, Query, description = "An API key, for WebSocket clients that cannot set the Authorization header")),
+    responses(
+        (status = 101, description = "WebSocket; one JSON EventMessage per text message", body = crate::runner::pool::EventMessage),
+        (status = 400, description = "Not a WebSocket upgrade", body = Problem, content_type = "application/problem+json"),
+        (status = 401, description = "Missing or wrong key", body = Problem, content_type = "application/problem+json"),
+    ),
+    security((), ("bearer" = []))
+)]
+pub async fn all_events(
+    State(state): State<AppState>,
+    upgrade: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
+) -> Result<Response, ApiError> {
+    let upgrade = upgrade?;
+    Ok(upgrade.on_upgrade(move |socket| follow_all(state, socket)))
+}
+
+/// The events of a run from `after` on: from the hub while it is active, else from the store
+/// with the final event rebuilt from the run.
+async fn history(
+    state: &AppState,
+    id: Uuid,
+) -> Result<(Vec<SentEvent>, Option<tokio::sync::broadcast::Receiver<SentEvent>>), ApiError> {
+    if let Some(subscription) = state.hub().subscribe(id) {
+        return Ok((subscription.replay, Some(subscription.live)));
+    }
+    let mut events = state.store.events(id).await?;
+    let Some(run) = state.store.get_run(id).await? else {
+        return Ok((events, None));
+    };
+    let next = events.last().map(|e| e.seq).unwrap_or(0) + 1;
+    let last = match run.status {
+        RunStatus::Succeeded => Some(RunEvent::Result {
+            run: serde_json::to_value(&run).map_err(|e| ApiError::Internal(e.to_string()))?,
+        }),
+        RunStatus::Failed => {
+            let error = run.error.unwrap_or_else(|| crate::runner::pool::RunFailure::new("internal", "failed"));
+            Some(RunEvent::Error {
+                code: error.code,
+                message: error.message,
+            })
+        }
+        RunStatus::Canceled => Some(RunEvent::canceled()),
+        RunStatus::Queued | RunStatus::Running => None,
+    };
+    events.extend(last.map(|event| SentEvent::new(id, next, event)));
+    Ok((events, None))
+}
+
+async fn follow_run(state: AppState, id: Uuid, mut socket: WebSocket) {
+    let mut shutdown = state.shutdown.clone();
+    let mut sent = 0u64;
+    let (replay, mut live) = match history(&state, id).await {
+        Ok(found) => found,
+        Err(error) => {
+            tracing::error!(%error, run_id = %id, "could not read a run's events");
+            close(&mut socket, close_code::ERROR, "the events could not be read").await;
+            return;
+        }
+    };
+    // Returns true once the final event went out.
+    macro_rules! send_new {
+        ($events:expr) => {{
+            let mut ended = false;
+            for event in $events {
+                if event.seq <= sent {
+                    continue;
+                }
+                if socket.send(Message::Text(Utf8Bytes::from(&*event.json))).await.is_err() {
+                    return;
+                }
+                sent = event.seq;
+                if event.terminal {
+                    ended = true;
+                    break;
+                }
+            }
+            ended
+        }};
+    }
+    if send_new!(replay) {
+        close(&mut socket, close_code::NORMAL, "the run has ended").await;
+        return;
+    }
+    loop {
+        let Some(receiver) = live.as_mut() else {
+            // Neither active nor ended: stopped by a shutdown; it resumes at the next start.
+            close(&mut socket, close_code::AWAY, "the run resumes after the service restarts").await;
+            return;
+        };
+        tokio::select! {
+            received = receiver.recv() => match received {
+                Ok(event) => {
+                    if send_new!([event]) {
+                        close(&mut socket, close_code::NORMAL, "the run has ended").await;
+                        return;
+                    }
+                }
+                // Fell behind, or the run left the hub: catch up from the history, skipping what was sent.
+                Err(RecvError::Lagged(_)) | Err(RecvError::Closed) => {
+                    let Ok((events, next_live)) = history(&state, id).await else {
+                        close(&mut socket, close_code::ERROR, "the events could not be read").await;
+                        return;
+                    };
+                    live = next_live;
+                    if send_new!(events) {
+                        close(&mut socket, close_code::NORMAL, "the run has ended").await;
+                        return;
+                    }
+                }
+            },
+            incoming = socket.recv() => match incoming {
+                Some(Ok(Message::Close(_))) | None | Some(Err(_)) => return,
+                Some(Ok(_)) => {}
+            },
+            _ = crate::runner::pool::stopped(&mut shutdown) => {
+                close(&mut socket, close_code::AWAY, "the service is shutting down").await;
+                return;
+            }
+        }
+    }
+}
+
+async fn follow_all(state: AppState, mut socket: WebSocket) {
+    let mut shutdown = state.shutdown.clone();
+    let mut live = state.hub().subscribe_all();
+    loop {
+        tokio::select! {
+            received = live.recv() => match received {
+                Ok(event) => {
+                    if socket.send(Message::Text(Utf8Bytes::from(&*event.json))).await.is_err() {
+                        return;
+                    }
+                }
+                Err(RecvError::Lagged(missed)) => {
+                    let notice = format!(r#"{{"type":"lagged","missed":{missed}}}"#);
+                    if socket.send(Message::Text(notice.into())).await.is_err() {
+                        return;
+                    }
+                }
+                Err(RecvError::Closed) => return,
+            },
+            incoming = socket.recv() => match incoming {
+                Some(Ok(Message::Close(_))) | None | Some(Err(_)) => return,
+                Some(Ok(_)) => {}
+            },
+            _ = crate::runner::pool::stopped(&mut shutdown) => {
+                close(&mut socket, close_code::AWAY, "the service is shutting down").await;
+                return;
+            }
+        }
+    }
+}
+
+async fn close(socket: &mut WebSocket, code: u16, reason: &str) {
+    let frame = CloseFrame {
+        code,
+        reason: reason.into(),
+    };
+    let _ = socket.send(Message::Close(Some(frame))).await;
+}

@@ -1,0 +1,82 @@
+//! The OpenAPI document: one struct naming every route and type.
+
+use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
+use utoipa::{Modify, OpenApi};
+
+use super::{error, events, runs, service};
+use crate::pipeline;
+use crate::runner;
+use crate::store;
+
+/// The API of `seesay serve` (API.md in machine-readable form).
+#[derive(OpenApi)]
+#[openapi(
+    info(
+        title = "seesay",
+        description = "Safe drop-zone detection for package-delivery drones (See&Say method).",
+        license(name = "MIT")
+    ),
+    paths(
+        runs::create_run,
+        runs::list_runs,
+        runs::get_run,
+        runs::delete_run,
+        runs::get_artifact,
+        events::run_events,
+        events::all_events,
+        service::healthz,
+        service::readyz,
+        service::metrics,
+    ),
+    components(schemas(
+        store::Run,
+        store::FrameInfo,
+        runs::RunList,
+        runs::CreateRunJson,
+        runs::CreateRunMultipart,
+        runner::pool::RunStatus,
+        runner::pool::RunFailure,
+        runner::pool::Progress,
+        runner::pool::RunEvent,
+        runner::pool::EventMessage,
+        runner::Stage,
+        runner::StageState,
+        pipeline::options::RunOptions,
+        pipeline::options::GradientParams,
+        pipeline::options::Method,
+        pipeline::options::DepthConvention,
+        pipeline::result::RunResult,
+        pipeline::result::PadVerdict,
+        pipeline::result::PadSource,
+        pipeline::result::Prompts,
+        pipeline::result::ArtifactRef,
+        pipeline::candidates::Candidate,
+        pipeline::ranking::RankedZone,
+        pipeline::ranking::ZoneSource,
+        error::Problem,
+        service::Health,
+        service::Readiness,
+        service::ConfiguredBackends,
+        service::QueueState,
+    )),
+    modifiers(&BearerKeys),
+    tags(
+        (name = "runs", description = "Batches in, drop zones out"),
+        (name = "events", description = "Progress over WebSocket"),
+        (name = "service", description = "Health, readiness and metrics"),
+    )
+)]
+pub struct ApiDoc;
+
+/// `Authorization: Bearer KEY`, needed on `/v1` when `SEESAY_API_KEYS` is set.
+struct BearerKeys;
+
+impl Modify for BearerKeys {
+    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
+        let components = openapi.components.get_or_insert_with(Default::default);
+        components.add_security_scheme(
+            "bearer",
+            SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).build()),
+        );
+    }
+}

@@ -1,0 +1,541 @@
+//! `/v1/runs`: create, read, list, delete, and the stored pictures.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use axum::body::Bytes;
+use axum::extract::rejection::{PathRejection, QueryRejection};
+use axum::extract::{FromRequest, Multipart, Path, Query, Request, State};
+use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use base64::Engine as _;
+use serde::{Deserialize, Serialize};
+use utoipa::{IntoParams, ToSchema};
+use uuid::Uuid;
+
+use super::{ApiError, AppState, Problem};
+use crate::pipeline::decode::{decode_batch, Batch, EncodedBatch};
+use crate::pipeline::options::RunOptions;
+use crate::runner::pool::{Job, RunStatus};
+use crate::store::{artifact_name, FrameInfo, NewRun, Run, RunFilter, ARTIFACT_NAMES};
+
+/// The longest `?wait=`, in seconds.
+pub const MAX_WAIT_S: u64 = 120;
+/// Runs per page unless `limit` says otherwise, and the most a page may hold.
+pub const DEFAULT_LIMIT: u32 = 50;
+pub const MAX_LIMIT: u32 = 500;
+/// What a full queue tells a client to wait before retrying.
+const RETRY_AFTER_S: u64 = 1;
+
+/// `?wait=` of `POST /v1/runs`.
+#[derive(Debug, Default, Deserialize, IntoParams)]
+#[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
+pub struct WaitParams {
+    /// Hold the answer until the run ends or this many seconds (0-120) have passed.
+    pub wait: Option<u64>,
+}
+
+/// A batch as JSON, for clients that cannot send multipart.
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct CreateRunJson {
+    /// Base64 images (PNG, JPEG, WebP), oldest first; 1 to 16.
+    pub frames: Vec<String>,
+    /// Base64 8- or 16-bit grayscale PNG depth maps, none or one per frame.
+    #[serde(default)]
+    pub depth: Vec<String>,
+    #[serde(default)]
+    #[schema(value_type = Option<RunOptions>)]
+    pub options: Option<serde_json::Value>,
+}
+
+/// A batch as `multipart/form-data` (for the OpenAPI document).
+#[derive(Debug, ToSchema)]
+#[allow(dead_code)]
+pub struct CreateRunMultipart {
+    /// Repeated: 1 to 16 images, oldest first; the last is the decision frame.
+    #[schema(value_type = Vec<String>, format = Binary)]
+    pub frame: Vec<Vec<u8>>,
+    /// Repeated, optional: one 8- or 16-bit grayscale PNG per frame.
+    #[schema(value_type = Option<Vec<String>>, format = Binary)]
+    pub depth: Vec<Vec<u8>>,
+    /// The run options as JSON text.
+    #[schema(value_type = Option<RunOptions>)]
+    pub options: Option<String>,
+}
+
+/// The query of `GET /v1/runs` (`label` may repeat).
+#[derive(Debug, IntoParams)]
+#[into_params(parameter_in = Query)]
+#[allow(dead_code)]
+pub struct ListParams {
+    /// Only runs with this status.
+    status: Option<RunStatus>,
+    /// `key:value`; repeat for several labels, every one must match.
+    label: Option<Vec<String>>,
+    /// Runs per page, 1-500 (default 50).
+    limit: Option<u32>,
+    /// `next_cursor` of the previous page.
+    cursor: Option<String>,
+}
+
+/// A page of runs, newest first.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct RunList {
+    pub runs: Vec<Run>,
+    /// Pass as `cursor` for the next page; null on the last one.
+    pub next_cursor: Option<String>,
+}
+
+/// Create a run from one batch.
+#[utoipa::path(
+    post,
+    path = "/v1/runs",
+    tag = "runs",
+    params(WaitParams),
+    request_body(content(
+        (CreateRunMultipart = "multipart/form-data"),
+        (CreateRunJson = "application/json"),
+    )),
+    responses(
+        (status = 202, description = "Accepted and stored; `Location` names the run", body = Run,
+            headers(("Location" = String, description = "/v1/runs/{id}"))),
+        (status = 200, description = "Finished within `?wait=`", body = Run),
+        (status = 400, description = "Malformed batch", body = Problem, content_type = "application/problem+json"),
+        (status = 401, description = "Missing or wrong key", body = Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body larger than --max-body", body = Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Neither multipart nor JSON", body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Invalid options", body = Problem, content_type = "application/problem+json"),
+        (status = 429, description = "Queue full", body = Problem, content_type = "application/problem+json",
+            headers(("Retry-After" = u64, description = "Seconds to wait"))),
+    ),
+    security((), ("bearer" = []))
+)]
+pub async fn create_run(
+    State(state): State<AppState>,
+    query: Result<Query<WaitParams>, QueryRejection>,
+    request: Request,
+) -> Result<Response, ApiError> {
+    let wait = query?.0.wait.unwrap_or(0);
+    if wait > MAX_WAIT_S {
+        return Err(ApiError::BadRequest(format!(
+            "wait must be from 0 to {MAX_WAIT_S} seconds, got {wait}"
+        )));
+    }
+    if state.shutting_down() {
+        return Err(ApiError::NotReady("the service is shutting down; retry on another instance".into()));
+    }
+    let (batch, options) = read_batch(&state, request).await?;
+    let mut options = options.unwrap_or_default();
+    options.method = Some(options.method.unwrap_or_else(|| state.runner.default_method()));
+
+    let id = Uuid::now_v7();
+    state.hub().try_reserve(id).map_err(|full| ApiError::QueueFull {
+        capacity: full.capacity,
+        retry_after_s: RETRY_AFTER_S,
+    })?;
+    let admitted = admit(&state, id, batch, options).await;
+    let run = match admitted {
+        Ok(run) => run,
+        Err(error) => {
+            state.hub().abandon(id);
+            return Err(error);
+        }
+    };
+    let location = format!("/v1/runs/{id}");
+    let run = if wait > 0 { wait_for(&state, run, Duration::from_secs(wait)).await? } else { run };
+    let status = if run.status.is_final() {
+        StatusCode::OK
+    } else {
+        StatusCode::ACCEPTED
+    };
+    let mut headers = HeaderMap::new();
+    headers.insert(
+        header::LOCATION,
+        HeaderValue::from_str(&location).map_err(|e| ApiError::Internal(e.to_string()))?,
+    );
+    Ok((status, headers, Json(run)).into_response())
+}
+
+/// Decodes and checks the batch, stores it and queues it. The place in the queue is reserved.
+async fn admit(state: &AppState, id: Uuid, batch: EncodedBatch, options: RunOptions) -> Result<Run, ApiError> {
+    let limits = state.limits;
+    // Decoding is CPU work: off the async threads. The admission bounds how many run at once.
+    let (batch, decoded, decode_ms) = tokio::task::spawn_blocking(move || {
+        let started = Instant::now();
+        let decoded = decode_batch(&batch, limits);
+        (batch, decoded, started.elapsed().as_secs_f64() * 1000.0)
+    })
+    .await
+    .map_err(|e| ApiError::Internal(format!("decoding stopped: {e}")))?;
+    let decoded: Batch = decoded?;
+    options.validate_for_frame(decoded.width(), decoded.height())?;
+    let frames = FrameInfo {
+        count: decoded.frames.len() as u32,
+        width: decoded.width() as u32,
+        height: decoded.height() as u32,
+    };
+    let run = state
+        .store
+        .insert_run(NewRun {
+            id,
+            options: &options,
+            frames,
+            batch: &batch,
+        })
+        .await?;
+    tracing::info!(run_id = %id, frames = frames.count, width = frames.width, height = frames.height, "run accepted");
+    state.pool.enqueue(Job {
+        id,
+        options,
+        decoded: Some((Arc::new(decoded), decode_ms)),
+    });
+    Ok(run)
+}
+
+async fn wait_for(state: &AppState, run: Run, wait: Duration) -> Result<Run, ApiError> {
+    if let Some(mut done) = state.hub().done(run.id) {
+        let mut shutdown = state.shutdown.clone();
+        tokio::select! {
+            _ = tokio::time::timeout(wait, done.wait_for(|d| *d)) => {}
+            _ = crate::runner::pool::stopped(&mut shutdown) => {}
+        }
+    }
+    Ok(current(state, run.id).await?.unwrap_or(run))
+}
+
+/// The run as stored, with live progress while it is active.
+async fn current(state: &AppState, id: Uuid) -> Result<Option<Run>, ApiError> {
+    let Some(mut run) = state.store.get_run(id).await? else {
+        return Ok(None);
+    };
+    if !run.status.is_final() {
+        if let Some(progress) = state.hub().progress(id) {
+            run.progress = progress;
+        }
+    }
+    Ok(Some(run))
+}
+
+/// Reads a multipart or JSON body into an encoded batch and its parsed options.
+async fn read_batch(state: &AppState, request: Request) -> Result<(EncodedBatch, Option<RunOptions>), ApiError> {
+    let content_type = request
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("")
+        .to_ascii_lowercase();
+    let essence = content_type.split(';').next().unwrap_or("").trim().to_string();
+    match essence.as_str() {
+        "multipart/form-data" => read_multipart(Multipart::from_request(request, state).await?).await,
+        "application/json" => read_json(&Bytes::from_request(request, state).await?),
+        "" => Err(ApiError::UnsupportedMediaType(
+            "no Content-Type: send multipart/form-data (parts frame, depth, options) or application/json".into(),
+        )),
+        other => Err(ApiError::UnsupportedMediaType(format!(
+            "Content-Type {other} is not supported: send multipart/form-data (parts frame, depth, options) \
+             or application/json"
+        ))),
+    }
+}
+
+async fn read_multipart(mut multipart: Multipart) -> Result<(EncodedBatch, Option<RunOptions>), ApiError> {
+    let mut batch = EncodedBatch::default();
+    let mut options = None;
+    while let Some(field) = multipart.next_field().await? {
+        let name = field.name().unwrap_or("").to_string();
+        match name.as_str() {
+            "frame" => batch.frames.push(field.bytes().await?),
+            "depth" => batch.depth.push(field.bytes().await?),
+            "options" => {
+                if options.is_some() {
+                    return Err(ApiError::BadRequest("the options part may appear only once".into()));
+                }
+                let text = field.text().await?;
+                options = Some(RunOptions::from_json(&text)?);
+            }
+            other => {
+                return Err(ApiError::BadRequest(format!(
+                    "unknown part {other:?}: the parts are frame (repeated), depth (repeated, optional) \
+                     and options (JSON, optional)"
+                )))
+            }
+        }
+    }
+    Ok((batch, options))
+}
+
+fn read_json(body: &[u8]) -> Result<(EncodedBatch, Option<RunOptions>), ApiError> {
+    let request: CreateRunJson = serde_json::from_slice(body)
+        .map_err(|e| ApiError::BadRequest(format!("the JSON body is not a batch ({{\"frames\": [...]}}): {e}")))?;
+    let decode = |list: &[String], what: &str| -> Result<Vec<Bytes>, ApiError> {
+        list.iter()
+            .enumerate()
+            .map(|(i, text)| {
+                base64::engine::general_purpose::STANDARD
+                    .decode(text.trim())
+                    .map(Bytes::from)
+                    .map_err(|e| ApiError::BadRequest(format!("{what}[{i}] is not base64: {e}")))
+            })
+            .collect()
+    };
+    let batch = EncodedBatch {
+        frames: decode(&request.frames, "frames")?,
+        depth: decode(&request.depth, "depth")?,
+        hazard_mask: None,
+    };
+    let options = match request.options {
+        None => None,
+        Some(value) => {
+            let options: RunOptions = serde_json::from_value(value)
+                .map_err(|e| ApiError::InvalidOptions(format!("options are not valid: {e}")))?;
+            options.validate()?;
+            Some(options)
+        }
+    };
+    Ok((batch, options))
+}
+
+/// Read a run.
+#[utoipa::path(
+    get,
+    path = "/v1/runs/{id}",
+    tag = "runs",
+    params(("id" = Uuid, Path, description = "The run's id")),
+    responses(
+        (status = 200, description = "The run", body = Run),
+        (status = 401, description = "Missing or wrong key", body = Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such run", body = Problem, content_type = "application/problem+json"),
+    ),
+    security((), ("bearer" = []))
+)]
+pub async fn get_run(
+    State(state): State<AppState>,
+    path: Result<Path<String>, PathRejection>,
+) -> Result<Json<Run>, ApiError> {
+    let id = run_id(&path?.0)?;
+    current(&state, id).await?.map(Json).ok_or_else(|| no_run(id))
+}
+
+/// List runs, newest first.
+#[utoipa::path(
+    get,
+    path = "/v1/runs",
+    tag = "runs",
+    params(ListParams),
+    responses(
+        (status = 200, description = "A page of runs", body = RunList),
+        (status = 400, description = "A bad filter, limit or cursor", body = Problem, content_type = "application/problem+json"),
+        (status = 401, description = "Missing or wrong key", body = Problem, content_type = "application/problem+json"),
+    ),
+    security((), ("bearer" = []))
+)]
+pub async fn list_runs(
+    State(state): State<AppState>,
+    query: Result<Query<Vec<(String, String)>>, QueryRejection>,
+) -> Result<Json<RunList>, ApiError> {
+    let filter = parse_list_query(&query?.0)?;
+    let page = state.store.list_runs(&filter).await?;
+    let mut runs = page.runs;
+    for run in runs.iter_mut().filter(|r| !r.status.is_final()) {
+        if let Some(progress) = state.hub().progress(run.id) {
+            run.progress = progress;
+        }
+    }
+    Ok(Json(RunList {
+        runs,
+        next_cursor: page.next.map(encode_cursor),
+    }))
+}
+
+fn parse_list_query(pairs: &[(String, String)]) -> Result<RunFilter, ApiError> {
+    let mut filter = RunFilter {
+        limit: DEFAULT_LIMIT,
+        ..Default::default()
+    };
+    for (key, value) in pairs {
+        match key.as_str() {
+            "status" => {
+                let status = RunStatus::parse(value).ok_or_else(|| {
+                    ApiError::BadRequest(format!(
+                        "status {value:?} is unknown; use queued, running, succeeded, failed or canceled"
+                    ))
+                })?;
+                filter.status = Some(status);
+            }
+            "label" => {
+                let (k, v) = value.split_once(':').ok_or_else(|| {
+                    ApiError::BadRequest(format!("label {value:?} must be key:value, e.g. drone_id:d7"))
+                })?;
+                filter.labels.push((k.to_string(), v.to_string()));
+            }
+            "limit" => {
+                filter.limit = value
+                    .parse()
+                    .ok()
+                    .filter(|n| (1..=MAX_LIMIT).contains(n))
+                    .ok_or_else(|| ApiError::BadRequest(format!("limit must be from 1 to {MAX_LIMIT}, got {value:?}")))?;
+            }
+            "cursor" => filter.before = Some(decode_cursor(value)?),
+            other => {
+                return Err(ApiError::BadRequest(format!(
+                    "unknown query parameter {other:?}; use status, label, limit or cursor"
+                )))
+            }
+        }
+    }
+    Ok(filter)
+}
+
+fn encode_cursor(seq: i64) -> String {
+    base64::engine::general_purpose::URL_SAFE_NO_PAD.encode(format!("before:{seq}"))
+}
+
+fn decode_cursor(cursor: &str) -> Result<i64, ApiError> {
+    base64::engine::general_purpose::URL_SAFE_NO_PAD
+        .decode(cursor)
+        .ok()
+        .and_then(|bytes| String::from_utf8(bytes).ok())
+        .and_then(|text| text.strip_prefix("before:").and_then(|n| n.parse().ok()))
+        .ok_or_else(|| ApiError::BadRequest("cursor is not one this service gave out; pass next_cursor as it came".into()))
+}
+
+/// Cancel a queued or running run and delete what is stored for it.
+#[utoipa::path(
+    delete,
+    path = "/v1/runs/{id}",
+    tag = "runs",
+    params(("id" = Uuid, Path, description = "The run's id")),
+    responses(
+        (status = 204, description = "Canceled (if it had not ended) and deleted"),
+        (status = 401, description = "Missing or wrong key", body = Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such run", body = Problem, content_type = "application/problem+json"),
+    ),
+    security((), ("bearer" = []))
+)]
+pub async fn delete_run(
+    State(state): State<AppState>,
+    path: Result<Path<String>, PathRejection>,
+) -> Result<StatusCode, ApiError> {
+    let id = run_id(&path?.0)?;
+    let was_active = state.hub().cancel(id);
+    let deleted = state.store.delete_run(id).await?;
+    if !(was_active || deleted) {
+        return Err(no_run(id));
+    }
+    tracing::info!(run_id = %id, was_active, "run deleted");
+    Ok(StatusCode::NO_CONTENT)
+}
+
+/// A stored picture of a run, as PNG.
+#[utoipa::path(
+    get,
+    path = "/v1/runs/{id}/artifacts/{name}",
+    tag = "runs",
+    params(
+        ("id" = Uuid, Path, description = "The run's id"),
+        ("name" = String, Path, description = "safety_map, depth, gradient_mask, detector_mask, \
+            detector_mask_refined, overlay_initial, overlay, ranked_overlay or no_candidate_overlay"),
+    ),
+    responses(
+        (status = 200, description = "The picture", content_type = "image/png"),
+        (status = 401, description = "Missing or wrong key", body = Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such run, name, or picture of this run", body = Problem,
+            content_type = "application/problem+json"),
+    ),
+    security((), ("bearer" = []))
+)]
+pub async fn get_artifact(
+    State(state): State<AppState>,
+    path: Result<Path<(String, String)>, PathRejection>,
+) -> Result<Response, ApiError> {
+    let (id, name) = path?.0;
+    let id = run_id(&id)?;
+    let name = artifact_name(&name).ok_or_else(|| {
+        ApiError::NotFound(format!(
+            "there is no artifact called {name:?}; the names are {}",
+            ARTIFACT_NAMES.join(", ")
+        ))
+    })?;
+    if let Some(png) = state.store.artifact(id, name).await? {
+        let headers = [
+            (header::CONTENT_TYPE, "image/png"),
+            // A stored picture never changes; a deleted run's URL answers 404.
+            (header::CACHE_CONTROL, "private, max-age=3600"),
+        ];
+        return Ok((headers, png).into_response());
+    }
+    let run = state.store.get_run(id).await?.ok_or_else(|| no_run(id))?;
+    let made: Vec<String> = run
+        .result
+        .map(|r| r.artifacts.into_iter().map(|a| a.name).collect())
+        .unwrap_or_default();
+    Err(ApiError::NotFound(if run.status == RunStatus::Succeeded {
+        format!("run {id} has no {name}; it has {}", made.join(", "))
+    } else {
+        format!("run {id} is {}; pictures exist once it succeeded", run.status.as_str())
+    }))
+}
+
+/// Parses a run id from the path; anything else is an unknown run.
+pub(super) fn run_id(text: &str) -> Result<Uuid, ApiError> {
+    Uuid::parse_str(text).map_err(|_| ApiError::NotFound(format!("there is no run {text:?} (run ids are UUIDs)")))
+}
+
+pub(super) fn no_run(id: Uuid) -> ApiError {
+    ApiError::NotFound(format!("there is no run {id}"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn pairs(list: &[(&str, &str)]) -> Vec<(String, String)> {
+        list.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect()
+    }
+
+    #[test]
+    fn cursors_round_trip_and_foreign_ones_are_refused() {
+        assert_eq!(decode_cursor(&encode_cursor(42)).unwrap(), 42);
+        assert!(decode_cursor("bm9wZQ").is_err());
+        assert!(decode_cursor("!!").is_err());
+    }
+
+    #[test]
+    fn list_filters_parse_repeated_labels() {
+        let filter = parse_list_query(&pairs(&[
+            ("status", "succeeded"),
+            ("label", "drone_id:d7"),
+            ("label", "mission:m:1"),
+            ("limit", "10"),
+        ]))
+        .unwrap();
+        assert_eq!(filter.status, Some(RunStatus::Succeeded));
+        assert_eq!(filter.labels[1], ("mission".to_string(), "m:1".to_string()));
+        assert_eq!(filter.limit, 10);
+    }
+
+    #[test]
+    fn list_parameters_out_of_range_are_refused_by_name() {
+        for (query, word) in [
+            (("limit", "501"), "limit"),
+            (("status", "done"), "status"),
+            (("label", "nocolon"), "label"),
+            (("colour", "red"), "colour"),
+        ] {
+            let error = parse_list_query(&pairs(&[query])).unwrap_err().to_string();
+            assert!(error.contains(word), "{error}");
+        }
+    }
+
+    #[test]
+    fn json_batches_need_base64_frames() {
+        let error = read_json(br#"{"frames": ["not base64!"]}"#).unwrap_err();
+        assert_eq!(error.status(), StatusCode::BAD_REQUEST);
+        assert!(error.to_string().contains("frames[0]"));
+        let error = read_json(br#"{"frames": [], "options": {"eta": 7}}"#).unwrap_err();
+        assert_eq!(error.status(), StatusCode::UNPROCESSABLE_ENTITY);
+    }
+}
