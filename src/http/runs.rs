@@ -420,7 +420,12 @@ pub async fn delete_run(
     path: Result<Path<String>, PathRejection>,
 ) -> Result<StatusCode, ApiError> {
     let id = run_id(&path?.0)?;
+    let done = state.hub().done(id);
     let was_active = state.hub().cancel(id);
+    if let Some(mut done) = done {
+        // A running run stops at its next await; answer once its place in the queue is free.
+        let _ = tokio::time::timeout(Duration::from_secs(5), done.wait_for(|d| *d)).await;
+    }
     let deleted = state.store.delete_run(id).await?;
     if !(was_active || deleted) {
         return Err(no_run(id));

@@ -1,0 +1,73 @@
+//! Admission, shutdown and recovery against the real server: 429 on a full queue, runs
+//! that survive SIGKILL and SIGTERM, nothing lost.
+
+mod service_support;
+
+use std::time::Duration;
+
+use serde_json::Value;
+use service_support::*;
+
+#[tokio::test]
+async fn a_full_queue_answers_429_with_retry_after() {
+    let server = Server::start(&["--workers", "1", "--queue-capacity", "1"], &[]);
+    // Big enough that it is still under way when the next request comes.
+    let (status, _, first) = post_batch(&server, "", &batch_parts(6, 640, 480, &gradient_options()), None).await;
+    assert_eq!(status, 202, "{first}");
+    let (status, headers, body) = post_batch(&server, "", &batch_parts(1, 64, 48, &gradient_options()), None).await;
+    assert_problem(status, &headers, &body, 429);
+    let retry_after: u64 = headers["retry-after"].to_str().unwrap().parse().unwrap();
+    assert!(retry_after >= 1);
+    let (_, ready) = get_json(&server, "/readyz").await;
+    assert_eq!(ready["queue"]["capacity"], 1);
+    // Once the first run ends, its place is free.
+    wait_until_final(&server, first["id"].as_str().unwrap(), Duration::from_secs(120)).await;
+    let (status, _, second) = post_batch(&server, "?wait=60", &batch_parts(1, 64, 48, &gradient_options()), None).await;
+    assert_eq!(status, 200, "{second}");
+}
+
+async fn post_many(server: &Server, count: usize) -> Vec<String> {
+    let mut ids = Vec::new();
+    for _ in 0..count {
+        let (status, _, run) = post_batch(server, "", &batch_parts(3, 320, 240, &gradient_options()), None).await;
+        assert_eq!(status, 202, "{run}");
+        ids.push(run["id"].as_str().unwrap().to_string());
+    }
+    ids
+}
+
+async fn assert_all_succeed(server: &Server, ids: &[String]) {
+    for id in ids {
+        let run = wait_until_final(server, id, Duration::from_secs(120)).await;
+        assert_eq!(run["status"], "succeeded", "{run}");
+    }
+    let (_, list) = get_json(server, "/v1/runs?limit=500").await;
+    assert_eq!(list["runs"].as_array().unwrap().len(), ids.len(), "none lost, none doubled");
+}
+
+#[tokio::test]
+async fn runs_accepted_before_a_sigkill_finish_after_the_restart() {
+    let data = tempfile::tempdir().unwrap();
+    let args = ["--workers", "1"];
+    let mut server = Server::start_in(data.path(), &args, &[]);
+    let ids = post_many(&server, 6).await;
+    server.kill();
+    let server = Server::start_in(data.path(), &args, &[]);
+    assert_all_succeed(&server, &ids).await;
+    // A replayed run's history is that of the attempt that finished.
+    let (_, run) = get_json(&server, &format!("/v1/runs/{}", ids[5])).await;
+    assert!(run["attempts"].as_u64().unwrap() >= 1, "{run}");
+}
+
+#[tokio::test]
+async fn sigterm_lets_the_service_stop_cleanly_and_queued_runs_resume() {
+    let data = tempfile::tempdir().unwrap();
+    let args = ["--workers", "1", "--shutdown-grace", "200ms"];
+    let mut server = Server::start_in(data.path(), &args, &[]);
+    let ids = post_many(&server, 5).await;
+    assert!(server.terminate(), "exit status 0 after SIGTERM");
+    let server = Server::start_in(data.path(), &args, &[]);
+    assert_all_succeed(&server, &ids).await;
+    let (_, run) = get_json(&server, &format!("/v1/runs/{}", ids[4])).await;
+    assert_eq!(run["attempts"], Value::from(1), "a run cut off by a shutdown is not counted as interrupted");
+}

@@ -1,0 +1,246 @@
+//! Shared by the service tests: start the real `seesay serve` binary on a free port with
+//! its own data folder, make small batches, and speak HTTP and WebSocket to it.
+#![allow(dead_code)] // each test crate uses a different part of this module
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use image::{ImageBuffer, Luma, Rgb, RgbImage};
+use serde_json::Value;
+
+/// A running `seesay serve`, killed when dropped.
+pub struct Server {
+    child: Child,
+    pub base: String,
+    pub data_dir: PathBuf,
+    _temp: Option<tempfile::TempDir>,
+}
+
+impl Server {
+    /// Starts a server with a fresh temporary data folder.
+    pub fn start(args: &[&str], env: &[(&str, &str)]) -> Server {
+        let temp = tempfile::tempdir().unwrap();
+        let mut server = Server::start_in(temp.path(), args, env);
+        server._temp = Some(temp);
+        server
+    }
+
+    /// Starts a server on an existing data folder (to test restarts).
+    pub fn start_in(data_dir: &Path, args: &[&str], env: &[(&str, &str)]) -> Server {
+        let mut command = Command::new(env!("CARGO_BIN_EXE_seesay"));
+        command
+            .args(["serve", "--bind", "127.0.0.1:0", "--data-dir"])
+            .arg(data_dir)
+            .args(args)
+            .env_remove("SEESAY_API_KEYS")
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit());
+        for (key, value) in env {
+            command.env(key, value);
+        }
+        let mut child = command.spawn().expect("seesay starts");
+        let stdout = child.stdout.take().unwrap();
+        let (sender, receiver) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+                if let Some(address) = line.strip_prefix("listening on ") {
+                    let _ = sender.send(address.trim().to_string());
+                }
+            }
+        });
+        let address = receiver
+            .recv_timeout(Duration::from_secs(30))
+            .expect("the server prints `listening on ADDRESS`");
+        Server {
+            child,
+            base: format!("http://{address}"),
+            data_dir: data_dir.to_path_buf(),
+            _temp: None,
+        }
+    }
+
+    pub fn url(&self, path: &str) -> String {
+        format!("{}{path}", self.base)
+    }
+
+    pub fn ws_url(&self, path: &str) -> String {
+        format!("{}{path}", self.base.replacen("http://", "ws://", 1))
+    }
+
+    /// SIGKILL: the process dies at once, without any cleanup.
+    pub fn kill(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+
+    /// SIGTERM, then waits for the process to exit; answers whether it exited successfully.
+    pub fn terminate(&mut self) -> bool {
+        let status = Command::new("kill")
+            .args(["-TERM", &self.child.id().to_string()])
+            .status()
+            .unwrap();
+        assert!(status.success());
+        let deadline = Instant::now() + Duration::from_secs(30);
+        loop {
+            if let Some(status) = self.child.try_wait().unwrap() {
+                return status.success();
+            }
+            assert!(Instant::now() < deadline, "the server did not stop after SIGTERM");
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// An RGB frame with a gradient and a dark square, as PNG.
+pub fn frame_png(width: u32, height: u32, shift: u32) -> Vec<u8> {
+    let image: RgbImage = ImageBuffer::from_fn(width, height, |x, y| {
+        let dark = x > width / 4 && x < width / 2 && y > height / 4 && y < height / 2;
+        if dark {
+            Rgb([20, 20, 20])
+        } else {
+            Rgb([((x + shift) * 255 / width) as u8, (y * 255 / height) as u8, 128])
+        }
+    });
+    encode(image::DynamicImage::ImageRgb8(image))
+}
+
+/// A 16-bit depth map: flat ground with a raised box (nearer = larger), as PNG.
+pub fn depth_png(width: u32, height: u32) -> Vec<u8> {
+    let image: ImageBuffer<Luma<u16>, Vec<u16>> = ImageBuffer::from_fn(width, height, |x, y| {
+        let raised = x > width / 2 && x < 3 * width / 4 && y > height / 2 && y < 3 * height / 4;
+        Luma([if raised { 40_000 } else { 10_000 }])
+    });
+    encode(image::DynamicImage::ImageLuma16(image))
+}
+
+fn encode(image: image::DynamicImage) -> Vec<u8> {
+    let mut out = std::io::Cursor::new(Vec::new());
+    image.write_to(&mut out, image::ImageFormat::Png).unwrap();
+    out.into_inner()
+}
+
+/// One part of a multipart body.
+pub struct Part {
+    pub name: &'static str,
+    pub content_type: &'static str,
+    pub bytes: Vec<u8>,
+}
+
+impl Part {
+    pub fn png(name: &'static str, bytes: Vec<u8>) -> Part {
+        Part {
+            name,
+            content_type: "image/png",
+            bytes,
+        }
+    }
+    pub fn json(name: &'static str, value: &Value) -> Part {
+        Part {
+            name,
+            content_type: "application/json",
+            bytes: value.to_string().into_bytes(),
+        }
+    }
+}
+
+/// A multipart/form-data body: (content type, bytes).
+pub fn multipart(parts: &[Part]) -> (String, Vec<u8>) {
+    let boundary = "seesay-test-boundary-7d2f";
+    let mut body = Vec::new();
+    for (i, part) in parts.iter().enumerate() {
+        body.extend_from_slice(format!("--{boundary}\r\n").as_bytes());
+        body.extend_from_slice(
+            format!(
+                "Content-Disposition: form-data; name=\"{}\"; filename=\"{}{i}\"\r\nContent-Type: {}\r\n\r\n",
+                part.name, part.name, part.content_type
+            )
+            .as_bytes(),
+        );
+        body.extend_from_slice(&part.bytes);
+        body.extend_from_slice(b"\r\n");
+    }
+    body.extend_from_slice(format!("--{boundary}--\r\n").as_bytes());
+    (format!("multipart/form-data; boundary={boundary}"), body)
+}
+
+/// The parts of a batch of `frames` frames of `width × height` with depth and the given options.
+pub fn batch_parts(frames: usize, width: u32, height: u32, options: &Value) -> Vec<Part> {
+    let mut parts: Vec<Part> = (0..frames)
+        .map(|i| Part::png("frame", frame_png(width, height, i as u32)))
+        .collect();
+    parts.extend((0..frames).map(|_| Part::png("depth", depth_png(width, height))));
+    parts.push(Part::json("options", options));
+    parts
+}
+
+pub fn gradient_options() -> Value {
+    serde_json::json!({"method": "gradient", "radius_px": 6, "labels": {"drone_id": "d1"}})
+}
+
+pub fn client() -> reqwest::Client {
+    reqwest::Client::new()
+}
+
+/// Posts a multipart batch; answers (status, headers, body as JSON).
+pub async fn post_batch(
+    server: &Server,
+    query: &str,
+    parts: &[Part],
+    key: Option<&str>,
+) -> (u16, reqwest::header::HeaderMap, Value) {
+    let (content_type, body) = multipart(parts);
+    let mut request = client()
+        .post(server.url(&format!("/v1/runs{query}")))
+        .header("content-type", content_type)
+        .body(body);
+    if let Some(key) = key {
+        request = request.bearer_auth(key);
+    }
+    let response = request.send().await.unwrap();
+    let status = response.status().as_u16();
+    let headers = response.headers().clone();
+    let text = response.text().await.unwrap();
+    let json = serde_json::from_str(&text).unwrap_or(Value::String(text));
+    (status, headers, json)
+}
+
+/// GET as JSON: (status, body).
+pub async fn get_json(server: &Server, path: &str) -> (u16, Value) {
+    let response = client().get(server.url(path)).send().await.unwrap();
+    let status = response.status().as_u16();
+    let text = response.text().await.unwrap();
+    (status, serde_json::from_str(&text).unwrap_or(Value::String(text)))
+}
+
+/// Polls a run until it has ended; panics after `timeout`.
+pub async fn wait_until_final(server: &Server, id: &str, timeout: Duration) -> Value {
+    let deadline = Instant::now() + timeout;
+    loop {
+        let (status, run) = get_json(server, &format!("/v1/runs/{id}")).await;
+        assert_eq!(status, 200, "{run}");
+        if matches!(run["status"].as_str(), Some("succeeded" | "failed" | "canceled")) {
+            return run;
+        }
+        assert!(Instant::now() < deadline, "run {id} did not end in time: {run}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+/// Asserts a problem+json answer with this status.
+pub fn assert_problem(status: u16, headers: &reqwest::header::HeaderMap, body: &Value, expected: u16) {
+    assert_eq!(status, expected, "{body}");
+    assert_eq!(headers["content-type"], "application/problem+json");
+    assert_eq!(body["status"], expected);
+    assert!(body["type"].as_str().is_some() && body["title"].as_str().is_some());
+    assert!(!body["detail"].as_str().unwrap_or("").is_empty(), "{body}");
+}
