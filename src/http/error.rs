@@ -163,7 +163,6 @@ from_rejection!(
     axum::extract::rejection::BytesRejection,
     axum::extract::multipart::MultipartRejection,
     axum::extract::multipart::MultipartError,
-    axum::extract::ws::rejection::WebSocketUpgradeRejection,
 );
 
 #[cfg(test)]

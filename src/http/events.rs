@@ -35,7 +35,7 @@ pub async fn run_events(
     if state.hub().done(id).is_none() && state.store.get_run(id).await?.is_none() {
         return Err(no_run(id));
     }
-    let upgrade = upgrade?;
+    let upgrade = upgrade.map_err(not_a_websocket)?;
     Ok(upgrade.on_upgrade(move |socket| follow_run(state, id, socket)))
 }
 
@@ -56,7 +56,7 @@ pub async fn all_events(
     State(state): State<AppState>,
     upgrade: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
 ) -> Result<Response, ApiError> {
-    let upgrade = upgrade?;
+    let upgrade = upgrade.map_err(not_a_websocket)?;
     Ok(upgrade.on_upgrade(move |socket| follow_all(state, socket)))
 }
 
@@ -195,6 +195,13 @@ async fn follow_all(state: AppState, mut socket: WebSocket) {
             }
         }
     }
+}
+
+fn not_a_websocket(rejection: WebSocketUpgradeRejection) -> ApiError {
+    ApiError::BadRequest(format!(
+        "this route speaks WebSocket only: connect with a WebSocket client ({})",
+        rejection.body_text()
+    ))
 }
 
 async fn close(socket: &mut WebSocket, code: u16, reason: &str) {
