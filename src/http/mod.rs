@@ -65,6 +65,7 @@ impl Shared {
 
 /// `seesay serve`: runs the service until SIGTERM or Ctrl-C.
 pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
+    let metrics = prometheus()?;
     let store = Store::open(&args.data_dir)
         .await
         .with_context(|| format!("opening the data folder {}", args.data_dir.display()))?;
@@ -124,7 +125,7 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         runner,
         limits,
         keys: auth::ApiKeys::parse(args.api_keys.as_deref()),
-        metrics: prometheus()?,
+        metrics,
         shutdown: shutdown.clone(),
     }));
     let app = router(state.clone(), args.max_body, args.cors_origins.as_deref())?;

@@ -231,11 +231,13 @@ pub struct EventHub {
 
 impl EventHub {
     pub fn new(capacity: usize) -> Self {
-        Self {
+        let hub = Self {
             capacity: capacity.max(1),
             runs: Mutex::new(HashMap::new()),
             global: broadcast::channel(4096).0,
-        }
+        };
+        hub.update_gauges();
+        hub
     }
 
     fn lock(&self) -> MutexGuard<'_, HashMap<Uuid, ActiveRun>> {
