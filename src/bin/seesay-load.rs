@@ -1,0 +1,317 @@
+//! Load generator for `seesay serve`: posts 5-frame 1280×720 PNG batches with depth maps and
+//! method `gradient` at rising concurrency, and runs the same batch in-process through
+//! `Runner::execute`, so the cost of HTTP, storage and queueing is a measured ratio.
+//!
+//! ```sh
+//! cargo build --release --bins
+//! target/release/seesay serve --data-dir /tmp/load --queue-capacity 256 &
+//! target/release/seesay-load --url http://127.0.0.1:8080 --concurrency 1,2,4,8 --server-pid $!
+//! ```
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context};
+use bytes::Bytes;
+use clap::Parser;
+use image::{DynamicImage, ImageBuffer, Luma, Rgb, RgbImage};
+use seesay::backends::Backends;
+use seesay::pipeline::decode::{decode_batch, DecodeLimits, EncodedBatch};
+use seesay::pipeline::options::RunOptions;
+use seesay::runner::{CpuPool, NoEvents, Runner};
+
+/// Measures the service against the in-process pipeline.
+#[derive(Debug, Parser)]
+#[command(name = "seesay-load")]
+struct Args {
+    /// Base URL of a running `seesay serve`.
+    #[arg(long, default_value = "http://127.0.0.1:8080")]
+    url: String,
+    /// API key, when the server needs one.
+    #[arg(long, env = "SEESAY_KEY", hide_env_values = true)]
+    key: Option<String>,
+    /// Frames per batch.
+    #[arg(long, default_value_t = 5)]
+    frames: usize,
+    /// Frame size, WxH.
+    #[arg(long, default_value = "1280x720", value_parser = seesay::config::parse_frame_size)]
+    size: (u32, u32),
+    /// Concurrent clients, one level after the other (comma-separated).
+    #[arg(long, value_delimiter = ',', default_value = "1,2,4,8")]
+    concurrency: Vec<usize>,
+    /// How long each level posts batches.
+    #[arg(long, value_parser = humantime::parse_duration, default_value = "15s")]
+    duration: Duration,
+    /// CPU workers of the in-process measure (use the server's --workers).
+    #[arg(long)]
+    workers: Option<usize>,
+    /// Batches run in-process (0: skip).
+    #[arg(long, default_value_t = 8)]
+    in_process_runs: usize,
+    /// The server's process id, to report its peak memory (Linux).
+    #[arg(long)]
+    server_pid: Option<u32>,
+}
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    let args = Args::parse();
+    let (width, height) = args.size;
+    let batch = make_batch(args.frames, width, height);
+    let bytes: usize = batch.frames.iter().chain(&batch.depth).map(|b| b.len()).sum();
+    println!(
+        "batch: {} frames of {width}x{height} with 16-bit depth, {:.1} MiB encoded, method gradient",
+        args.frames,
+        bytes as f64 / (1 << 20) as f64
+    );
+    let workers = args.workers.unwrap_or_else(|| CpuPool::per_core().workers());
+    let in_process = if args.in_process_runs > 0 {
+        Some(in_process(&batch, workers, args.in_process_runs).await?)
+    } else {
+        None
+    };
+    let (content_type, body) = multipart(&batch);
+    let client = reqwest::Client::new();
+    println!();
+    println!("| clients | accepted/s | finished/s | 429s | 202 p50 ms | 202 p99 ms | finished p50 ms | finished p99 ms |");
+    println!("|---|---|---|---|---|---|---|---|");
+    let mut best = 0.0f64;
+    for &clients in &args.concurrency {
+        let level = run_level(&client, &args, clients, &content_type, body.clone()).await?;
+        best = best.max(level.finished_per_s);
+        println!(
+            "| {clients} | {:.2} | {:.2} | {} | {:.1} | {:.1} | {:.0} | {:.0} |",
+            level.accepted_per_s,
+            level.finished_per_s,
+            level.rejected,
+            percentile(&level.accept_ms, 0.5),
+            percentile(&level.accept_ms, 0.99),
+            percentile(&level.finish_ms, 0.5),
+            percentile(&level.finish_ms, 0.99),
+        );
+    }
+    if let Some(pid) = args.server_pid {
+        if let Some(peak) = peak_memory_kib(pid) {
+            println!("\nserver peak memory (VmHWM): {:.0} MiB", peak as f64 / 1024.0);
+        }
+    }
+    if let Some(in_process) = in_process {
+        println!(
+            "\nin-process ({workers} workers): {:.2} batches/s, {:.0} ms per batch alone",
+            in_process.per_s, in_process.single_ms
+        );
+        println!(
+            "service at its best level: {best:.2} finished/s = {:.0}% of in-process",
+            100.0 * best / in_process.per_s
+        );
+    }
+    Ok(())
+}
+
+struct InProcess {
+    per_s: f64,
+    single_ms: f64,
+}
+
+/// The batch through decode and `Runner::execute`, first alone, then `workers` at a time.
+async fn in_process(batch: &EncodedBatch, workers: usize, runs: usize) -> anyhow::Result<InProcess> {
+    let runner = Arc::new(Runner {
+        backends: Backends::default(),
+        cpu: CpuPool::new(workers),
+        pad_prompt: "landing pad with H".into(),
+    });
+    let options: RunOptions = RunOptions::from_json(r#"{"method": "gradient"}"#)?;
+    let once = |runner: Arc<Runner>, batch: EncodedBatch, options: RunOptions| async move {
+        let started = Instant::now();
+        let decoded = runner
+            .cpu
+            .run(move || decode_batch(&batch, DecodeLimits::default()))
+            .await
+            .map_err(anyhow::Error::msg)??;
+        let decode_ms = started.elapsed().as_secs_f64() * 1000.0;
+        runner.execute(Arc::new(decoded), decode_ms, &options, &NoEvents).await?;
+        anyhow::Ok(started.elapsed().as_secs_f64() * 1000.0)
+    };
+    let single_ms = once(runner.clone(), batch.clone(), options.clone()).await?;
+    let started = Instant::now();
+    let mut tasks = tokio::task::JoinSet::new();
+    for _ in 0..runs {
+        tasks.spawn(once(runner.clone(), batch.clone(), options.clone()));
+        while tasks.len() >= workers {
+            tasks.join_next().await.context("a run task")???;
+        }
+    }
+    while let Some(done) = tasks.join_next().await {
+        done??;
+    }
+    Ok(InProcess {
+        per_s: runs as f64 / started.elapsed().as_secs_f64(),
+        single_ms,
+    })
+}
+
+struct Level {
+    accepted_per_s: f64,
+    finished_per_s: f64,
+    rejected: usize,
+    accept_ms: Vec<f64>,
+    finish_ms: Vec<f64>,
+}
+
+/// `clients` closed-loop clients: post, wait for the run to end, post again.
+async fn run_level(
+    client: &reqwest::Client,
+    args: &Args,
+    clients: usize,
+    content_type: &str,
+    body: Bytes,
+) -> anyhow::Result<Level> {
+    let started = Instant::now();
+    let deadline = started + args.duration;
+    let mut tasks = tokio::task::JoinSet::new();
+    for _ in 0..clients {
+        let client = client.clone();
+        let url = args.url.clone();
+        let key = args.key.clone();
+        let content_type = content_type.to_string();
+        let body = body.clone();
+        tasks.spawn(async move {
+            let mut accept_ms = Vec::new();
+            let mut finish_ms = Vec::new();
+            let mut rejected = 0;
+            while Instant::now() < deadline {
+                let posted = Instant::now();
+                let mut request = client
+                    .post(format!("{url}/v1/runs"))
+                    .header("content-type", &content_type)
+                    .body(body.clone());
+                if let Some(key) = &key {
+                    request = request.bearer_auth(key);
+                }
+                let response = request.send().await?;
+                match response.status().as_u16() {
+                    202 | 200 => {}
+                    429 => {
+                        rejected += 1;
+                        let wait: u64 = response
+                            .headers()
+                            .get("retry-after")
+                            .and_then(|v| v.to_str().ok()?.parse().ok())
+                            .unwrap_or(1);
+                        tokio::time::sleep(Duration::from_secs(wait)).await;
+                        continue;
+                    }
+                    status => bail!("POST answered {status}: {}", response.text().await.unwrap_or_default()),
+                }
+                accept_ms.push(posted.elapsed().as_secs_f64() * 1000.0);
+                let run: serde_json::Value = response.json().await?;
+                let id = run["id"].as_str().context("the run has an id")?.to_string();
+                loop {
+                    let mut request = client.get(format!("{url}/v1/runs/{id}"));
+                    if let Some(key) = &key {
+                        request = request.bearer_auth(key);
+                    }
+                    let run: serde_json::Value = request.send().await?.json().await?;
+                    match run["status"].as_str() {
+                        Some("succeeded") => break,
+                        Some("failed" | "canceled") => bail!("run {id} ended {}", run["error"]),
+                        _ => tokio::time::sleep(Duration::from_millis(20)).await,
+                    }
+                }
+                finish_ms.push(posted.elapsed().as_secs_f64() * 1000.0);
+            }
+            anyhow::Ok((accept_ms, finish_ms, rejected))
+        });
+    }
+    let mut level = Level {
+        accepted_per_s: 0.0,
+        finished_per_s: 0.0,
+        rejected: 0,
+        accept_ms: Vec::new(),
+        finish_ms: Vec::new(),
+    };
+    while let Some(done) = tasks.join_next().await {
+        let (accept, finish, rejected) = done??;
+        level.accept_ms.extend(accept);
+        level.finish_ms.extend(finish);
+        level.rejected += rejected;
+    }
+    let seconds = started.elapsed().as_secs_f64();
+    level.accepted_per_s = level.accept_ms.len() as f64 / seconds;
+    level.finished_per_s = level.finish_ms.len() as f64 / seconds;
+    Ok(level)
+}
+
+fn percentile(values: &[f64], q: f64) -> f64 {
+    if values.is_empty() {
+        return f64::NAN;
+    }
+    let mut sorted = values.to_vec();
+    sorted.sort_by(|a, b| a.total_cmp(b));
+    let rank = ((sorted.len() - 1) as f64 * q).round() as usize;
+    sorted[rank]
+}
+
+fn peak_memory_kib(pid: u32) -> Option<u64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    line.split_whitespace().nth(1)?.parse().ok()
+}
+
+/// Frames with texture and a dark square; depth with flat ground and a raised box.
+fn make_batch(frames: usize, width: u32, height: u32) -> EncodedBatch {
+    let png = |image: DynamicImage| {
+        let mut out = std::io::Cursor::new(Vec::new());
+        image
+            .write_to(&mut out, image::ImageFormat::Png)
+            .expect("PNG encoding of an in-memory image");
+        Bytes::from(out.into_inner())
+    };
+    let frame = |shift: u32| {
+        let image: RgbImage = ImageBuffer::from_fn(width, height, |x, y| {
+            let noise = ((x.wrapping_mul(31) ^ y.wrapping_mul(17)).wrapping_add(shift * 7) % 23) as u8;
+            Rgb([((x * 200) / width) as u8 + noise, ((y * 200) / height) as u8 + noise, 90 + noise])
+        });
+        png(DynamicImage::ImageRgb8(image))
+    };
+    let depth: ImageBuffer<Luma<u16>, Vec<u16>> = ImageBuffer::from_fn(width, height, |x, y| {
+        let raised = x > width / 2 && x < 3 * width / 4 && y > height / 2 && y < 3 * height / 4;
+        Luma([if raised { 40_000 } else { 10_000 + (y * 8) as u16 }])
+    });
+    let depth = png(DynamicImage::ImageLuma16(depth));
+    EncodedBatch {
+        frames: (0..frames).map(|i| frame(i as u32)).collect(),
+        depth: vec![depth; frames],
+        hazard_mask: None,
+    }
+}
+
+/// The batch as a multipart body: (content type, bytes).
+fn multipart(batch: &EncodedBatch) -> (String, Bytes) {
+    let boundary = "seesay-load-7c1e9";
+    let mut body = Vec::new();
+    let parts = batch
+        .frames
+        .iter()
+        .map(|b| ("frame", b))
+        .chain(batch.depth.iter().map(|b| ("depth", b)));
+    for (i, (name, bytes)) in parts.enumerate() {
+        body.extend_from_slice(
+            format!(
+                "--{boundary}\r\nContent-Disposition: form-data; name=\"{name}\"; filename=\"{name}{i}.png\"\r\n\
+                 Content-Type: image/png\r\n\r\n"
+            )
+            .as_bytes(),
+        );
+        body.extend_from_slice(bytes);
+        body.extend_from_slice(b"\r\n");
+    }
+    body.extend_from_slice(
+        format!(
+            "--{boundary}\r\nContent-Disposition: form-data; name=\"options\"\r\nContent-Type: application/json\r\n\r\n\
+             {{\"method\": \"gradient\"}}\r\n--{boundary}--\r\n"
+        )
+        .as_bytes(),
+    );
+    (format!("multipart/form-data; boundary={boundary}"), Bytes::from(body))
+}
