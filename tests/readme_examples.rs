@@ -74,14 +74,20 @@ fn every_route_has_a_tagged_example() {
         "openapi",
         "api-key",
     ] {
-        assert!(names.iter().any(|n| n == expected), "no `# example: {expected}` in {names:?}");
+        assert!(
+            names.iter().any(|n| n == expected),
+            "no `# example: {expected}` in {names:?}"
+        );
     }
 }
 
 #[tokio::test]
 async fn the_curl_examples_work_against_a_real_server() {
     for tool in ["curl", "jq", "base64", "bash"] {
-        let found = Command::new("sh").args(["-c", &format!("command -v {tool}")]).output().unwrap();
+        let found = Command::new("sh")
+            .args(["-c", &format!("command -v {tool}")])
+            .output()
+            .unwrap();
         assert!(found.status.success(), "the README examples need {tool} installed");
     }
     let key = "readme-example-key";
@@ -97,7 +103,12 @@ async fn the_curl_examples_work_against_a_real_server() {
         let (status, _, run) = post_batch(
             server,
             "?wait=60",
-            &batch_parts(3, 160, 120, &serde_json::json!({"method": "gradient", "labels": {"drone_id": "d7"}})),
+            &batch_parts(
+                3,
+                160,
+                120,
+                &serde_json::json!({"method": "gradient", "labels": {"drone_id": "d7"}}),
+            ),
             needs_key.then_some(key),
         )
         .await;

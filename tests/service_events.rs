@@ -38,7 +38,9 @@ fn assert_complete_history(events: &[Value], id: &str) {
     assert_eq!(events[0]["status"], "queued");
     assert!(events.iter().any(|e| e["type"] == "status" && e["status"] == "running"));
     let stages: Vec<&Value> = events.iter().filter(|e| e["type"] == "stage").collect();
-    assert!(stages.iter().any(|e| e["stage"] == "gradient" && e["state"] == "finished"));
+    assert!(stages
+        .iter()
+        .any(|e| e["stage"] == "gradient" && e["state"] == "finished"));
     for stage in &stages {
         assert!(stage["elapsed_ms"].as_f64().is_some() && stage["progress"].as_f64().is_some());
     }
@@ -79,7 +81,9 @@ async fn a_subscriber_during_the_run_gets_the_replay_then_live_events_without_ga
 #[tokio::test]
 async fn the_global_stream_carries_the_events_of_every_run() {
     let server = Server::start(&[], &[]);
-    let (mut socket, _) = tokio_tungstenite::connect_async(server.ws_url("/v1/events")).await.unwrap();
+    let (mut socket, _) = tokio_tungstenite::connect_async(server.ws_url("/v1/events"))
+        .await
+        .unwrap();
     let mut ids = Vec::new();
     for _ in 0..2 {
         let (status, _, run) = post_batch(&server, "", &batch_parts(1, 64, 48, &gradient_options()), None).await;
@@ -88,8 +92,12 @@ async fn the_global_stream_carries_the_events_of_every_run() {
     }
     let mut finished = Vec::new();
     while finished.len() < ids.len() {
-        let message = tokio::time::timeout(Duration::from_secs(60), socket.next()).await.unwrap();
-        let Some(Ok(Message::Text(text))) = message else { continue };
+        let message = tokio::time::timeout(Duration::from_secs(60), socket.next())
+            .await
+            .unwrap();
+        let Some(Ok(Message::Text(text))) = message else {
+            continue;
+        };
         let event: Value = serde_json::from_str(&text).unwrap();
         if event["type"] == "result" {
             finished.push(event["run_id"].as_str().unwrap().to_string());
@@ -107,5 +115,8 @@ async fn events_of_an_unknown_run_are_404_and_a_plain_get_is_400() {
     assert_eq!(status, 404, "{body}");
     let (status, body) = get_json(&server, "/v1/events").await;
     assert_eq!(status, 400, "{body}");
-    assert!(body["detail"].as_str().unwrap().to_lowercase().contains("websocket"), "{body}");
+    assert!(
+        body["detail"].as_str().unwrap().to_lowercase().contains("websocket"),
+        "{body}"
+    );
 }

@@ -19,13 +19,23 @@ async fn v1_routes_need_a_configured_key_and_service_routes_stay_open() {
         assert_problem(status, &headers, &body, 401);
     }
     for key in ["first-key", "second-key"] {
-        let response = client().get(server.url("/v1/runs")).bearer_auth(key).send().await.unwrap();
+        let response = client()
+            .get(server.url("/v1/runs"))
+            .bearer_auth(key)
+            .send()
+            .await
+            .unwrap();
         assert_eq!(response.status(), 200);
     }
     let (status, _, run) = post_batch(&server, "?wait=60", &batch_parts(1, 64, 48, &gradient_options()), None).await;
     assert_eq!(status, 401, "{run}");
-    let (status, _, run) =
-        post_batch(&server, "?wait=60", &batch_parts(1, 64, 48, &gradient_options()), Some("first-key")).await;
+    let (status, _, run) = post_batch(
+        &server,
+        "?wait=60",
+        &batch_parts(1, 64, 48, &gradient_options()),
+        Some("first-key"),
+    )
+    .await;
     assert_eq!(status, 200, "{run}");
     for path in ["/healthz", "/readyz", "/metrics"] {
         assert_eq!(get_json(&server, path).await.0, 200, "{path}");

@@ -20,7 +20,13 @@ async fn the_server_serves_its_document_and_the_interactive_docs() {
     assert_eq!(status, 200);
     let generated: serde_json::Value = serde_json::from_str(&seesay::http::openapi_json()).unwrap();
     assert_eq!(served, generated);
-    for path in ["/v1/runs", "/v1/runs/{id}", "/v1/runs/{id}/artifacts/{name}", "/v1/runs/{id}/events", "/v1/events"] {
+    for path in [
+        "/v1/runs",
+        "/v1/runs/{id}",
+        "/v1/runs/{id}/artifacts/{name}",
+        "/v1/runs/{id}/events",
+        "/v1/events",
+    ] {
         assert!(served["paths"][path].is_object(), "{path} is documented");
     }
     let docs = client().get(server.url("/docs/")).send().await.unwrap();
@@ -41,7 +47,14 @@ async fn readiness_lists_the_backends_and_metrics_are_prometheus_text() {
     assert_eq!((status, health["status"].as_str()), (200, Some("ok")));
     let (_, _, run) = post_batch(&server, "?wait=60", &batch_parts(1, 64, 48, &gradient_options()), None).await;
     assert_eq!(run["status"], "succeeded", "{run}");
-    let metrics = client().get(server.url("/metrics")).send().await.unwrap().text().await.unwrap();
+    let metrics = client()
+        .get(server.url("/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
     for name in [
         "seesay_http_requests_total",
         "seesay_runs_finished_total",

@@ -42,7 +42,11 @@ async fn assert_all_succeed(server: &Server, ids: &[String]) {
         assert_eq!(run["status"], "succeeded", "{run}");
     }
     let (_, list) = get_json(server, "/v1/runs?limit=500").await;
-    assert_eq!(list["runs"].as_array().unwrap().len(), ids.len(), "none lost, none doubled");
+    assert_eq!(
+        list["runs"].as_array().unwrap().len(),
+        ids.len(),
+        "none lost, none doubled"
+    );
 }
 
 #[tokio::test]
@@ -69,5 +73,9 @@ async fn sigterm_lets_the_service_stop_cleanly_and_queued_runs_resume() {
     let server = Server::start_in(data.path(), &args, &[]);
     assert_all_succeed(&server, &ids).await;
     let (_, run) = get_json(&server, &format!("/v1/runs/{}", ids[4])).await;
-    assert_eq!(run["attempts"], Value::from(1), "a run cut off by a shutdown is not counted as interrupted");
+    assert_eq!(
+        run["attempts"],
+        Value::from(1),
+        "a run cut off by a shutdown is not counted as interrupted"
+    );
 }

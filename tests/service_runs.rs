@@ -12,7 +12,8 @@ use service_support::*;
 #[tokio::test]
 async fn a_multipart_batch_with_wait_answers_the_finished_run_with_its_result() {
     let server = Server::start(&[], &[]);
-    let (status, headers, run) = post_batch(&server, "?wait=60", &batch_parts(3, 64, 48, &gradient_options()), None).await;
+    let (status, headers, run) =
+        post_batch(&server, "?wait=60", &batch_parts(3, 64, 48, &gradient_options()), None).await;
     assert_eq!(status, 200, "{run}");
     let id = run["id"].as_str().unwrap();
     assert_eq!(headers["location"], format!("/v1/runs/{id}"));
@@ -29,7 +30,10 @@ async fn a_multipart_batch_with_wait_answers_the_finished_run_with_its_result() 
     assert!(artifacts.iter().any(|a| a["name"] == "safety_map"), "{result}");
     for artifact in artifacts {
         let url = artifact["url"].as_str().unwrap();
-        assert_eq!(url, format!("/v1/runs/{id}/artifacts/{}", artifact["name"].as_str().unwrap()));
+        assert_eq!(
+            url,
+            format!("/v1/runs/{id}/artifacts/{}", artifact["name"].as_str().unwrap())
+        );
         let response = client().get(server.url(url)).send().await.unwrap();
         assert_eq!(response.status(), 200);
         assert_eq!(response.headers()["content-type"], "image/png");
@@ -64,7 +68,13 @@ async fn a_json_batch_is_accepted_with_202_and_a_location() {
 #[tokio::test]
 async fn without_a_method_the_run_echoes_the_method_chosen_for_it() {
     let server = Server::start(&[], &[]);
-    let (status, _, run) = post_batch(&server, "?wait=60", &batch_parts(1, 64, 48, &json!({"radius_px": 6})), None).await;
+    let (status, _, run) = post_batch(
+        &server,
+        "?wait=60",
+        &batch_parts(1, 64, 48, &json!({"radius_px": 6})),
+        None,
+    )
+    .await;
     assert_eq!(status, 200, "{run}");
     // No backends are configured: geometry only.
     assert_eq!(run["options"]["method"], "gradient");
@@ -81,11 +91,21 @@ async fn listing_filters_by_status_and_label_and_pages_with_a_cursor() {
         ids.push(run["id"].as_str().unwrap().to_string());
     }
     let (_, page) = get_json(&server, "/v1/runs?label=drone_id:a&limit=2").await;
-    let first: Vec<&str> = page["runs"].as_array().unwrap().iter().map(|r| r["id"].as_str().unwrap()).collect();
+    let first: Vec<&str> = page["runs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["id"].as_str().unwrap())
+        .collect();
     assert_eq!(first, vec![ids[3].as_str(), ids[2].as_str()], "newest first");
     let cursor = page["next_cursor"].as_str().unwrap();
     let (_, rest) = get_json(&server, &format!("/v1/runs?label=drone_id:a&limit=2&cursor={cursor}")).await;
-    let second: Vec<&str> = rest["runs"].as_array().unwrap().iter().map(|r| r["id"].as_str().unwrap()).collect();
+    let second: Vec<&str> = rest["runs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["id"].as_str().unwrap())
+        .collect();
     assert_eq!(second, vec![ids[0].as_str()]);
     assert_eq!(rest["next_cursor"], Value::Null);
     let (_, succeeded) = get_json(&server, "/v1/runs?status=succeeded").await;
@@ -105,12 +125,20 @@ async fn deleting_a_run_removes_it_and_its_pictures() {
     let id = run["id"].as_str().unwrap();
     let picture = server.url(&format!("/v1/runs/{id}/artifacts/safety_map"));
     assert_eq!(client().get(&picture).send().await.unwrap().status(), 200);
-    let deleted = client().delete(server.url(&format!("/v1/runs/{id}"))).send().await.unwrap();
+    let deleted = client()
+        .delete(server.url(&format!("/v1/runs/{id}")))
+        .send()
+        .await
+        .unwrap();
     assert_eq!(deleted.status(), 204);
     assert_eq!(get_json(&server, &format!("/v1/runs/{id}")).await.0, 404);
     assert_eq!(client().get(&picture).send().await.unwrap().status(), 404);
     assert!(!server.data_dir.join("runs").join(id).exists());
-    let again = client().delete(server.url(&format!("/v1/runs/{id}"))).send().await.unwrap();
+    let again = client()
+        .delete(server.url(&format!("/v1/runs/{id}")))
+        .send()
+        .await
+        .unwrap();
     assert_eq!(again.status(), 404);
 }
 
@@ -120,7 +148,11 @@ async fn canceling_an_active_run_frees_its_place_in_the_queue() {
     let server = Server::start(&["--workers", "1", "--queue-capacity", "1"], &[]);
     let (_, _, first) = post_batch(&server, "", &batch_parts(4, 640, 480, &gradient_options()), None).await;
     let id = first["id"].as_str().unwrap();
-    let deleted = client().delete(server.url(&format!("/v1/runs/{id}"))).send().await.unwrap();
+    let deleted = client()
+        .delete(server.url(&format!("/v1/runs/{id}")))
+        .send()
+        .await
+        .unwrap();
     assert_eq!(deleted.status(), 204);
     assert_eq!(get_json(&server, &format!("/v1/runs/{id}")).await.0, 404);
     // Its place in the queue is free again.
@@ -135,7 +167,10 @@ async fn malformed_batches_are_400_with_what_was_wrong() {
     let cases: Vec<(Vec<Part>, &str)> = vec![
         (vec![Part::png("frame", b"not a picture".to_vec())], "frame"),
         (
-            vec![Part::png("frame", frame_png(64, 48, 0)), Part::png("frame", frame_png(32, 48, 0))],
+            vec![
+                Part::png("frame", frame_png(64, 48, 0)),
+                Part::png("frame", frame_png(32, 48, 0)),
+            ],
             "size",
         ),
         (
@@ -147,7 +182,13 @@ async fn malformed_batches_are_400_with_what_was_wrong() {
             "depth",
         ),
         (vec![Part::json("options", &options)], "frame"),
-        (vec![Part::png("frame", frame_png(64, 48, 0)), Part::png("mask", frame_png(64, 48, 0))], "unknown part"),
+        (
+            vec![
+                Part::png("frame", frame_png(64, 48, 0)),
+                Part::png("mask", frame_png(64, 48, 0)),
+            ],
+            "unknown part",
+        ),
     ];
     for (parts, word) in cases {
         let (status, headers, body) = post_batch(&server, "", &parts, None).await;
@@ -167,7 +208,10 @@ async fn invalid_options_are_422_naming_the_option() {
         (json!({"colour": "red"}), "colour"),
         (json!({"pad_bbox": [60, 10, 20, 20]}), "pad_bbox"),
     ] {
-        let parts = vec![Part::png("frame", frame_png(64, 48, 0)), Part::json("options", &options)];
+        let parts = vec![
+            Part::png("frame", frame_png(64, 48, 0)),
+            Part::json("options", &options),
+        ];
         let (status, headers, body) = post_batch(&server, "", &parts, None).await;
         assert_problem(status, &headers, &body, 422);
         assert!(body["detail"].as_str().unwrap().contains(word), "{body}");
@@ -246,6 +290,7 @@ async fn artifact_names_outside_the_fixed_list_never_reach_the_disk() {
 #[tokio::test]
 async fn wait_out_of_range_is_400() {
     let server = Server::start(&[], &[]);
-    let (status, headers, body) = post_batch(&server, "?wait=121", &batch_parts(1, 64, 48, &gradient_options()), None).await;
+    let (status, headers, body) =
+        post_batch(&server, "?wait=121", &batch_parts(1, 64, 48, &gradient_options()), None).await;
     assert_problem(status, &headers, &body, 400);
 }

@@ -73,7 +73,9 @@ async fn main() -> anyhow::Result<()> {
     let (content_type, body) = multipart(&batch);
     let client = reqwest::Client::new();
     println!();
-    println!("| clients | accepted/s | finished/s | 429s | 202 p50 ms | 202 p99 ms | finished p50 ms | finished p99 ms |");
+    println!(
+        "| clients | accepted/s | finished/s | 429s | 202 p50 ms | 202 p99 ms | finished p50 ms | finished p99 ms |"
+    );
     println!("|---|---|---|---|---|---|---|---|");
     let mut best = 0.0f64;
     for &clients in &args.concurrency {
@@ -129,7 +131,9 @@ async fn in_process(batch: &EncodedBatch, workers: usize, runs: usize) -> anyhow
             .await
             .map_err(anyhow::Error::msg)??;
         let decode_ms = started.elapsed().as_secs_f64() * 1000.0;
-        runner.execute(Arc::new(decoded), decode_ms, &options, &NoEvents).await?;
+        runner
+            .execute(Arc::new(decoded), decode_ms, &options, &NoEvents)
+            .await?;
         anyhow::Ok(started.elapsed().as_secs_f64() * 1000.0)
     };
     let single_ms = once(runner.clone(), batch.clone(), options.clone()).await?;
@@ -270,7 +274,11 @@ fn make_batch(frames: usize, width: u32, height: u32) -> EncodedBatch {
     let frame = |shift: u32| {
         let image: RgbImage = ImageBuffer::from_fn(width, height, |x, y| {
             let noise = ((x.wrapping_mul(31) ^ y.wrapping_mul(17)).wrapping_add(shift * 7) % 23) as u8;
-            Rgb([((x * 200) / width) as u8 + noise, ((y * 200) / height) as u8 + noise, 90 + noise])
+            Rgb([
+                ((x * 200) / width) as u8 + noise,
+                ((y * 200) / height) as u8 + noise,
+                90 + noise,
+            ])
         });
         png(DynamicImage::ImageRgb8(image))
     };

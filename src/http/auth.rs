@@ -97,7 +97,10 @@ mod tests {
 
     #[test]
     fn access_token_counts_only_for_websocket_upgrades() {
-        let plain = Request::builder().uri("/v1/runs?access_token=k").body(axum::body::Body::empty()).unwrap();
+        let plain = Request::builder()
+            .uri("/v1/runs?access_token=k")
+            .body(axum::body::Body::empty())
+            .unwrap();
         assert_eq!(presented_key(&plain), None);
         let upgrade = Request::builder()
             .uri("/v1/events?access_token=k")

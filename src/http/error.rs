@@ -15,7 +15,9 @@ pub enum ApiError {
     #[error("{0}")]
     BadRequest(String),
     /// No key, or a key that is not configured.
-    #[error("this route needs an API key: send `Authorization: Bearer KEY` (WebSocket clients may use ?access_token=KEY)")]
+    #[error(
+        "this route needs an API key: send `Authorization: Bearer KEY` (WebSocket clients may use ?access_token=KEY)"
+    )]
     Unauthorized,
     #[error("{0}")]
     NotFound(String),
@@ -118,7 +120,10 @@ impl IntoResponse for ApiError {
         let body = serde_json::to_vec(&problem).unwrap_or_default();
         let mut response = (self.status(), body).into_response();
         let headers = response.headers_mut();
-        headers.insert(header::CONTENT_TYPE, HeaderValue::from_static("application/problem+json"));
+        headers.insert(
+            header::CONTENT_TYPE,
+            HeaderValue::from_static("application/problem+json"),
+        );
         match &self {
             ApiError::QueueFull { retry_after_s, .. } => {
                 headers.insert(header::RETRY_AFTER, HeaderValue::from(*retry_after_s));

@@ -1,8 +1,8 @@
 //! Progress over WebSocket: one run's events (replay, then live), or every run's live events.
 
 use axum::extract::rejection::PathRejection;
-use axum::extract::ws::{close_code, CloseFrame, Message, Utf8Bytes, WebSocket, WebSocketUpgrade};
 use axum::extract::ws::rejection::WebSocketUpgradeRejection;
+use axum::extract::ws::{close_code, CloseFrame, Message, Utf8Bytes, WebSocket, WebSocketUpgrade};
 use axum::extract::{Path, State};
 use axum::response::Response;
 use tokio::sync::broadcast::error::RecvError;
@@ -79,7 +79,9 @@ async fn history(
             run: serde_json::to_value(&run).map_err(|e| ApiError::Internal(e.to_string()))?,
         }),
         RunStatus::Failed => {
-            let error = run.error.unwrap_or_else(|| crate::runner::pool::RunFailure::new("internal", "failed"));
+            let error = run
+                .error
+                .unwrap_or_else(|| crate::runner::pool::RunFailure::new("internal", "failed"));
             Some(RunEvent::Error {
                 code: error.code,
                 message: error.message,
@@ -130,7 +132,12 @@ async fn follow_run(state: AppState, id: Uuid, mut socket: WebSocket) {
     loop {
         let Some(receiver) = live.as_mut() else {
             // Neither active nor ended: stopped by a shutdown; it resumes at the next start.
-            close(&mut socket, close_code::AWAY, "the run resumes after the service restarts").await;
+            close(
+                &mut socket,
+                close_code::AWAY,
+                "the run resumes after the service restarts",
+            )
+            .await;
             return;
         };
         tokio::select! {

@@ -125,7 +125,9 @@ pub async fn create_run(
         )));
     }
     if state.shutting_down() {
-        return Err(ApiError::NotReady("the service is shutting down; retry on another instance".into()));
+        return Err(ApiError::NotReady(
+            "the service is shutting down; retry on another instance".into(),
+        ));
     }
     let (batch, options) = read_batch(&state, request).await?;
     let mut options = options.unwrap_or_default();
@@ -145,7 +147,11 @@ pub async fn create_run(
         }
     };
     let location = format!("/v1/runs/{id}");
-    let run = if wait > 0 { wait_for(&state, run, Duration::from_secs(wait)).await? } else { run };
+    let run = if wait > 0 {
+        wait_for(&state, run, Duration::from_secs(wait)).await?
+    } else {
+        run
+    };
     let status = if run.status.is_final() {
         StatusCode::OK
     } else {
@@ -376,7 +382,9 @@ fn parse_list_query(pairs: &[(String, String)]) -> Result<RunFilter, ApiError> {
                     .parse()
                     .ok()
                     .filter(|n| (1..=MAX_LIMIT).contains(n))
-                    .ok_or_else(|| ApiError::BadRequest(format!("limit must be from 1 to {MAX_LIMIT}, got {value:?}")))?;
+                    .ok_or_else(|| {
+                        ApiError::BadRequest(format!("limit must be from 1 to {MAX_LIMIT}, got {value:?}"))
+                    })?;
             }
             "cursor" => filter.before = Some(decode_cursor(value)?),
             other => {
@@ -399,7 +407,9 @@ fn decode_cursor(cursor: &str) -> Result<i64, ApiError> {
         .ok()
         .and_then(|bytes| String::from_utf8(bytes).ok())
         .and_then(|text| text.strip_prefix("before:").and_then(|n| n.parse().ok()))
-        .ok_or_else(|| ApiError::BadRequest("cursor is not one this service gave out; pass next_cursor as it came".into()))
+        .ok_or_else(|| {
+            ApiError::BadRequest("cursor is not one this service gave out; pass next_cursor as it came".into())
+        })
 }
 
 /// Cancel a queued or running run and delete what is stored for it.

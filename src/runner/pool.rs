@@ -176,7 +176,7 @@ pub struct Progress {
 /// What a run task came to.
 #[derive(Debug)]
 pub enum RunOutcome {
-    Succeeded(RunOutput),
+    Succeeded(Box<RunOutput>),
     Failed(RunFailure),
 }
 
@@ -614,7 +614,7 @@ async fn execute(context: &Context, job: Job) -> RunOutcome {
     let task = tokio::spawn(async move { runner.execute(batch, decode_ms, &options, &sink).await });
     let _abort = AbortOnDrop(task.abort_handle());
     match task.await {
-        Ok(Ok(output)) => RunOutcome::Succeeded(output),
+        Ok(Ok(output)) => RunOutcome::Succeeded(Box::new(output)),
         Ok(Err(RunError::Invalid(error))) => RunOutcome::Failed(RunFailure::new("invalid_batch", error.to_string())),
         Ok(Err(RunError::Internal(message))) => RunOutcome::Failed(RunFailure::new("internal", message)),
         Err(error) => {

@@ -275,7 +275,11 @@ impl Store {
             runs.push(run_from_row(row)?);
             last_seq = Some(row.try_get::<i64, _>("seq")?);
         }
-        let next = if rows.len() > filter.limit as usize { last_seq } else { None };
+        let next = if rows.len() > filter.limit as usize {
+            last_seq
+        } else {
+            None
+        };
         Ok(RunPage { runs, next })
     }
 
@@ -367,8 +371,8 @@ impl Store {
                 .execute(&mut *tx)
                 .await?;
             let options: String = row.try_get("options")?;
-            let options: RunOptions = serde_json::from_str(&options)
-                .map_err(|e| StoreError::Corrupt(format!("options of run {id}: {e}")))?;
+            let options: RunOptions =
+                serde_json::from_str(&options).map_err(|e| StoreError::Corrupt(format!("options of run {id}: {e}")))?;
             recovery.queued.push((uuid, options));
         }
         tx.commit().await?;
@@ -623,7 +627,8 @@ fn now_ms() -> i64 {
 
 /// Milliseconds since the epoch as RFC 3339 in UTC.
 fn format_ms(ms: i64) -> String {
-    let format = time::macros::format_description!("[year]-[month]-[day]T[hour]:[minute]:[second].[subsecond digits:3]Z");
+    let format =
+        time::macros::format_description!("[year]-[month]-[day]T[hour]:[minute]:[second].[subsecond digits:3]Z");
     time::OffsetDateTime::from_unix_timestamp_nanos(i128::from(ms) * 1_000_000)
         .ok()
         .and_then(|t| t.format(&format).ok())
