@@ -1,1 +1,152 @@
-fn main() {}
+//! The pipeline core from a decoded depth map and hazard mask to ranked zones,
+//! each step on its own, and the pictures: `cargo bench --bench pipeline`.
+
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
+use image::{Rgb, RgbImage};
+use seesay::pipeline::candidates::{feasible_in_order, score_lattice, DEFAULT_RADIUS_PX};
+use seesay::pipeline::depth::normalize;
+use seesay::pipeline::flatness::{
+    close, flat_by_window, gaussian_smooth, geometric_hazards, open, remove_small_flat_components, sub_threshold_mask,
+};
+use seesay::pipeline::options::GradientParams;
+use seesay::pipeline::ranking::heuristic_zones;
+use seesay::pipeline::render::{candidates_overlay, encode_png, mask_image, ranked_overlay, safety_overlay};
+use seesay::pipeline::{Mask, Plane};
+
+const SIZES: [(usize, usize); 2] = [(1280, 720), (1920, 1080)];
+
+/// A plausible raw depth map (larger = nearer, 16-bit-like values): ground
+/// rising gently towards the bottom of the frame, a few raised boxes (a car,
+/// a deck, a bin), and sensor noise of about one level.
+fn synthetic_depth(w: usize, h: usize) -> Plane {
+    let mut seed = 0x5eed_u64;
+    let boxes = [
+        (0.10, 0.15, 0.30, 0.35, 6000.0),
+        (0.55, 0.50, 0.80, 0.70, 2500.0),
+        (0.35, 0.75, 0.42, 0.85, 9000.0),
+    ];
+    let data = (0..w * h)
+        .map(|i| {
+            let (x, y) = ((i % w) as f64 / w as f64, (i / w) as f64 / h as f64);
+            let mut d = 20000.0 + 3000.0 * y;
+            for &(x0, y0, x1, y1, raise) in &boxes {
+                if x >= x0 && x < x1 && y >= y0 && y < y1 {
+                    d += raise;
+                }
+            }
+            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (d + ((seed >> 33) % 200) as f64 * 0.01) as f32
+        })
+        .collect();
+    Plane::from_vec(w, h, data)
+}
+
+fn synthetic_hazards(w: usize, h: usize) -> Mask {
+    let mut m = Mask::empty(w, h);
+    m.fill_box(0.7 * w as f64, 0.1 * h as f64, 0.75 * w as f64, 0.25 * h as f64);
+    m.fill_box(0.2 * w as f64, 0.6 * h as f64, 0.24 * w as f64, 0.7 * h as f64);
+    m
+}
+
+fn core(raw: &Plane, hazards: &Mask, params: &GradientParams) -> usize {
+    let (w, h) = (raw.width, raw.height);
+    let depth = normalize(raw);
+    let geometric = geometric_hazards(&depth, params);
+    let fused = geometric.or(hazards);
+    let scored = score_lattice(&fused, DEFAULT_RADIUS_PX);
+    let ordered = feasible_in_order(&scored, 0.95, 30, w, h);
+    heuristic_zones(&ordered, 3, w, h).len()
+}
+
+fn bench_core(c: &mut Criterion) {
+    let params = GradientParams::default();
+    let mut group = c.benchmark_group("core");
+    for (w, h) in SIZES {
+        let (raw, hazards) = (synthetic_depth(w, h), synthetic_hazards(w, h));
+        group.bench_with_input(BenchmarkId::from_parameter(format!("{w}x{h}")), &(), |b, _| {
+            b.iter(|| core(&raw, &hazards, &params))
+        });
+    }
+    group.finish();
+}
+
+fn bench_steps(c: &mut Criterion) {
+    let params = GradientParams::default();
+    let mut group = c.benchmark_group("steps");
+    for (w, h) in SIZES {
+        let size = format!("{w}x{h}");
+        let raw = synthetic_depth(w, h);
+        let depth = normalize(&raw);
+        let smoothed = gaussian_smooth(&depth, params.sigma);
+        let sub = sub_threshold_mask(&smoothed, params.depth_levels, params.tau_g);
+        let flat = flat_by_window(&sub, params.window, params.gamma);
+        let opened = open(&flat, params.morph_kernel);
+        let closed = close(&opened, params.morph_kernel);
+        let geometric = geometric_hazards(&depth, &params);
+        let fused = geometric.or(&synthetic_hazards(w, h));
+        let scored = score_lattice(&fused, DEFAULT_RADIUS_PX);
+        let min_area = params.min_flat_area(w, h);
+        group.bench_function(BenchmarkId::new("normalize", &size), |b| b.iter(|| normalize(&raw)));
+        group.bench_function(BenchmarkId::new("gaussian", &size), |b| {
+            b.iter(|| gaussian_smooth(&depth, params.sigma))
+        });
+        group.bench_function(BenchmarkId::new("gradient_threshold", &size), |b| {
+            b.iter(|| sub_threshold_mask(&smoothed, params.depth_levels, params.tau_g))
+        });
+        group.bench_function(BenchmarkId::new("window", &size), |b| {
+            b.iter(|| flat_by_window(&sub, params.window, params.gamma))
+        });
+        group.bench_function(BenchmarkId::new("open_close", &size), |b| {
+            b.iter(|| close(&open(&flat, params.morph_kernel), params.morph_kernel))
+        });
+        group.bench_function(BenchmarkId::new("components", &size), |b| {
+            b.iter(|| remove_small_flat_components(&closed, min_area))
+        });
+        group.bench_function(BenchmarkId::new("geometric_hazards", &size), |b| {
+            b.iter(|| geometric_hazards(&depth, &params))
+        });
+        group.bench_function(BenchmarkId::new("fusion_or", &size), |b| {
+            let hazards = synthetic_hazards(w, h);
+            b.iter(|| geometric.or(&hazards))
+        });
+        group.bench_function(BenchmarkId::new("score_lattice", &size), |b| {
+            b.iter(|| score_lattice(&fused, DEFAULT_RADIUS_PX))
+        });
+        group.bench_function(BenchmarkId::new("order_and_rank", &size), |b| {
+            b.iter(|| heuristic_zones(&feasible_in_order(&scored, 0.95, 30, w, h), 3, w, h))
+        });
+    }
+    group.finish();
+}
+
+fn bench_render(c: &mut Criterion) {
+    let params = GradientParams::default();
+    let mut group = c.benchmark_group("render");
+    group.sample_size(20);
+    for (w, h) in SIZES {
+        let size = format!("{w}x{h}");
+        let frame = RgbImage::from_fn(w as u32, h as u32, |x, y| Rgb([(x % 256) as u8, (y % 256) as u8, 90]));
+        let depth = normalize(&synthetic_depth(w, h));
+        let fused = geometric_hazards(&depth, &params).or(&synthetic_hazards(w, h));
+        let scored = score_lattice(&fused, DEFAULT_RADIUS_PX);
+        let ordered = feasible_in_order(&scored, 0.95, 30, w, h);
+        let zones = heuristic_zones(&ordered, 3, w, h);
+        group.bench_function(BenchmarkId::new("safety_map_png", &size), |b| {
+            b.iter(|| encode_png(&mask_image(&fused)))
+        });
+        group.bench_function(BenchmarkId::new("overlay_png", &size), |b| {
+            b.iter(|| encode_png(&safety_overlay(&frame, &fused)))
+        });
+        let overlay = safety_overlay(&frame, &fused);
+        group.bench_function(BenchmarkId::new("candidates_overlay_png", &size), |b| {
+            b.iter(|| encode_png(&candidates_overlay(&overlay, &scored)))
+        });
+        group.bench_function(BenchmarkId::new("ranked_overlay_png", &size), |b| {
+            b.iter(|| encode_png(&ranked_overlay(&overlay, &zones)))
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench_core, bench_steps, bench_render);
+criterion_main!(benches);

@@ -1,8 +1,10 @@
 //! Frames, depth maps and hazard masks from encoded bytes, with size limits
 //! checked before any pixel buffer is allocated.
 
+use std::io::Cursor;
+
 use bytes::Bytes;
-use image::RgbImage;
+use image::{DynamicImage, ExtendedColorType, ImageDecoder, ImageFormat, ImageReader, RgbImage};
 
 use super::{Mask, PipelineError, Plane};
 
@@ -55,27 +57,461 @@ impl Batch {
     }
 }
 
+/// The most bytes a decoder may hold per pixel (16-bit RGBA), with slack for its own tables.
+const BYTES_PER_PIXEL_BUDGET: u64 = 8;
+const DECODER_SLACK_BYTES: u64 = 64 * 1024 * 1024;
+
+fn undecodable(what: &str, reason: impl std::fmt::Display) -> PipelineError {
+    PipelineError::Undecodable {
+        what: what.to_string(),
+        reason: reason.to_string(),
+    }
+}
+
+/// A decoder for `bytes` (format sniffed from the content) whose size has
+/// been checked against the limit; no pixel buffer is allocated yet.
+fn checked_decoder<'a>(
+    bytes: &'a [u8],
+    what: &str,
+    limits: DecodeLimits,
+) -> Result<(ImageFormat, impl ImageDecoder + 'a), PipelineError> {
+    let reader = ImageReader::new(Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| undecodable(what, e))?;
+    let Some(format) = reader.format() else {
+        return Err(undecodable(what, "the content is not a known image format"));
+    };
+    let mut reader = reader;
+    let mut header_limits = image::Limits::default();
+    header_limits.max_alloc = Some(DECODER_SLACK_BYTES);
+    reader.limits(header_limits);
+    let mut decoder = reader.into_decoder().map_err(|e| undecodable(what, e))?;
+    let (width, height) = decoder.dimensions();
+    if width as u64 * height as u64 > limits.max_pixels {
+        return Err(PipelineError::TooLarge {
+            what: what.to_string(),
+            width,
+            height,
+            limit: limits.max_pixels,
+        });
+    }
+    if width == 0 || height == 0 {
+        return Err(undecodable(what, format!("the image is {width}x{height} pixels")));
+    }
+    let mut pixel_limits = image::Limits::default();
+    pixel_limits.max_image_width = Some(width);
+    pixel_limits.max_image_height = Some(height);
+    pixel_limits.max_alloc = Some(width as u64 * height as u64 * BYTES_PER_PIXEL_BUDGET + DECODER_SLACK_BYTES);
+    decoder.set_limits(pixel_limits).map_err(|e| undecodable(what, e))?;
+    Ok((format, decoder))
+}
+
+fn decode_checked(bytes: &[u8], what: &str, limits: DecodeLimits) -> Result<DynamicImage, PipelineError> {
+    let (_, decoder) = checked_decoder(bytes, what, limits)?;
+    DynamicImage::from_decoder(decoder).map_err(|e| undecodable(what, e))
+}
+
 /// Decodes one RGB frame (PNG, JPEG or WebP; alpha and gray are converted).
+///
+/// The format is found from the content, not a name. Alpha is dropped (not
+/// composited); 16-bit channels are scaled to 8 bits.
 pub fn decode_frame(bytes: &[u8], what: &str, limits: DecodeLimits) -> Result<RgbImage, PipelineError> {
-    let _ = (bytes, what, limits);
-    todo!("pipeline helper")
+    Ok(decode_checked(bytes, what, limits)?.into_rgb8())
 }
 
 /// Decodes a depth map: an 8- or 16-bit grayscale PNG, values as they are.
+///
+/// Anything else is refused with [`PipelineError::NotGrayscale`]: an RGB or
+/// gray-alpha PNG, and depth in JPEG or WebP (lossy, 8-bit colour). Taking
+/// the luminance of a colour picture would silently turn a colour-mapped
+/// depth visualisation into wrong depth, so it is not done. Gray PNGs of 1,
+/// 2 or 4 bits are read as their 8-bit expansion.
 pub fn decode_depth(bytes: &[u8], what: &str, limits: DecodeLimits) -> Result<Plane, PipelineError> {
-    let _ = (bytes, what, limits);
-    todo!("pipeline helper")
+    let (format, decoder) = checked_decoder(bytes, what, limits)?;
+    let not_gray = |found: String| PipelineError::NotGrayscale {
+        what: what.to_string(),
+        found,
+    };
+    if format != ImageFormat::Png {
+        return Err(not_gray(format!("a {format:?} image")));
+    }
+    let original = decoder.original_color_type();
+    let gray = matches!(
+        original,
+        ExtendedColorType::L1
+            | ExtendedColorType::L2
+            | ExtendedColorType::L4
+            | ExtendedColorType::L8
+            | ExtendedColorType::L16
+    );
+    if !gray {
+        return Err(not_gray(format!("a PNG of colour type {original:?}")));
+    }
+    let (width, height) = decoder.dimensions();
+    let data: Vec<f32> = match DynamicImage::from_decoder(decoder).map_err(|e| undecodable(what, e))? {
+        DynamicImage::ImageLuma8(img) => img.into_raw().into_iter().map(f32::from).collect(),
+        DynamicImage::ImageLuma16(img) => img.into_raw().into_iter().map(f32::from).collect(),
+        other => return Err(not_gray(format!("a PNG decoded as {:?}", other.color()))),
+    };
+    Ok(Plane::from_vec(width as usize, height as usize, data))
 }
 
 /// Decodes a binary mask PNG: a pixel is set when its gray value is `>= 128`.
+///
+/// Colour masks are read by their luminance and 16-bit ones scaled to 8
+/// bits first; alpha is ignored.
 pub fn decode_mask(bytes: &[u8], what: &str, limits: DecodeLimits) -> Result<Mask, PipelineError> {
-    let _ = (bytes, what, limits);
-    todo!("pipeline helper")
+    let gray = decode_checked(bytes, what, limits)?.into_luma8();
+    let (width, height) = (gray.width() as usize, gray.height() as usize);
+    let data = gray.into_raw().into_iter().map(|v| (v >= 128) as u8).collect();
+    Ok(Mask::from_vec(width, height, data))
+}
+
+fn size_mismatch(what: String, size: (usize, usize), expected_what: String, expected: (usize, usize)) -> PipelineError {
+    PipelineError::SizeMismatch {
+        what,
+        width: size.0 as u32,
+        height: size.1 as u32,
+        expected_what,
+        expected_width: expected.0 as u32,
+        expected_height: expected.1 as u32,
+    }
 }
 
 /// Decodes and checks a whole batch: 1 to 16 frames of one size, depth maps
 /// (none or one per frame) and the hazard mask of that same size.
+///
+/// Images are named from 1 in errors: "frame 3" is the third frame,
+/// "depth 2" the depth map of the second.
 pub fn decode_batch(input: &EncodedBatch, limits: DecodeLimits) -> Result<Batch, PipelineError> {
-    let _ = (input, limits);
-    todo!("pipeline helper")
+    let count = input.frames.len();
+    if !(1..=MAX_FRAMES).contains(&count) {
+        return Err(PipelineError::Count(format!(
+            "a batch holds 1 to {MAX_FRAMES} frames, got {count}"
+        )));
+    }
+    if !input.depth.is_empty() && input.depth.len() != count {
+        return Err(PipelineError::Count(format!(
+            "got {} depth maps for {count} frames; give none or exactly one per frame",
+            input.depth.len()
+        )));
+    }
+    let mut frames = Vec::with_capacity(count);
+    for (i, bytes) in input.frames.iter().enumerate() {
+        let what = format!("frame {}", i + 1);
+        let frame = decode_frame(bytes, &what, limits)?;
+        if let Some(first) = frames.first() {
+            let first: &RgbImage = first;
+            if frame.dimensions() != first.dimensions() {
+                return Err(size_mismatch(
+                    what,
+                    (frame.width() as usize, frame.height() as usize),
+                    "frame 1".to_string(),
+                    (first.width() as usize, first.height() as usize),
+                ));
+            }
+        }
+        frames.push(frame);
+    }
+    let size = (frames[0].width() as usize, frames[0].height() as usize);
+    let depth = if input.depth.is_empty() {
+        None
+    } else {
+        let mut maps = Vec::with_capacity(count);
+        for (i, bytes) in input.depth.iter().enumerate() {
+            let what = format!("depth {}", i + 1);
+            let map = decode_depth(bytes, &what, limits)?;
+            if (map.width, map.height) != size {
+                return Err(size_mismatch(
+                    what,
+                    (map.width, map.height),
+                    format!("frame {}", i + 1),
+                    size,
+                ));
+            }
+            maps.push(map);
+        }
+        Some(maps)
+    };
+    let hazard_mask = match &input.hazard_mask {
+        None => None,
+        Some(bytes) => {
+            let mask = decode_mask(bytes, "hazard mask", limits)?;
+            if (mask.width, mask.height) != size {
+                return Err(size_mismatch(
+                    "hazard mask".to_string(),
+                    (mask.width, mask.height),
+                    format!("the decision frame (frame {count})"),
+                    size,
+                ));
+            }
+            Some(mask)
+        }
+    };
+    Ok(Batch {
+        frames,
+        depth,
+        hazard_mask,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use image::codecs::jpeg::JpegEncoder;
+    use image::codecs::png::PngEncoder;
+    use image::codecs::webp::WebPEncoder;
+    use image::{ExtendedColorType, ImageEncoder};
+
+    fn png(width: u32, height: u32, colour: ExtendedColorType, data: &[u8]) -> Bytes {
+        let mut out = Vec::new();
+        PngEncoder::new(&mut out)
+            .write_image(data, width, height, colour)
+            .unwrap();
+        Bytes::from(out)
+    }
+
+    fn rgb_png(width: u32, height: u32) -> Bytes {
+        png(
+            width,
+            height,
+            ExtendedColorType::Rgb8,
+            &vec![90; (width * height * 3) as usize],
+        )
+    }
+
+    fn gray_png(width: u32, height: u32, value: u8) -> Bytes {
+        png(
+            width,
+            height,
+            ExtendedColorType::L8,
+            &vec![value; (width * height) as usize],
+        )
+    }
+
+    fn crc32(bytes: &[u8]) -> u32 {
+        let mut crc = !0u32;
+        for &b in bytes {
+            crc ^= b as u32;
+            for _ in 0..8 {
+                crc = if crc & 1 != 0 {
+                    (crc >> 1) ^ 0xedb8_8320
+                } else {
+                    crc >> 1
+                };
+            }
+        }
+        !crc
+    }
+
+    fn push_chunk(out: &mut Vec<u8>, kind: &[u8; 4], data: &[u8]) {
+        let mut chunk = kind.to_vec();
+        chunk.extend_from_slice(data);
+        out.extend_from_slice(&(data.len() as u32).to_be_bytes());
+        out.extend_from_slice(&chunk);
+        out.extend_from_slice(&crc32(&chunk).to_be_bytes());
+    }
+
+    /// A PNG claiming `width × height` 8-bit RGB pixels, with an empty image data chunk.
+    fn png_header_only(width: u32, height: u32) -> Vec<u8> {
+        let mut out = b"\x89PNG\r\n\x1a\n".to_vec();
+        let mut header = width.to_be_bytes().to_vec();
+        header.extend_from_slice(&height.to_be_bytes());
+        header.extend_from_slice(&[8, 2, 0, 0, 0]);
+        push_chunk(&mut out, b"IHDR", &header);
+        push_chunk(&mut out, b"IDAT", &[]);
+        push_chunk(&mut out, b"IEND", &[]);
+        out
+    }
+
+    fn limits() -> DecodeLimits {
+        DecodeLimits::default()
+    }
+
+    #[test]
+    fn frames_decode_from_png_jpeg_and_webp_by_content() {
+        let data = vec![120u8; 8 * 6 * 3];
+        let mut jpeg = Vec::new();
+        JpegEncoder::new(&mut jpeg)
+            .write_image(&data, 8, 6, ExtendedColorType::Rgb8)
+            .unwrap();
+        let mut webp = Vec::new();
+        WebPEncoder::new_lossless(&mut webp)
+            .write_image(&data, 8, 6, ExtendedColorType::Rgb8)
+            .unwrap();
+        for bytes in [rgb_png(8, 6).to_vec(), jpeg, webp] {
+            let frame = decode_frame(&bytes, "frame 1", limits()).unwrap();
+            assert_eq!(frame.dimensions(), (8, 6));
+        }
+    }
+
+    #[test]
+    fn gray_and_alpha_frames_become_rgb() {
+        let rgba = png(2, 1, ExtendedColorType::Rgba8, &[10, 20, 30, 0, 40, 50, 60, 255]);
+        assert_eq!(
+            decode_frame(&rgba, "frame 1", limits()).unwrap().as_raw(),
+            &vec![10, 20, 30, 40, 50, 60]
+        );
+        let gray = gray_png(1, 1, 77);
+        assert_eq!(
+            decode_frame(&gray, "frame 1", limits()).unwrap().as_raw(),
+            &vec![77, 77, 77]
+        );
+    }
+
+    #[test]
+    fn bytes_that_are_no_image_are_refused_by_name() {
+        let err = decode_frame(b"hello, world", "frame 2", limits()).unwrap_err();
+        assert!(matches!(err, PipelineError::Undecodable { .. }));
+        assert!(err.to_string().contains("frame 2"), "{err}");
+        let mut truncated = rgb_png(20, 20).to_vec();
+        truncated.truncate(truncated.len() / 2);
+        assert!(matches!(
+            decode_frame(&truncated, "frame 1", limits()),
+            Err(PipelineError::Undecodable { .. })
+        ));
+    }
+
+    #[test]
+    fn a_huge_header_is_refused_before_any_pixel_is_allocated() {
+        let bytes = png_header_only(60_000, 60_000);
+        let err = decode_frame(&bytes, "frame 1", limits()).unwrap_err();
+        assert_eq!(
+            err,
+            PipelineError::TooLarge {
+                what: "frame 1".into(),
+                width: 60_000,
+                height: 60_000,
+                limit: 40_000_000
+            }
+        );
+        let tight = DecodeLimits { max_pixels: 99 };
+        assert!(matches!(
+            decode_depth(&gray_png(10, 10, 0), "depth 1", tight),
+            Err(PipelineError::TooLarge { .. })
+        ));
+        assert!(decode_depth(&gray_png(9, 11, 0), "depth 1", tight).is_ok());
+    }
+
+    #[test]
+    fn depth_keeps_8_and_16_bit_values() {
+        let d8 = decode_depth(&png(2, 1, ExtendedColorType::L8, &[3, 250]), "depth 1", limits()).unwrap();
+        assert_eq!(d8.data, vec![3.0, 250.0]);
+        // 16-bit PNG samples are big-endian in the file; the encoder takes native order.
+        let samples: Vec<u8> = [1000u16, 65535].iter().flat_map(|v| v.to_ne_bytes()).collect();
+        let d16 = decode_depth(&png(2, 1, ExtendedColorType::L16, &samples), "depth 1", limits()).unwrap();
+        assert_eq!(d16.data, vec![1000.0, 65535.0]);
+    }
+
+    #[test]
+    fn colour_or_lossy_depth_is_refused_as_not_grayscale() {
+        let err = decode_depth(&rgb_png(4, 4), "depth 3", limits()).unwrap_err();
+        assert!(matches!(err, PipelineError::NotGrayscale { .. }), "{err}");
+        assert!(err.to_string().contains("depth 3"), "{err}");
+        let la = png(1, 1, ExtendedColorType::La8, &[1, 2]);
+        assert!(matches!(
+            decode_depth(&la, "depth 1", limits()),
+            Err(PipelineError::NotGrayscale { .. })
+        ));
+        let mut jpeg = Vec::new();
+        JpegEncoder::new(&mut jpeg)
+            .write_image(&[9; 16], 4, 4, ExtendedColorType::L8)
+            .unwrap();
+        assert!(matches!(
+            decode_depth(&jpeg, "depth 1", limits()),
+            Err(PipelineError::NotGrayscale { .. })
+        ));
+    }
+
+    #[test]
+    fn mask_pixels_are_set_from_128() {
+        let m = decode_mask(
+            &png(4, 1, ExtendedColorType::L8, &[0, 127, 128, 255]),
+            "hazard mask",
+            limits(),
+        )
+        .unwrap();
+        assert_eq!(m.data, vec![0, 0, 1, 1]);
+    }
+
+    fn batch(frames: Vec<Bytes>, depth: Vec<Bytes>, hazard_mask: Option<Bytes>) -> EncodedBatch {
+        EncodedBatch {
+            frames,
+            depth,
+            hazard_mask,
+        }
+    }
+
+    #[test]
+    fn a_valid_batch_decodes_with_its_depth_and_mask() {
+        let input = batch(
+            vec![rgb_png(6, 4), rgb_png(6, 4)],
+            vec![gray_png(6, 4, 1), gray_png(6, 4, 2)],
+            Some(gray_png(6, 4, 255)),
+        );
+        let b = decode_batch(&input, limits()).unwrap();
+        assert_eq!((b.width(), b.height(), b.frames.len()), (6, 4, 2));
+        assert_eq!(b.depth.as_ref().unwrap()[1].data[0], 2.0);
+        assert_eq!(b.hazard_mask.unwrap().count(), 24);
+        let b = decode_batch(&batch(vec![rgb_png(6, 4)], vec![], None), limits()).unwrap();
+        assert!(b.depth.is_none() && b.hazard_mask.is_none());
+    }
+
+    #[test]
+    fn frame_counts_outside_1_to_16_are_refused() {
+        assert!(matches!(
+            decode_batch(&batch(vec![], vec![], None), limits()),
+            Err(PipelineError::Count(_))
+        ));
+        let many = vec![rgb_png(2, 2); 17];
+        let err = decode_batch(&batch(many, vec![], None), limits()).unwrap_err();
+        assert!(err.to_string().contains("17"), "{err}");
+    }
+
+    #[test]
+    fn frames_of_different_sizes_are_refused_naming_the_frame() {
+        let input = batch(vec![rgb_png(6, 4), rgb_png(6, 4), rgb_png(5, 4)], vec![], None);
+        let err = decode_batch(&input, limits()).unwrap_err();
+        assert!(matches!(err, PipelineError::SizeMismatch { .. }));
+        assert!(
+            err.to_string().starts_with("frame 3 is 5x4, but frame 1 is 6x4"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn depth_counts_other_than_none_or_one_per_frame_are_refused() {
+        let input = batch(vec![rgb_png(6, 4), rgb_png(6, 4)], vec![gray_png(6, 4, 0)], None);
+        let err = decode_batch(&input, limits()).unwrap_err();
+        assert!(matches!(err, PipelineError::Count(_)));
+        assert!(err.to_string().contains("1 depth maps for 2 frames"), "{err}");
+    }
+
+    #[test]
+    fn a_depth_map_of_another_size_than_its_frame_is_refused() {
+        let input = batch(
+            vec![rgb_png(6, 4), rgb_png(6, 4)],
+            vec![gray_png(6, 4, 0), gray_png(4, 6, 0)],
+            None,
+        );
+        let err = decode_batch(&input, limits()).unwrap_err();
+        assert!(
+            err.to_string().starts_with("depth 2 is 4x6, but frame 2 is 6x4"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn a_hazard_mask_of_another_size_is_refused() {
+        let input = batch(vec![rgb_png(6, 4)], vec![], Some(gray_png(6, 5, 0)));
+        let err = decode_batch(&input, limits()).unwrap_err();
+        assert!(err.to_string().starts_with("hazard mask is 6x5"), "{err}");
+    }
+
+    #[test]
+    fn an_undecodable_depth_map_is_named() {
+        let input = batch(vec![rgb_png(6, 4)], vec![Bytes::from_static(b"nope")], None);
+        let err = decode_batch(&input, limits()).unwrap_err();
+        assert!(err.to_string().starts_with("depth 1 is not a decodable"), "{err}");
+    }
 }

@@ -9,13 +9,82 @@ use super::Plane;
 pub const NORMALISATION_EPSILON: f32 = 1e-6;
 
 /// `D̂ = (D - min D) / (max D - min D + ε)`, so `D̂ ∈ [0, 1]`.
+///
+/// Computed in `f64` and stored as `f32`. Values that are not finite (a
+/// model's NaN) take no part in the minimum and maximum and map to 0.
 pub fn normalize(raw: &Plane) -> Plane {
-    let _ = raw;
-    todo!("pipeline helper")
+    let (min, max) = raw
+        .data
+        .iter()
+        .filter(|v| v.is_finite())
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| {
+            (lo.min(v), hi.max(v))
+        });
+    if min > max {
+        return Plane::filled(raw.width, raw.height, 0.0);
+    }
+    let (min, range) = (min as f64, max as f64 - min as f64 + NORMALISATION_EPSILON as f64);
+    let data = raw
+        .data
+        .iter()
+        .map(|&v| {
+            if v.is_finite() {
+                (((v as f64 - min) / range) as f32).clamp(0.0, 1.0)
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    Plane::from_vec(raw.width, raw.height, data)
 }
 
-/// The 8-bit picture of a normalised depth map, nearer brighter.
+/// The 8-bit picture of a normalised depth map, nearer brighter: `round(255·D̂)`
+/// when larger values are nearer, `round(255·(1 - D̂))` when they are farther.
 pub fn depth_view(normalized: &Plane, convention: DepthConvention) -> GrayImage {
-    let _ = (normalized, convention);
-    todo!("pipeline helper")
+    let level = |v: f32| -> u8 {
+        let v = if v.is_finite() { v.clamp(0.0, 1.0) } else { 0.0 };
+        let v = match convention {
+            DepthConvention::LargerIsNearer => v,
+            DepthConvention::LargerIsFarther => 1.0 - v,
+        };
+        (v * 255.0).round() as u8
+    };
+    let data = normalized.data.iter().map(|&v| level(v)).collect();
+    GrayImage::from_raw(normalized.width as u32, normalized.height as u32, data)
+        .expect("one byte per pixel of the plane")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn normalisation_maps_min_to_zero_and_max_just_below_one() {
+        let raw = Plane::from_vec(3, 1, vec![10.0, 20.0, 30.0]);
+        let n = normalize(&raw);
+        assert_eq!(n.data[0], 0.0);
+        assert_eq!(n.data[1], (10.0f64 / (20.0 + 1e-6f32 as f64)) as f32);
+        assert!(n.data[2] < 1.0 && n.data[2] > 0.999_999);
+    }
+
+    #[test]
+    fn constant_depth_normalises_to_zero() {
+        let n = normalize(&Plane::filled(4, 2, 7.5));
+        assert!(n.data.iter().all(|&v| v == 0.0));
+    }
+
+    #[test]
+    fn non_finite_depth_values_map_to_zero_and_do_not_set_the_range() {
+        let n = normalize(&Plane::from_vec(3, 1, vec![f32::NAN, 0.0, 2.0]));
+        assert_eq!(n.data[0], 0.0);
+        assert_eq!(n.data[1], 0.0);
+        assert!(n.data[2] > 0.999);
+    }
+
+    #[test]
+    fn depth_view_shows_nearer_brighter_for_both_conventions() {
+        let n = Plane::from_vec(2, 1, vec![0.0, 1.0]);
+        assert_eq!(depth_view(&n, DepthConvention::LargerIsNearer).as_raw(), &vec![0, 255]);
+        assert_eq!(depth_view(&n, DepthConvention::LargerIsFarther).as_raw(), &vec![255, 0]);
+    }
 }

@@ -1,12 +1,14 @@
 //! The deterministic heart of See&Say: every step of METHOD.md that needs no
 //! model, as pure functions over image buffers. No I/O, no async, no HTTP.
 
+mod bits;
 pub mod buffers;
 pub mod candidates;
 pub mod decode;
 pub mod depth;
 mod error;
 pub mod flatness;
+pub mod font;
 pub mod hazards;
 pub mod options;
 pub mod ranking;

@@ -1,42 +1,217 @@
 //! Pictures of each stage, as the VLM and the user see them.
 
-use image::{GrayImage, RgbImage};
+use image::codecs::png::{CompressionType, FilterType, PngEncoder};
+use image::{GrayImage, ImageEncoder, Rgb, RgbImage};
 
 use super::candidates::Candidate;
+use super::font::{draw_label, label_scale};
 use super::ranking::RankedZone;
 use super::Mask;
 
+/// Tint of safe pixels in the overlays.
+pub const SAFE_COLOUR: [u8; 3] = [0, 200, 0];
+/// Tint of unsafe pixels in the overlays.
+pub const UNSAFE_COLOUR: [u8; 3] = [220, 0, 0];
+/// Weight of the tint, out of 256 (the frame keeps the rest).
+const TINT_WEIGHT: u16 = 115;
+
+/// Outline colour of the candidate circles.
+const CANDIDATE_COLOUR: Rgb<u8> = Rgb([255, 255, 255]);
+/// Colours of ranks 1, 2, 3, ... (repeating): gold, cyan, magenta, orange, blue, lime.
+const RANK_COLOURS: [[u8; 3]; 6] = [
+    [255, 215, 0],
+    [0, 229, 255],
+    [255, 64, 255],
+    [255, 140, 0],
+    [64, 120, 255],
+    [160, 255, 64],
+];
+
 /// A mask as an 8-bit picture: 255 where set, 0 elsewhere.
 pub fn mask_image(mask: &Mask) -> GrayImage {
-    let _ = mask;
-    todo!("pipeline helper")
+    let data = mask.data.iter().map(|&v| if v != 0 { 255 } else { 0 }).collect();
+    GrayImage::from_raw(mask.width as u32, mask.height as u32, data).expect("one byte per mask pixel")
 }
 
 /// The frame with safe pixels tinted green and unsafe ones red, translucent.
+///
+/// A mask of another size than the frame tints nothing beyond the pixels they share.
 pub fn safety_overlay(frame: &RgbImage, unsafe_mask: &Mask) -> RgbImage {
-    let _ = (frame, unsafe_mask);
-    todo!("pipeline helper")
+    let mut out = frame.clone();
+    let (w, h) = (frame.width() as usize, frame.height() as usize);
+    if (unsafe_mask.width, unsafe_mask.height) != (w, h) {
+        return out;
+    }
+    let keep = 256 - TINT_WEIGHT;
+    let blend = |c: u8, t: u8| ((c as u16 * keep + t as u16 * TINT_WEIGHT) >> 8) as u8;
+    for (px, &m) in out.as_mut().chunks_exact_mut(3).zip(&unsafe_mask.data) {
+        let tint = if m != 0 { UNSAFE_COLOUR } else { SAFE_COLOUR };
+        px[0] = blend(px[0], tint[0]);
+        px[1] = blend(px[1], tint[1]);
+        px[2] = blend(px[2], tint[2]);
+    }
+    out
+}
+
+/// Paints the ring of pixels at distance `(r - thickness, r]` from `(cx, cy)`.
+fn draw_ring(img: &mut RgbImage, cx: f64, cy: f64, r: f64, thickness: f64, colour: Rgb<u8>) {
+    let (w, h) = (img.width() as i64, img.height() as i64);
+    let outer = r * r;
+    let inner_r = (r - thickness).max(0.0);
+    let inner = inner_r * inner_r;
+    let y0 = ((cy - r).floor() as i64).max(0);
+    let y1 = ((cy + r).ceil() as i64).min(h - 1);
+    let x0 = ((cx - r).floor() as i64).max(0);
+    let x1 = ((cx + r).ceil() as i64).min(w - 1);
+    for y in y0..=y1 {
+        let dy = y as f64 - cy;
+        for x in x0..=x1 {
+            let dx = x as f64 - cx;
+            let d = dx * dx + dy * dy;
+            if d <= outer && d > inner {
+                img.put_pixel(x as u32, y as u32, colour);
+            }
+        }
+    }
+}
+
+/// The outline thickness for a picture: about 1/360 of its shorter side, at least 2 px.
+fn line_width(img: &RgbImage) -> f64 {
+    ((img.width().min(img.height()) / 360) as f64).max(2.0)
 }
 
 /// The overlay with every candidate circle drawn and numbered by its index.
 pub fn candidates_overlay(overlay: &RgbImage, candidates: &[Candidate]) -> RgbImage {
-    let _ = (overlay, candidates);
-    todo!("pipeline helper")
+    let mut out = overlay.clone();
+    let (thickness, scale) = (line_width(&out), label_scale(out.width(), out.height()));
+    for c in candidates {
+        draw_ring(&mut out, c.cx, c.cy, c.r, thickness, CANDIDATE_COLOUR);
+    }
+    for c in candidates {
+        draw_label(&mut out, &c.index.to_string(), c.cx, c.cy, scale, CANDIDATE_COLOUR);
+    }
+    out
+}
+
+/// The colour of rank `rank` (1 = best) in the ranked overlay.
+pub fn rank_colour(rank: usize) -> Rgb<u8> {
+    Rgb(RANK_COLOURS[rank.saturating_sub(1) % RANK_COLOURS.len()])
 }
 
 /// The overlay with the ranked zones in distinct colours, labelled 1..n.
 pub fn ranked_overlay(overlay: &RgbImage, zones: &[RankedZone]) -> RgbImage {
-    let _ = (overlay, zones);
-    todo!("pipeline helper")
+    let mut out = overlay.clone();
+    let (thickness, scale) = (2.0 * line_width(&out), label_scale(out.width(), out.height()) + 1);
+    // Worst first, so the best zone's outline is on top where circles touch.
+    for z in zones.iter().rev() {
+        draw_ring(&mut out, z.cx, z.cy, z.r, thickness, rank_colour(z.rank));
+    }
+    for z in zones.iter().rev() {
+        draw_label(&mut out, &z.rank.to_string(), z.cx, z.cy, scale, rank_colour(z.rank));
+    }
+    out
 }
 
-/// PNG bytes of an 8-bit gray or RGB picture.
+/// PNG bytes of an 8-bit gray or RGB picture, with fast compression.
+///
+/// Encoding into memory cannot fail for a picture with pixels; a picture
+/// without any (0 wide or high, which no PNG can hold) gives an empty `Vec`.
 pub fn encode_png<P, C>(picture: &image::ImageBuffer<P, C>) -> Vec<u8>
 where
     P: image::PixelWithColorType,
     [P::Subpixel]: image::EncodableLayout,
     C: std::ops::Deref<Target = [P::Subpixel]>,
 {
-    let _ = picture;
-    todo!("pipeline helper")
+    use image::EncodableLayout;
+    let mut bytes = Vec::new();
+    let encoder = PngEncoder::new_with_quality(&mut bytes, CompressionType::Fast, FilterType::Adaptive);
+    let (w, h) = picture.dimensions();
+    let raw: &[P::Subpixel] = picture.as_raw();
+    match encoder.write_image(raw.as_bytes(), w, h, P::COLOR_TYPE) {
+        Ok(()) => bytes,
+        Err(_) => Vec::new(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::pipeline::ranking::ZoneSource;
+
+    #[test]
+    fn mask_pictures_are_255_where_set() {
+        let img = mask_image(&Mask::from_vec(3, 1, vec![0, 1, 0]));
+        assert_eq!(img.as_raw(), &vec![0, 255, 0]);
+    }
+
+    #[test]
+    fn overlay_tints_safe_green_and_unsafe_red() {
+        let frame = RgbImage::from_pixel(2, 1, Rgb([100, 100, 100]));
+        let out = safety_overlay(&frame, &Mask::from_vec(2, 1, vec![0, 1]));
+        let (safe, unsafe_px) = (out.get_pixel(0, 0), out.get_pixel(1, 0));
+        assert!(safe[1] > safe[0] && safe[1] > safe[2], "{safe:?}");
+        assert!(
+            unsafe_px[0] > unsafe_px[1] && unsafe_px[0] > unsafe_px[2],
+            "{unsafe_px:?}"
+        );
+        // Translucent: the frame still shows through.
+        assert!(safe[0] > 0 && unsafe_px[1] > 0);
+    }
+
+    fn candidate(index: usize, cx: f64, cy: f64) -> Candidate {
+        Candidate {
+            index,
+            cx,
+            cy,
+            r: 100.0,
+            safe_ratio: 1.0,
+            area_px: 31417,
+        }
+    }
+
+    #[test]
+    fn candidate_circles_are_outlined_and_labelled() {
+        let base = RgbImage::from_pixel(1280, 720, Rgb([0, 90, 0]));
+        let out = candidates_overlay(&base, &[candidate(12, 300.0, 300.0)]);
+        // The outline passes through (300, 201) and (399, 300).
+        assert_eq!(*out.get_pixel(300, 201), CANDIDATE_COLOUR);
+        assert_eq!(*out.get_pixel(399, 300), CANDIDATE_COLOUR);
+        // Inside, away from the label, the overlay is unchanged.
+        assert_eq!(*out.get_pixel(250, 250), Rgb([0, 90, 0]));
+        // The label's dark box sits on the centre.
+        assert_eq!(*out.get_pixel(300, 300 - 10), Rgb([20, 20, 20]));
+    }
+
+    #[test]
+    fn ranked_zones_get_distinct_colours() {
+        let base = RgbImage::from_pixel(1280, 720, Rgb([0, 0, 0]));
+        let zones: Vec<RankedZone> = [(1, 100.0), (2, 300.0), (3, 500.0)]
+            .iter()
+            .map(|&(rank, cx)| RankedZone {
+                rank,
+                index: rank,
+                cx,
+                cy: 100.0,
+                r: 100.0,
+                safe_ratio: 1.0,
+                reason: String::new(),
+                source: ZoneSource::Heuristic,
+            })
+            .collect();
+        let out = ranked_overlay(&base, &zones);
+        let colours: Vec<Rgb<u8>> = zones.iter().map(|z| *out.get_pixel(z.cx as u32, 1)).collect();
+        assert_eq!(colours, vec![rank_colour(1), rank_colour(2), rank_colour(3)]);
+        assert!(colours[0] != colours[1] && colours[1] != colours[2] && colours[0] != colours[2]);
+    }
+
+    #[test]
+    fn png_encoding_round_trips() {
+        let img = mask_image(&Mask::from_vec(3, 2, vec![0, 1, 0, 1, 1, 0]));
+        let bytes = encode_png(&img);
+        let back = image::load_from_memory(&bytes).unwrap().into_luma8();
+        assert_eq!(back, img);
+        let rgb = RgbImage::from_pixel(5, 3, Rgb([1, 2, 3]));
+        assert_eq!(image::load_from_memory(&encode_png(&rgb)).unwrap().into_rgb8(), rgb);
+        assert!(encode_png(&RgbImage::new(0, 0)).is_empty());
+    }
 }
