@@ -39,7 +39,11 @@ fn write_batch(dir: &Path, frames: usize) -> (Vec<PathBuf>, Vec<PathBuf>) {
 }
 
 fn seesay(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_seesay")).args(args).env_remove("SEESAY_DEPTH_MODEL").output().unwrap()
+    Command::new(env!("CARGO_BIN_EXE_seesay"))
+        .args(args)
+        .env_remove("SEESAY_DEPTH_MODEL")
+        .output()
+        .unwrap()
 }
 
 fn run_args<'a>(frames: &'a [PathBuf], depth: &'a [PathBuf], out: &'a Path) -> Vec<String> {
@@ -79,12 +83,25 @@ fn a_five_frame_batch_gives_a_result_and_every_picture() {
         assert!(zone["safe_ratio"].as_f64().unwrap() >= 0.95);
         // The deck's edge is unsafe: no zone may sit on it.
         let (cx, cy) = (zone["cx"].as_f64().unwrap(), zone["cy"].as_f64().unwrap());
-        assert!(!(cx - 30.0 < 100.0 && cy - 30.0 < 80.0 && cx + 30.0 > 100.0), "zone on the deck edge: {zone}");
+        assert!(
+            !(cx - 30.0 < 100.0 && cy - 30.0 < 80.0 && cx + 30.0 > 100.0),
+            "zone on the deck edge: {zone}"
+        );
     }
-    for stage in ["decode", "depth", "gradient", "fuse", "zones", "rank", "render", "total"] {
+    for stage in [
+        "decode", "depth", "gradient", "fuse", "zones", "rank", "render", "total",
+    ] {
         assert!(result["timings_ms"][stage].as_f64().is_some(), "no timing for {stage}");
     }
-    for name in ["safety_map", "depth", "gradient_mask", "overlay_initial", "overlay", "candidates_overlay", "ranked_overlay"] {
+    for name in [
+        "safety_map",
+        "depth",
+        "gradient_mask",
+        "overlay_initial",
+        "overlay",
+        "candidates_overlay",
+        "ranked_overlay",
+    ] {
         let picture = image::open(out.join(format!("{name}.png"))).unwrap_or_else(|e| panic!("{name}: {e}"));
         assert_eq!((picture.width(), picture.height()), (W, H), "{name}");
     }

@@ -1,0 +1,76 @@
+//! A whole offline run of a 5-frame batch, as `seesay run` does it: PNG
+//! decoding of frames and 16-bit depth maps, every stage of the `gradient`
+//! method, and the pictures encoded as PNG: `cargo bench --bench run`.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use bytes::Bytes;
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
+use image::{ImageBuffer, Luma, Rgb, RgbImage};
+use seesay::backends::Backends;
+use seesay::pipeline::decode::{decode_batch, DecodeLimits, EncodedBatch};
+use seesay::pipeline::options::RunOptions;
+use seesay::pipeline::render::encode_png;
+use seesay::runner::{CpuPool, NoEvents, Runner};
+
+/// Five frames of a yard with a raised deck and a ball, and their 16-bit depth maps.
+fn batch(w: u32, h: u32) -> EncodedBatch {
+    let mut frames = Vec::new();
+    let mut depth = Vec::new();
+    for t in 0..5u32 {
+        let frame = RgbImage::from_fn(w, h, |x, y| Rgb([(40 + (x * 7 + y * 3 + t) % 30) as u8, 140, 50]));
+        let depth_map: ImageBuffer<Luma<u16>, Vec<u16>> = ImageBuffer::from_fn(w, h, |x, y| {
+            let ground = 20_000 + (y * 4000 / h) as u16;
+            let deck = x < w / 4 && y < h / 3;
+            let ball = (x as i64 - (w / 2 + t * 10) as i64).pow(2) + (y as i64 - (h / 2) as i64).pow(2) < 400;
+            Luma([ground + if deck { 6000 } else { 0 } + if ball { 3000 } else { 0 }])
+        });
+        frames.push(Bytes::from(encode_png(&frame)));
+        depth.push(Bytes::from(encode_png(&depth_map)));
+    }
+    EncodedBatch {
+        frames,
+        depth,
+        hazard_mask: None,
+    }
+}
+
+fn whole_run(c: &mut Criterion) {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .unwrap();
+    let runner = Runner {
+        backends: Backends::default(),
+        cpu: CpuPool::new(1),
+        pad_prompt: "landing pad with H".into(),
+    };
+    let options = RunOptions::default();
+    let mut group = c.benchmark_group("seesay_run_5_frames");
+    group.sample_size(10);
+    for (w, h) in [(1280, 720), (1920, 1080)] {
+        let input = batch(w, h);
+        group.bench_with_input(BenchmarkId::from_parameter(format!("{w}x{h}")), &input, |b, input| {
+            b.iter(|| {
+                rt.block_on(async {
+                    let started = Instant::now();
+                    let decoded = decode_batch(input, DecodeLimits::default()).unwrap();
+                    let decode_ms = started.elapsed().as_secs_f64() * 1000.0;
+                    runner
+                        .execute(Arc::new(decoded), decode_ms, &options, &NoEvents)
+                        .await
+                        .unwrap()
+                        .result
+                        .zones
+                        .len()
+                })
+            })
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, whole_run);
+criterion_main!(benches);
