@@ -2,6 +2,8 @@
 //! detection and the VLM agents. Each is optional; the runner falls back
 //! when one is absent or fails.
 
+pub mod rle;
+
 use std::sync::Arc;
 
 use async_trait::async_trait;
