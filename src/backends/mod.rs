@@ -2,6 +2,9 @@
 //! detection and the VLM agents. Each is optional; the runner falls back
 //! when one is absent or fails.
 
+pub mod images;
+pub mod openai;
+pub mod retry;
 pub mod rle;
 
 use std::sync::Arc;
