@@ -2,6 +2,8 @@
 //! detection and the VLM agents. Each is optional; the runner falls back
 //! when one is absent or fails.
 
+pub mod detections;
+pub mod dinox;
 pub mod images;
 pub mod openai;
 pub mod retry;
@@ -57,6 +59,37 @@ pub trait Detector: Send + Sync {
     fn describe(&self) -> String;
     /// Objects in `frame` matching any of `prompts`, in pixels of `frame`.
     async fn detect(&self, frame: Arc<RgbImage>, prompts: &[String]) -> Result<Vec<Detection>, BackendError>;
+    /// [`Detector::detect`] with the problems that did not fail the pass (a mask
+    /// that did not decode, retries), for the run's `warnings`. The clients of
+    /// this crate implement this one; `detect` logs the warnings and drops them.
+    async fn detect_reporting(
+        &self,
+        frame: Arc<RgbImage>,
+        prompts: &[String],
+    ) -> Result<DetectionReport, BackendError> {
+        Ok(DetectionReport {
+            detections: self.detect(frame, prompts).await?,
+            warnings: Vec::new(),
+        })
+    }
+}
+
+/// One detection pass and the problems in it that did not fail it.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct DetectionReport {
+    pub detections: Vec<Detection>,
+    /// Human-readable, without secrets (e.g. "DINO-X: the mask of \"car\" did not decode; its box is used").
+    pub warnings: Vec<String>,
+}
+
+impl DetectionReport {
+    /// The detections, after logging the warnings.
+    pub fn into_logged(self, service: &str) -> Vec<Detection> {
+        for warning in &self.warnings {
+            tracing::warn!(service, "{warning}");
+        }
+        self.detections
+    }
 }
 
 /// What VLM agent 1 sees (METHOD.md, step 5).
