@@ -8,6 +8,7 @@ pub mod images;
 pub mod openai;
 pub mod retry;
 pub mod rle;
+pub mod roboflow;
 
 use std::sync::Arc;
 
