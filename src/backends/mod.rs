@@ -5,6 +5,7 @@
 pub mod detections;
 pub mod dinox;
 pub mod images;
+pub mod onnx_depth;
 pub mod openai;
 pub mod retry;
 pub mod rle;
