@@ -169,3 +169,30 @@ fn a_file_that_is_not_a_shared_library_is_refused() {
         "{err}"
     );
 }
+
+#[test]
+fn build_loads_the_depth_model_the_flags_name() {
+    use clap::Parser;
+    #[derive(Parser)]
+    struct Flags {
+        #[command(flatten)]
+        backends: seesay::config::BackendArgs,
+    }
+    let Some(lib) = library() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let model = write_model(dir.path(), "mean.onnx", &onnx::mean_depth_model());
+    let flags = Flags::try_parse_from([
+        "seesay",
+        "--depth-model",
+        model.to_str().unwrap(),
+        "--ort-lib",
+        lib.to_str().unwrap(),
+        "--depth-input",
+        "56",
+    ])
+    .unwrap();
+    let backends = seesay::backends::build(&flags.backends).unwrap();
+    let plane = backends.depth.unwrap().estimate(&RgbImage::new(20, 10)).unwrap();
+    assert_eq!((plane.width, plane.height), (20, 10));
+    assert!(onnx_depth::loaded_runtime().is_some_and(|rt| rt.version.starts_with("1.31.")));
+}

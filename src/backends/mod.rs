@@ -172,8 +172,92 @@ pub struct Backends {
 }
 
 /// Builds the backends the flags ask for. A backend that was asked for and
-/// cannot be set up (missing model, wrong ONNX Runtime) is an error.
+/// cannot be set up (missing model, wrong ONNX Runtime, missing token, a URL
+/// that is not one) is an error naming what is wrong. Without a depth model,
+/// ONNX Runtime is never loaded.
 pub fn build(args: &crate::config::BackendArgs) -> Result<Backends, BackendError> {
-    let _ = args;
-    Ok(Backends::default())
+    use crate::config::{DetectorKind, VlmKind};
+
+    let depth: Option<Arc<dyn DepthEstimator>> = match &args.depth_model {
+        None => None,
+        Some(model_path) => Some(Arc::new(onnx_depth::OnnxDepth::load(&onnx_depth::OnnxDepthConfig {
+            model_path: model_path.clone(),
+            library: args.ort_lib.clone(),
+            input_short_side: args.depth_input,
+            threads: args.depth_threads,
+        })?)),
+    };
+
+    if args.detector != DetectorKind::None && !(0.0..=1.0).contains(&args.detector_threshold) {
+        return Err(BackendError::Unavailable(format!(
+            "--detector-threshold {} is not between 0 and 1",
+            args.detector_threshold
+        )));
+    }
+    let detector_url = args.detector_url.as_deref().map(str::trim).filter(|u| !u.is_empty());
+    if let Some(url) = detector_url {
+        check_url("--detector-url", url)?;
+    }
+    let detector: Option<Arc<dyn Detector>> = match args.detector {
+        DetectorKind::None => None,
+        DetectorKind::Dinox => {
+            let token = secret(&args.dinox_api_token).ok_or_else(|| {
+                BackendError::Unavailable("--detector dinox needs an API token: set DINOX_API_TOKEN".into())
+            })?;
+            let config = dinox::DinoxConfig::new(detector_url, token, args.detector_threshold, args.detector_timeout);
+            Some(Arc::new(dinox::DinoxDetector::new(config)?))
+        }
+        DetectorKind::RoboflowSam3 | DetectorKind::RoboflowGdino => {
+            let model = if args.detector == DetectorKind::RoboflowSam3 {
+                roboflow::RoboflowModel::Sam3
+            } else {
+                roboflow::RoboflowModel::GroundingDino
+            };
+            let mut config =
+                roboflow::RoboflowConfig::new(model, detector_url, args.detector_threshold, args.detector_timeout);
+            config.api_key = secret(&args.roboflow_api_key).map(str::to_string);
+            Some(Arc::new(roboflow::RoboflowDetector::new(config)?))
+        }
+    };
+
+    let vlm: Option<Arc<dyn Vlm>> = match args.vlm {
+        VlmKind::None => None,
+        VlmKind::Openai => {
+            let config = openai::OpenAiConfig::from_args(args);
+            let url = check_url("--vlm-url", &config.base_url)?;
+            if config.api_key.is_none() && url.host_str() == Some("api.openai.com") {
+                return Err(BackendError::Unavailable(
+                    "--vlm openai at api.openai.com needs a key: set OPENAI_API_KEY".into(),
+                ));
+            }
+            if let Some(effort) = &config.reasoning_effort {
+                if !["minimal", "low", "medium", "high"].contains(&effort.as_str()) {
+                    return Err(BackendError::Unavailable(format!(
+                        "--vlm-reasoning-effort {effort:?} is not one of minimal, low, medium, high"
+                    )));
+                }
+            }
+            if config.max_tokens == 0 {
+                return Err(BackendError::Unavailable("--vlm-max-tokens must be at least 1".into()));
+            }
+            Some(Arc::new(openai::OpenAiVlm::new(config)?))
+        }
+    };
+
+    Ok(Backends { depth, detector, vlm })
+}
+
+/// A secret that is set and not blank.
+fn secret(value: &Option<String>) -> Option<&str> {
+    value.as_deref().map(str::trim).filter(|v| !v.is_empty())
+}
+
+/// An http(s) URL, or an error naming the flag.
+fn check_url(flag: &str, url: &str) -> Result<reqwest::Url, BackendError> {
+    match reqwest::Url::parse(url) {
+        Ok(parsed) if matches!(parsed.scheme(), "http" | "https") && parsed.host_str().is_some() => Ok(parsed),
+        _ => Err(BackendError::Unavailable(format!(
+            "{flag} {url:?} is not an http(s) URL"
+        ))),
+    }
 }

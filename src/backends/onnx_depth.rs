@@ -113,6 +113,11 @@ pub fn library_version(path: &Path) -> Result<String, BackendError> {
     Ok(version)
 }
 
+/// The runtime this process loaded, if any (readiness; `None` until a depth model is loaded).
+pub fn loaded_runtime() -> Option<&'static Runtime> {
+    RUNTIME.get()
+}
+
 /// Loads ONNX Runtime once per process; later calls get the same runtime.
 pub fn runtime(flag: Option<&Path>) -> Result<&'static Runtime, BackendError> {
     let _guard = RUNTIME_INIT.lock().unwrap_or_else(|p| p.into_inner());
