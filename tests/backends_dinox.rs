@@ -353,3 +353,21 @@ async fn a_missing_token_is_refused_at_construction() {
         "{err}"
     );
 }
+
+#[tokio::test]
+async fn too_many_requests_on_create_waits_for_retry_after() {
+    let create = vec![Reply::too_many_requests("0.3"), dinox::task_created()];
+    let server = dinox::server(create, vec![dinox::success(vec![])]).await;
+    DinoxDetector::new(config(&server))
+        .unwrap()
+        .detect(Arc::new(support::frame(16, 12)), &prompts())
+        .await
+        .unwrap();
+    let creates = server.requests_to(dinox::CREATE_PATH);
+    assert_eq!(creates.len(), 2);
+    let gap = creates[1].at.duration_since(creates[0].at);
+    assert!(
+        gap >= Duration::from_millis(150),
+        "waited {gap:?} despite Retry-After: 0.3 (capped at 0.2 s here)"
+    );
+}
