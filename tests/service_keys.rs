@@ -58,3 +58,23 @@ async fn websocket_clients_may_pass_the_key_as_access_token() {
     assert_eq!(response.status(), 101);
     drop(socket);
 }
+
+#[tokio::test]
+async fn cors_is_closed_unless_origins_are_configured() {
+    let preflight = |server: &Server| {
+        client()
+            .request(reqwest::Method::OPTIONS, server.url("/v1/runs"))
+            .header("origin", "https://dashboard.example")
+            .header("access-control-request-method", "POST")
+            .send()
+    };
+    let closed = Server::start(&[], &[]);
+    let response = preflight(&closed).await.unwrap();
+    assert!(response.headers().get("access-control-allow-origin").is_none());
+    let open = Server::start(&["--cors-origins", "https://dashboard.example"], &[]);
+    let response = preflight(&open).await.unwrap();
+    assert_eq!(
+        response.headers()["access-control-allow-origin"],
+        "https://dashboard.example"
+    );
+}

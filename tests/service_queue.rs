@@ -39,7 +39,9 @@ async fn post_many(server: &Server, count: usize) -> Vec<String> {
 async fn unfinished(server: &Server) -> usize {
     let (_, list) = get_json(server, "/v1/runs?limit=500").await;
     let runs = list["runs"].as_array().unwrap();
-    runs.iter().filter(|r| matches!(r["status"].as_str(), Some("queued" | "running"))).count()
+    runs.iter()
+        .filter(|r| matches!(r["status"].as_str(), Some("queued" | "running")))
+        .count()
 }
 
 async fn assert_all_succeed(server: &Server, ids: &[String]) {
@@ -61,7 +63,10 @@ async fn runs_accepted_before_a_sigkill_finish_after_the_restart() {
     let args = ["--workers", "1"];
     let mut server = Server::start_in(data.path(), &args, &[]);
     let ids = post_many(&server, 6).await;
-    assert!(unfinished(&server).await > 0, "some runs are still under way at the kill");
+    assert!(
+        unfinished(&server).await > 0,
+        "some runs are still under way at the kill"
+    );
     server.kill();
     let server = Server::start_in(data.path(), &args, &[]);
     assert_all_succeed(&server, &ids).await;
@@ -76,7 +81,10 @@ async fn sigterm_lets_the_service_stop_cleanly_and_queued_runs_resume() {
     let args = ["--workers", "1", "--shutdown-grace", "200ms"];
     let mut server = Server::start_in(data.path(), &args, &[]);
     let ids = post_many(&server, 5).await;
-    assert!(unfinished(&server).await > 0, "some runs are still under way at the signal");
+    assert!(
+        unfinished(&server).await > 0,
+        "some runs are still under way at the signal"
+    );
     assert!(server.terminate(), "exit status 0 after SIGTERM");
     let server = Server::start_in(data.path(), &args, &[]);
     assert_all_succeed(&server, &ids).await;

@@ -294,3 +294,17 @@ async fn wait_out_of_range_is_400() {
         post_batch(&server, "?wait=121", &batch_parts(1, 64, 48, &gradient_options()), None).await;
     assert_problem(status, &headers, &body, 400);
 }
+
+#[tokio::test]
+async fn retention_deletes_finished_runs_past_their_age() {
+    let server = Server::start(&["--retention", "1s"], &[]);
+    let (status, _, run) = post_batch(&server, "?wait=60", &batch_parts(1, 64, 48, &gradient_options()), None).await;
+    assert_eq!(status, 200, "{run}");
+    let id = run["id"].as_str().unwrap();
+    let deadline = std::time::Instant::now() + Duration::from_secs(20);
+    while get_json(&server, &format!("/v1/runs/{id}")).await.0 != 404 {
+        assert!(std::time::Instant::now() < deadline, "run {id} outlived its retention");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    assert!(!server.data_dir.join("runs").join(id).exists());
+}

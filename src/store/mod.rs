@@ -285,13 +285,14 @@ impl Store {
 
     /// Deletes a run and everything stored for it; false when there was none.
     pub async fn delete_run(&self, id: Uuid) -> Result<bool, StoreError> {
+        // Pictures first: once the run answers 404, nothing of it is left.
+        self.remove_pictures(id).await?;
         let deleted = sqlx::query("DELETE FROM runs WHERE id = ?")
             .bind(id.to_string())
             .execute(&self.pool)
             .await?
             .rows_affected()
             > 0;
-        self.remove_pictures(id).await?;
         Ok(deleted)
     }
 
