@@ -83,7 +83,7 @@ fn every_route_has_a_tagged_example() {
 
 #[tokio::test]
 async fn the_curl_examples_work_against_a_real_server() {
-    for tool in ["curl", "jq", "base64", "bash"] {
+    for tool in ["curl", "base64", "bash"] {
         let found = Command::new("sh")
             .args(["-c", &format!("command -v {tool}")])
             .output()
