@@ -183,6 +183,7 @@ async fn admit(state: &AppState, id: Uuid, batch: EncodedBatch, options: RunOpti
         width: decoded.width() as u32,
         height: decoded.height() as u32,
     };
+    let storing = Instant::now();
     let run = state
         .store
         .insert_run(NewRun {
@@ -192,7 +193,9 @@ async fn admit(state: &AppState, id: Uuid, batch: EncodedBatch, options: RunOpti
             batch: &batch,
         })
         .await?;
-    tracing::info!(run_id = %id, frames = frames.count, width = frames.width, height = frames.height, "run accepted");
+    let store_ms = storing.elapsed().as_secs_f64() * 1000.0;
+    tracing::info!(run_id = %id, frames = frames.count, width = frames.width, height = frames.height,
+        decode_ms, store_ms, "run accepted");
     state.pool.enqueue(Job {
         id,
         options,
