@@ -2,8 +2,9 @@
 //!
 //! Layout of `--data-dir`:
 //! - `seesay.db` (WAL mode, `synchronous = FULL`: a run answered 202 survives
-//!   a power cut, not only a crash of the process; the cost is one fsync per commit),
-//!   holding the runs, their labels, their events and the encoded input images
+//!   a power cut, not only a crash of the process; measured with `seesay-load`,
+//!   NORMAL saved nothing: the time goes into writing the BLOBs, which 64 KiB pages
+//!   halve), holding the runs, their labels, their events and the encoded input images
 //!   as BLOBs, committed in the same transaction as the run itself.
 //! - `runs/<id>/<artifact>.png`: the pictures of a finished run, each written
 //!   to a temporary file, synced and renamed into place before the run's row
