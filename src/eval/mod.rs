@@ -1,4 +1,12 @@
 //! Metrics, the dataset evaluator and the synthetic scene generator.
+//!
+//! - [`metrics`]: the paper's safety-map and drop-zone metrics, pure.
+//! - [`dataset`]: the labelled layout on disk, checked before any work.
+//! - [`synth`]: a seeded generator of labelled yards in that layout.
+
+pub mod dataset;
+pub mod metrics;
+pub mod synth;
 
 use crate::config::{DemoArgs, EvalArgs, SynthArgs};
 
@@ -8,10 +16,18 @@ pub async fn eval_command(args: EvalArgs) -> anyhow::Result<()> {
     anyhow::bail!("eval is not built yet")
 }
 
-/// `seesay synth`.
+/// `seesay synth`: writes `--scenes` labelled batches into `--out`.
 pub fn synth_command(args: SynthArgs) -> anyhow::Result<()> {
-    let _ = args;
-    anyhow::bail!("synth is not built yet")
+    let dirs = synth::write_dataset(&args.out, args.scenes, args.seed, args.size, args.frames)?;
+    println!(
+        "wrote {} batches of {} frames at {}x{} to {}",
+        dirs.len(),
+        args.frames,
+        args.size.0,
+        args.size.1,
+        args.out.display()
+    );
+    Ok(())
 }
 
 /// `seesay demo`.
