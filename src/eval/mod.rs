@@ -2,18 +2,24 @@
 //!
 //! - [`metrics`]: the paper's safety-map and drop-zone metrics, pure.
 //! - [`dataset`]: the labelled layout on disk, checked before any work.
+//! - [`evaluate`]: every batch through the runner per method, scored.
+//! - [`report`]: `metrics.json` and `report.md`; [`plot`]: the curve pictures.
 //! - [`synth`]: a seeded generator of labelled yards in that layout.
+//! - [`demo`]: one synthetic batch run and explained.
 
 pub mod dataset;
+pub mod demo;
+pub mod evaluate;
 pub mod metrics;
+pub mod plot;
+pub mod report;
 pub mod synth;
 
 use crate::config::{DemoArgs, EvalArgs, SynthArgs};
 
-/// `seesay eval`.
+/// `seesay eval`: see [`evaluate`] for the conventions.
 pub async fn eval_command(args: EvalArgs) -> anyhow::Result<()> {
-    let _ = args;
-    anyhow::bail!("eval is not built yet")
+    evaluate::run(args).await
 }
 
 /// `seesay synth`: writes `--scenes` labelled batches into `--out`.
@@ -30,8 +36,7 @@ pub fn synth_command(args: SynthArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// `seesay demo`.
+/// `seesay demo`: one synthetic batch, run and explained.
 pub async fn demo_command(args: DemoArgs) -> anyhow::Result<()> {
-    let _ = args;
-    anyhow::bail!("demo is not built yet")
+    demo::run(args).await
 }

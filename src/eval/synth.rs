@@ -4,7 +4,7 @@
 //! # The scene
 //!
 //! A back yard seen obliquely by a hovering drone. The camera is a pinhole
-//! (focal length 0.9·W pixels) at height `h` ∈ [3, 5] m, pitched down by
+//! (focal length 0.55·W pixels, a wide drone camera) at height `h` ∈ [3, 5] m, pitched down by
 //! θ ∈ [55°, 70°] from the horizon. A horizontal surface at height `z` then
 //! has inverse depth `(sin θ + (y − H/2)/f · cos θ) / (h − z)` at image row
 //! `y`: the ground is a plane whose inverse depth grows towards the bottom of
@@ -287,7 +287,7 @@ fn layout_scene(width: usize, height: usize, scene_seed: u64) -> Layout {
     let camera = Camera {
         width,
         height,
-        focal: 0.9 * width as f64,
+        focal: 0.55 * width as f64,
         height_m: rng.range(3.0, 5.0),
         sin_pitch: pitch.sin(),
         cos_pitch: pitch.cos(),
@@ -349,7 +349,8 @@ fn layout_scene(width: usize, height: usize, scene_seed: u64) -> Layout {
             let cy = rng.range(h * 0.15, h * 0.95);
             let ppm = camera.px_per_m(cy);
             let (fw, fh) = (size_m.0 * ppm, size_m.1 * ppm * camera.sin_pitch);
-            let cx = rng.range(fw / 2.0, (w - fw / 2.0).max(fw / 2.0 + 1.0));
+            // Large objects may reach past the frame's edge, as in real footage.
+            let cx = rng.range(fw.min(w) * 0.3, w - fw.min(w) * 0.3);
             let lift = z * ppm * camera.cos_pitch;
             let footprint = Rect {
                 x0: cx - fw / 2.0,
@@ -361,7 +362,7 @@ fn layout_scene(width: usize, height: usize, scene_seed: u64) -> Layout {
                 y0: footprint.y0 - lift,
                 ..footprint
             };
-            if seen.y0 >= 0.0 && seen.x1 <= w && seen.y1 <= h && !taken.iter().any(|t| t.overlaps(&seen, 0.2 * ppm)) {
+            if seen.y0 >= -0.3 * (seen.y1 - seen.y0) && seen.y1 <= h && !taken.iter().any(|t| t.overlaps(&seen, 0.2 * ppm)) {
                 taken.push(seen);
                 return Some(footprint);
             }

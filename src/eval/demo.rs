@@ -1,0 +1,108 @@
+//! `seesay demo`: one synthetic batch, run with whatever backends are
+//! configured, and what came out, in words.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::Context;
+
+use super::dataset;
+use super::synth;
+use crate::config::DemoArgs;
+use crate::pipeline::decode::{decode_batch, DecodeLimits};
+use crate::pipeline::options::RunOptions;
+use crate::runner::{CpuPool, NoEvents, Runner};
+
+/// The demo's frame size: small enough to run in a second, large enough for r = 100 circles.
+pub const DEMO_SIZE: (u32, u32) = (960, 540);
+
+/// Makes the batch, runs it, writes the pictures and prints the verdict and zones.
+pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
+    let (root, _keep) = match &args.out {
+        Some(dir) => (dir.clone(), None),
+        None => {
+            let tmp = tempfile::Builder::new()
+                .prefix("seesay-demo-")
+                .tempdir()
+                .context("cannot make a temporary folder")?;
+            // Kept on disk after the process ends, so the pictures can be looked at.
+            let path = tmp.keep();
+            (path, Some(()))
+        }
+    };
+    let batch_dir = root.join("batch");
+    let seed = args.seed;
+    let generated = synth::generate_batch(seed, 0, DEMO_SIZE.0 as usize, DEMO_SIZE.1 as usize, 5);
+    synth::write_batch(&generated, &batch_dir)?;
+    println!("scene (seed {seed}): {}", generated.scene.description);
+    println!("batch written to {}", batch_dir.display());
+
+    let files = dataset::check_batch("batch", &batch_dir)?;
+    let started = Instant::now();
+    let batch = decode_batch(&files.encoded()?, DecodeLimits::default()).context("the demo batch cannot be decoded")?;
+    let decode_ms = started.elapsed().as_secs_f64() * 1000.0;
+    let backends = crate::backends::build(&args.backends).context("cannot set up the backends")?;
+    let runner = Runner {
+        backends,
+        cpu: CpuPool::per_core(),
+        pad_prompt: args.backends.pad_prompt.clone(),
+    };
+    let options = RunOptions {
+        pad_bbox: files.scene.pad_bbox,
+        ..RunOptions::default()
+    };
+    let output = runner
+        .execute(Arc::new(batch), decode_ms, &options, &NoEvents)
+        .await
+        .map_err(|e| anyhow::anyhow!("the demo run failed: {e}"))?;
+    let result = &output.result;
+
+    let pictures: PathBuf = root.join("pictures");
+    std::fs::create_dir_all(&pictures).with_context(|| format!("cannot create {}", pictures.display()))?;
+    std::fs::write(pictures.join("result.json"), serde_json::to_string_pretty(result)? + "\n")?;
+    let mut written = Vec::new();
+    for a in &output.artifacts {
+        let path = pictures.join(format!("{}.png", a.name));
+        std::fs::write(&path, &a.png).with_context(|| format!("cannot write {}", path.display()))?;
+        written.push(path);
+    }
+
+    println!("method: {}", result.method);
+    let verdict = match result.pad.safe {
+        Some(true) => "safe",
+        Some(false) => "unsafe",
+        None => "cannot be judged",
+    };
+    let truth = if generated.scene.pad_safe { "safe" } else { "unsafe" };
+    println!(
+        "pad: {verdict} (decided by {:?}; the scene's truth: {truth})",
+        result.pad.source
+    );
+    println!("unsafe share of the decision frame: {:.1} %", 100.0 * result.unsafe_fraction);
+    if result.zones.is_empty() {
+        println!("zones: no candidate is safe enough (eta {}); nowhere to drop", options.eta);
+    } else {
+        println!("zones (radius {:.0} px):", result.radius_px);
+        for z in &result.zones {
+            println!(
+                "  {}. circle {} at ({:.0}, {:.0}), safe {:.1} %: {}",
+                z.rank,
+                z.index,
+                z.cx,
+                z.cy,
+                100.0 * z.safe_ratio,
+                z.reason
+            );
+        }
+    }
+    for w in &result.warnings {
+        println!("warning: {w}");
+    }
+    println!("pictures:");
+    for p in &written {
+        println!("  {}", p.display());
+    }
+    println!("  {}", pictures.join("result.json").display());
+    Ok(())
+}

@@ -1,0 +1,418 @@
+//! `seesay eval`: every batch of a labelled set through the runner, for each
+//! method, scored with the paper's metrics.
+//!
+//! Conventions beyond METHOD.md:
+//! - Stochastic methods (those calling a detector or a VLM: every method but
+//!   `gradient`) run `--runs` times per batch; `gradient` is deterministic
+//!   and runs once whatever `--runs` says. Per-frame figures are averaged
+//!   over runs first, then over frames.
+//! - The drop-zone circles are the lattice of the decision frame at the
+//!   options' `radius_px` (default 100 px, as METHOD.md), the same for every
+//!   method, whatever radius a run chose for its own candidates.
+//! - `scene.json`'s `pad_bbox` is given to each run as its `pad_bbox`
+//!   option (it overrides one in `--options`). The pad success rate counts a
+//!   null verdict as a failure; batches without `pad_safe` do not count.
+//! - When the configured backends cannot run a method, the runner degrades
+//!   it; the result's `method` says what ran, and the report warns.
+//! - Pictures: `pred/<batch>/` with one method, `pred/<method>/<batch>/` with
+//!   several; from the first run of each batch, with its `result.json`.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::Context;
+use futures_util::stream::{self, StreamExt};
+
+use super::dataset::{self, BatchFiles, Dataset};
+use super::metrics::{safe_labels, SafetyMapMetrics, ZoneMetrics, ETAS};
+use super::plot::{self, CurveKind, Panel};
+use super::report::{self, FrameEval, MethodOutcome, ReportContext};
+use crate::pipeline::candidates::score_lattice;
+use crate::pipeline::decode::{decode_batch, DecodeLimits};
+use crate::pipeline::options::{Method, RunOptions};
+use crate::pipeline::Mask;
+use crate::runner::{NoEvents, Runner};
+
+/// Whether a method's output can change between runs of one batch.
+pub fn is_stochastic(method: Method) -> bool {
+    method != Method::Gradient
+}
+
+/// Parses `--method` names; unknown names list the known ones.
+pub fn parse_methods(names: &[String]) -> anyhow::Result<Vec<Method>> {
+    let mut methods = Vec::new();
+    for name in names {
+        let name = name.trim();
+        let method = Method::parse(name).with_context(|| {
+            let known: Vec<&str> = Method::ALL.iter().map(|m| m.name()).collect();
+            format!("unknown method {name:?}; known: {}", known.join(", "))
+        })?;
+        if !methods.contains(&method) {
+            methods.push(method);
+        }
+    }
+    if methods.is_empty() {
+        anyhow::bail!("--method needs at least one method");
+    }
+    Ok(methods)
+}
+
+/// Reads `--options`: JSON text, or `@file.json`.
+pub fn parse_options(text: Option<&str>) -> anyhow::Result<RunOptions> {
+    let Some(text) = text else {
+        return Ok(RunOptions::default());
+    };
+    let json = match text.strip_prefix('@') {
+        Some(path) => std::fs::read_to_string(path).with_context(|| format!("cannot read --options file {path}"))?,
+        None => text.to_string(),
+    };
+    RunOptions::from_json(&json).context("--options")
+}
+
+/// What to evaluate and where to write it.
+pub struct EvalPlan {
+    pub methods: Vec<Method>,
+    pub runs: u32,
+    pub jobs: usize,
+    pub options: RunOptions,
+    pub out: PathBuf,
+}
+
+impl EvalPlan {
+    fn pred_dir(&self, method: Method, batch: &str) -> PathBuf {
+        if self.methods.len() == 1 {
+            self.out.join("pred").join(batch)
+        } else {
+            self.out.join("pred").join(method.name()).join(batch)
+        }
+    }
+}
+
+async fn blocking<R: Send + 'static>(work: impl FnOnce() -> R + Send + 'static) -> anyhow::Result<R> {
+    tokio::task::spawn_blocking(work)
+        .await
+        .map_err(|e| anyhow::anyhow!("a worker thread failed: {e}"))
+}
+
+/// One batch through one method, `runs` times, scored.
+async fn evaluate_batch(runner: &Runner, plan: &EvalPlan, files: &BatchFiles, method: Method) -> anyhow::Result<FrameEval> {
+    let batch_name = files.name.clone();
+    let loaded = {
+        let files = files.clone();
+        blocking(move || -> anyhow::Result<_> {
+            let started = Instant::now();
+            let encoded = files.encoded()?;
+            let batch = decode_batch(&encoded, DecodeLimits::default())
+                .with_context(|| format!("batch {}: cannot be decoded", files.name))?;
+            let decode_ms = started.elapsed().as_secs_f64() * 1000.0;
+            Ok((batch, decode_ms, files.ground_truth()?))
+        })
+        .await??
+    };
+    let (batch, decode_ms, truth) = loaded;
+    let batch = Arc::new(batch);
+    let mut options = plan.options.clone();
+    options.method = Some(method);
+    options.pad_bbox = files.scene.pad_bbox.or(options.pad_bbox);
+    options
+        .validate_for_frame(files.width, files.height)
+        .with_context(|| format!("batch {batch_name}"))?;
+    let zone_radius = plan.options.radius_px;
+    let truth = Arc::new(truth);
+    let true_ratios: Arc<Vec<f64>> = {
+        let truth = truth.clone();
+        Arc::new(blocking(move || score_lattice(&truth, zone_radius).into_iter().map(|c| c.safe_ratio).collect()).await?)
+    };
+    let runs = if is_stochastic(method) { plan.runs.max(1) } else { 1 };
+    let mut safety_runs = Vec::new();
+    let mut zone_runs: Vec<Vec<ZoneMetrics>> = Vec::new();
+    let mut pooled: Vec<(Vec<f64>, Vec<bool>)> = vec![(Vec::new(), Vec::new()); ETAS.len()];
+    let mut pad_hits = Vec::new();
+    let mut warnings: Vec<String> = Vec::new();
+    for run in 0..runs {
+        let output = runner
+            .execute(batch.clone(), decode_ms, &options, &NoEvents)
+            .await
+            .map_err(|e| anyhow::anyhow!("batch {batch_name}, method {method}: the run failed: {e}"))?;
+        if output.result.method != method {
+            warnings.push(format!(
+                "asked for {method}, but the configured backends ran {}",
+                output.result.method
+            ));
+        }
+        for w in &output.result.warnings {
+            if !warnings.contains(w) {
+                warnings.push(w.clone());
+            }
+        }
+        if let Some(truth_label) = files.scene.pad_safe {
+            pad_hits.push(if output.result.pad.safe == Some(truth_label) { 1.0 } else { 0.0 });
+        }
+        let safety_png = output
+            .artifacts
+            .iter()
+            .find(|a| a.name == "safety_map")
+            .map(|a| a.png.clone())
+            .with_context(|| format!("batch {batch_name}, method {method}: the run made no safety_map"))?;
+        if run == 0 {
+            let dir = plan.pred_dir(method, &batch_name);
+            let artifacts = output.artifacts.clone();
+            let result_json = serde_json::to_string_pretty(&output.result)?;
+            blocking(move || -> anyhow::Result<()> {
+                std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
+                for a in &artifacts {
+                    let path = dir.join(format!("{}.png", a.name));
+                    std::fs::write(&path, &a.png).with_context(|| format!("cannot write {}", path.display()))?;
+                }
+                std::fs::write(dir.join("result.json"), result_json + "\n")
+                    .with_context(|| format!("cannot write {}", dir.join("result.json").display()))?;
+                Ok(())
+            })
+            .await??;
+        }
+        let truth = truth.clone();
+        let ratios_of_truth = true_ratios.clone();
+        let name = batch_name.clone();
+        let (safety, predicted_ratios) = blocking(move || -> anyhow::Result<(SafetyMapMetrics, Vec<f64>)> {
+            let predicted: Mask = dataset::read_mask(&safety_png)
+                .map_err(|e| anyhow::anyhow!("batch {name}: the run's safety_map is {e}"))?;
+            if (predicted.width, predicted.height) != (truth.width, truth.height) {
+                anyhow::bail!(
+                    "batch {name}: the safety map is {}x{}, the ground truth {}x{}",
+                    predicted.width,
+                    predicted.height,
+                    truth.width,
+                    truth.height
+                );
+            }
+            let ratios: Vec<f64> = score_lattice(&predicted, zone_radius)
+                .into_iter()
+                .map(|c| c.safe_ratio)
+                .collect();
+            if ratios.len() != ratios_of_truth.len() {
+                anyhow::bail!("batch {name}: the lattice of the prediction and the ground truth differ");
+            }
+            Ok((SafetyMapMetrics::of_masks(&predicted, &truth), ratios))
+        })
+        .await??;
+        safety_runs.push(safety);
+        zone_runs.push(
+            ETAS.iter()
+                .map(|&eta| ZoneMetrics::of_ratios(&predicted_ratios, &true_ratios, eta))
+                .collect(),
+        );
+        for (k, &eta) in ETAS.iter().enumerate() {
+            pooled[k].0.extend_from_slice(&predicted_ratios);
+            pooled[k].1.extend(safe_labels(&true_ratios, eta));
+        }
+    }
+    let zones = (0..ETAS.len())
+        .map(|k| {
+            let mean = |f: fn(&ZoneMetrics) -> Option<f64>| super::metrics::mean_of_present(zone_runs.iter().map(|r| f(&r[k])));
+            [mean(|z| z.ap), mean(|z| z.roc_auc), mean(|z| z.mae)]
+        })
+        .collect();
+    Ok(FrameEval {
+        batch: batch_name,
+        safety: SafetyMapMetrics::mean_of(&safety_runs),
+        zones,
+        pooled,
+        pad_success: super::metrics::MeanStd::of(&pad_hits).map(|m| m.mean),
+        runs,
+        warnings,
+    })
+}
+
+/// Evaluates every method on every batch, `jobs` batches at a time, with a
+/// progress line on stderr. Outcomes come back in the order of `plan.methods`.
+pub async fn evaluate(runner: &Runner, dataset: &Dataset, plan: &EvalPlan) -> anyhow::Result<Vec<MethodOutcome>> {
+    let work: Vec<(usize, usize)> = (0..plan.methods.len())
+        .flat_map(|m| (0..dataset.batches.len()).map(move |b| (m, b)))
+        .collect();
+    let total = work.len();
+    let done = AtomicUsize::new(0);
+    let started = Instant::now();
+    eprint!("evaluating: 0/{total} batch runs");
+    let results: Vec<anyhow::Result<(usize, usize, FrameEval)>> = stream::iter(work)
+        .map(|(m, b)| {
+            let done = &done;
+            async move {
+                let frame = evaluate_batch(runner, plan, &dataset.batches[b], plan.methods[m]).await?;
+                let n = done.fetch_add(1, Ordering::Relaxed) + 1;
+                eprint!(
+                    "\revaluating: {n}/{total} batch runs, {:.0} s, last {} with {}   ",
+                    started.elapsed().as_secs_f64(),
+                    frame.batch,
+                    plan.methods[m]
+                );
+                Ok((m, b, frame))
+            }
+        })
+        .buffer_unordered(plan.jobs.max(1))
+        .collect()
+        .await;
+    eprintln!();
+    let mut per_method: Vec<Vec<(usize, FrameEval)>> = vec![Vec::new(); plan.methods.len()];
+    for r in results {
+        let (m, b, frame) = r?;
+        per_method[m].push((b, frame));
+    }
+    Ok(per_method
+        .into_iter()
+        .zip(&plan.methods)
+        .map(|(mut frames, method)| {
+            frames.sort_by_key(|(b, _)| *b);
+            let frames: Vec<FrameEval> = frames.into_iter().map(|(_, f)| f).collect();
+            report::summarise(method.name(), &frames)
+        })
+        .collect())
+}
+
+/// Writes `metrics.json`, `report.md`, `roc.png` and `pr.png` into `out`.
+pub fn write_outputs(out: &Path, outcomes: &[MethodOutcome], ctx: &ReportContext<'_>) -> anyhow::Result<()> {
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let write = |name: &str, bytes: &[u8]| -> anyhow::Result<()> {
+        let path = out.join(name);
+        std::fs::write(&path, bytes).with_context(|| format!("cannot write {}", path.display()))
+    };
+    write("metrics.json", (report::metrics_json(outcomes)? + "\n").as_bytes())?;
+    write("report.md", report::report_markdown(outcomes, ctx).as_bytes())?;
+    for (kind, file) in [(CurveKind::Roc, "roc.png"), (CurveKind::PrecisionRecall, "pr.png")] {
+        let panels: Vec<Panel> = ETAS
+            .iter()
+            .enumerate()
+            .map(|(k, &eta)| Panel {
+                title: format!(
+                    "{} ETA = {eta:.2}",
+                    if kind == CurveKind::Roc { "ROC" } else { "PR" }
+                ),
+                lines: outcomes
+                    .iter()
+                    .map(|o| {
+                        let (scores, labels) = &o.pooled[k];
+                        let points = match kind {
+                            CurveKind::Roc => super::metrics::roc_curve(scores, labels),
+                            CurveKind::PrecisionRecall => super::metrics::pr_curve(scores, labels).map(|mut p| {
+                                // Start at recall 0, as scikit-learn's curve does.
+                                if let Some(&(_, first)) = p.first() {
+                                    p.insert(0, (0.0, first));
+                                }
+                                p
+                            }),
+                        };
+                        (o.summary.method.clone(), points.unwrap_or_default())
+                    })
+                    .collect(),
+            })
+            .collect();
+        let picture = plot::draw_curves(&panels, kind);
+        let path = out.join(file);
+        picture
+            .save(&path)
+            .with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    Ok(())
+}
+
+/// `seesay eval` from its parsed flags.
+pub async fn run(args: crate::config::EvalArgs) -> anyhow::Result<()> {
+    let methods = parse_methods(&args.method)?;
+    let options = parse_options(args.options.as_deref())?;
+    if args.runs == 0 {
+        anyhow::bail!("--runs must be at least 1");
+    }
+    let jobs = args
+        .jobs
+        .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1))
+        .max(1);
+    let dataset_root = args.dataset.clone();
+    let dataset = blocking(move || dataset::load(&dataset_root, jobs)).await??;
+    let backends = crate::backends::build(&args.backends).context("cannot set up the backends")?;
+    let mut described: Vec<String> = Vec::new();
+    if let Some(d) = &backends.depth {
+        described.push(format!("depth {}", d.describe()));
+    }
+    if let Some(d) = &backends.detector {
+        described.push(format!("detector {}", d.describe()));
+    }
+    if let Some(v) = &backends.vlm {
+        described.push(format!("VLM {}", v.describe()));
+    }
+    let backends_text = if described.is_empty() {
+        "none (given depth maps only)".to_string()
+    } else {
+        described.join(", ")
+    };
+    let runner = Runner {
+        backends,
+        cpu: crate::runner::CpuPool::new(jobs),
+        pad_prompt: args.backends.pad_prompt.clone(),
+    };
+    let plan = EvalPlan {
+        methods,
+        runs: args.runs,
+        jobs,
+        options,
+        out: args.out.clone(),
+    };
+    let outcomes = evaluate(&runner, &dataset, &plan).await?;
+    let dataset_text = args.dataset.display().to_string();
+    let ctx = ReportContext {
+        dataset: &dataset_text,
+        batches: dataset.batches.len(),
+        runs_asked: plan.runs,
+        zone_radius: plan.options.radius_px,
+        backends: &backends_text,
+    };
+    write_outputs(&args.out, &outcomes, &ctx)?;
+    for o in &outcomes {
+        let s = &o.summary;
+        println!(
+            "{}: IoU {:.3} ± {:.3}, AP@0.95 {}, pad success {}",
+            s.method,
+            s.safety_map.iou.mean,
+            s.safety_map.iou.std,
+            s.zones["0.95"].ap.map_or("–".to_string(), |m| format!("{:.3}", m.mean)),
+            s.pad.success_rate.map_or("–".to_string(), |v| format!("{v:.3}"))
+        );
+        for w in &s.warnings {
+            eprintln!("warning: {}: {w}", s.method);
+        }
+    }
+    println!(
+        "wrote {}, {}, {}, {}",
+        args.out.join("metrics.json").display(),
+        args.out.join("report.md").display(),
+        args.out.join("roc.png").display(),
+        args.out.join("pr.png").display()
+    );
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_gradient_is_deterministic() {
+        assert!(!is_stochastic(Method::Gradient));
+        assert!(Method::ALL.iter().filter(|m| is_stochastic(**m)).count() == Method::ALL.len() - 1);
+    }
+
+    #[test]
+    fn method_names_parse_and_unknown_ones_list_the_known() {
+        let m = parse_methods(&["gradient".into(), "detector+gradient".into(), "gradient".into()]).unwrap();
+        assert_eq!(m, vec![Method::Gradient, Method::DetectorGradient]);
+        let err = parse_methods(&["magic".into()]).unwrap_err().to_string();
+        assert!(err.contains("magic") && err.contains("seesay"), "{err}");
+    }
+
+    #[test]
+    fn options_are_validated() {
+        assert_eq!(parse_options(None).unwrap(), RunOptions::default());
+        assert_eq!(parse_options(Some(r#"{"radius_px": 20}"#)).unwrap().radius_px, 20.0);
+        assert!(parse_options(Some(r#"{"radiuss": 20}"#)).is_err());
+    }
+}
