@@ -83,7 +83,8 @@ fn batch_error(batch: &str, file: &str, problem: impl Into<String>) -> DatasetEr
 /// `frame_12.png` -> 12 for prefix `frame_`.
 fn numbered(name: &str, prefix: &str) -> Option<usize> {
     let digits = name.strip_prefix(prefix)?.strip_suffix(".png")?;
-    if digits.is_empty() || !digits.bytes().all(|b| b.is_ascii_digit()) || (digits.len() > 1 && digits.starts_with('0')) {
+    if digits.is_empty() || !digits.bytes().all(|b| b.is_ascii_digit()) || (digits.len() > 1 && digits.starts_with('0'))
+    {
         return None;
     }
     digits.parse().ok()
@@ -100,12 +101,7 @@ fn open_image(batch: &str, dir: &Path, file: &str) -> Result<DynamicImage, Datas
         .map_err(|e| batch_error(batch, file, format!("is not a decodable image: {e}")))
 }
 
-/// Reads a binary mask PNG: set where the gray value is `>= 128`.
-pub fn read_mask(bytes: &[u8]) -> Result<Mask, String> {
-    let image = image::load_from_memory(bytes).map_err(|e| format!("not a decodable image: {e}"))?;
-    Ok(mask_of(&image))
-}
-
+/// A binary mask from a decoded picture: set where the gray value is `>= 128`.
 fn mask_of(image: &DynamicImage) -> Mask {
     let gray = image.to_luma8();
     let (w, h) = gray.dimensions();
@@ -121,7 +117,10 @@ impl BatchFiles {
     pub fn encoded(&self) -> Result<EncodedBatch, DatasetError> {
         let read = |path: &PathBuf| -> Result<Bytes, DatasetError> {
             std::fs::read(path).map(Bytes::from).map_err(|e| {
-                let file = path.file_name().map(|f| f.to_string_lossy().into_owned()).unwrap_or_default();
+                let file = path
+                    .file_name()
+                    .map(|f| f.to_string_lossy().into_owned())
+                    .unwrap_or_default();
                 batch_error(&self.name, &file, format!("cannot be read: {e}"))
             })
         };
@@ -155,7 +154,11 @@ pub fn check_batch(name: &str, dir: &Path) -> Result<BatchFiles, DatasetError> {
     frame_ids.sort_unstable();
     depth_ids.sort_unstable();
     if frame_ids.is_empty() {
-        return Err(batch_error(name, "frame_0.png", "is missing (a batch needs at least one frame)"));
+        return Err(batch_error(
+            name,
+            "frame_0.png",
+            "is missing (a batch needs at least one frame)",
+        ));
     }
     if frame_ids.len() > MAX_FRAMES {
         return Err(batch_error(
@@ -252,7 +255,10 @@ pub fn check_batch(name: &str, dir: &Path) -> Result<BatchFiles, DatasetError> {
                 return Err(batch_error(
                     name,
                     "scene.json",
-                    format!("pad_bbox {:?} is not a box inside the {width}x{height} frame", [x, y, w, h]),
+                    format!(
+                        "pad_bbox {:?} is not a box inside the {width}x{height} frame",
+                        [x, y, w, h]
+                    ),
                 ));
             }
         }
@@ -334,10 +340,6 @@ mod tests {
     #[test]
     fn masks_are_set_from_gray_128() {
         let img = image::GrayImage::from_raw(3, 1, vec![0, 127, 128]).unwrap();
-        let mut png = Vec::new();
-        img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
-            .unwrap();
-        assert_eq!(read_mask(&png).unwrap().data, vec![0, 0, 1]);
-        assert!(read_mask(b"not a png").is_err());
+        assert_eq!(mask_of(&DynamicImage::ImageLuma8(img)).data, vec![0, 0, 1]);
     }
 }

@@ -60,7 +60,10 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
 
     let pictures: PathBuf = root.join("pictures");
     std::fs::create_dir_all(&pictures).with_context(|| format!("cannot create {}", pictures.display()))?;
-    std::fs::write(pictures.join("result.json"), serde_json::to_string_pretty(result)? + "\n")?;
+    std::fs::write(
+        pictures.join("result.json"),
+        serde_json::to_string_pretty(result)? + "\n",
+    )?;
     let mut written = Vec::new();
     for a in &output.artifacts {
         let path = pictures.join(format!("{}.png", a.name));
@@ -79,9 +82,15 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         "pad: {verdict} (decided by {:?}; the scene's truth: {truth})",
         result.pad.source
     );
-    println!("unsafe share of the decision frame: {:.1} %", 100.0 * result.unsafe_fraction);
+    println!(
+        "unsafe share of the decision frame: {:.1} %",
+        100.0 * result.unsafe_fraction
+    );
     if result.zones.is_empty() {
-        println!("zones: no candidate is safe enough (eta {}); nowhere to drop", options.eta);
+        println!(
+            "zones: no candidate is safe enough (eta {}); nowhere to drop",
+            options.eta
+        );
     } else {
         println!("zones (radius {:.0} px):", result.radius_px);
         for z in &result.zones {

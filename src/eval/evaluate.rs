@@ -97,7 +97,12 @@ async fn blocking<R: Send + 'static>(work: impl FnOnce() -> R + Send + 'static) 
 }
 
 /// One batch through one method, `runs` times, scored.
-async fn evaluate_batch(runner: &Runner, plan: &EvalPlan, files: &BatchFiles, method: Method) -> anyhow::Result<FrameEval> {
+async fn evaluate_batch(
+    runner: &Runner,
+    plan: &EvalPlan,
+    files: &BatchFiles,
+    method: Method,
+) -> anyhow::Result<FrameEval> {
     let batch_name = files.name.clone();
     let loaded = {
         let files = files.clone();
@@ -123,7 +128,15 @@ async fn evaluate_batch(runner: &Runner, plan: &EvalPlan, files: &BatchFiles, me
     let truth = Arc::new(truth);
     let true_ratios: Arc<Vec<f64>> = {
         let truth = truth.clone();
-        Arc::new(blocking(move || score_lattice(&truth, zone_radius).into_iter().map(|c| c.safe_ratio).collect()).await?)
+        Arc::new(
+            blocking(move || {
+                score_lattice(&truth, zone_radius)
+                    .into_iter()
+                    .map(|c| c.safe_ratio)
+                    .collect()
+            })
+            .await?,
+        )
     };
     let runs = if is_stochastic(method) { plan.runs.max(1) } else { 1 };
     let mut safety_runs = Vec::new();
@@ -136,26 +149,19 @@ async fn evaluate_batch(runner: &Runner, plan: &EvalPlan, files: &BatchFiles, me
             .execute(batch.clone(), decode_ms, &options, &NoEvents)
             .await
             .map_err(|e| anyhow::anyhow!("batch {batch_name}, method {method}: the run failed: {e}"))?;
-        if output.result.method != method {
-            warnings.push(format!(
-                "asked for {method}, but the configured backends ran {}",
-                output.result.method
-            ));
-        }
+        // A degraded method is named in the runner's warnings ("method X needs ...; ran Y instead").
         for w in &output.result.warnings {
             if !warnings.contains(w) {
                 warnings.push(w.clone());
             }
         }
         if let Some(truth_label) = files.scene.pad_safe {
-            pad_hits.push(if output.result.pad.safe == Some(truth_label) { 1.0 } else { 0.0 });
+            pad_hits.push(if output.result.pad.safe == Some(truth_label) {
+                1.0
+            } else {
+                0.0
+            });
         }
-        let safety_png = output
-            .artifacts
-            .iter()
-            .find(|a| a.name == "safety_map")
-            .map(|a| a.png.clone())
-            .with_context(|| format!("batch {batch_name}, method {method}: the run made no safety_map"))?;
         if run == 0 {
             let dir = plan.pred_dir(method, &batch_name);
             let artifacts = output.artifacts.clone();
@@ -175,9 +181,8 @@ async fn evaluate_batch(runner: &Runner, plan: &EvalPlan, files: &BatchFiles, me
         let truth = truth.clone();
         let ratios_of_truth = true_ratios.clone();
         let name = batch_name.clone();
+        let predicted: Mask = output.safety_map;
         let (safety, predicted_ratios) = blocking(move || -> anyhow::Result<(SafetyMapMetrics, Vec<f64>)> {
-            let predicted: Mask = dataset::read_mask(&safety_png)
-                .map_err(|e| anyhow::anyhow!("batch {name}: the run's safety_map is {e}"))?;
             if (predicted.width, predicted.height) != (truth.width, truth.height) {
                 anyhow::bail!(
                     "batch {name}: the safety map is {}x{}, the ground truth {}x{}",
@@ -210,7 +215,9 @@ async fn evaluate_batch(runner: &Runner, plan: &EvalPlan, files: &BatchFiles, me
     }
     let zones = (0..ETAS.len())
         .map(|k| {
-            let mean = |f: fn(&ZoneMetrics) -> Option<f64>| super::metrics::mean_of_present(zone_runs.iter().map(|r| f(&r[k])));
+            let mean = |f: fn(&ZoneMetrics) -> Option<f64>| {
+                super::metrics::mean_of_present(zone_runs.iter().map(|r| f(&r[k])))
+            };
             [mean(|z| z.ap), mean(|z| z.roc_auc), mean(|z| z.mae)]
         })
         .collect();
@@ -284,10 +291,7 @@ pub fn write_outputs(out: &Path, outcomes: &[MethodOutcome], ctx: &ReportContext
             .iter()
             .enumerate()
             .map(|(k, &eta)| Panel {
-                title: format!(
-                    "{} ETA = {eta:.2}",
-                    if kind == CurveKind::Roc { "ROC" } else { "PR" }
-                ),
+                title: format!("{} ETA = {eta:.2}", if kind == CurveKind::Roc { "ROC" } else { "PR" }),
                 lines: outcomes
                     .iter()
                     .map(|o| {

@@ -157,7 +157,14 @@ fn draw_panel(img: &mut RgbImage, ox: i64, oy: i64, panel: &Panel, kind: CurveKi
         draw_line(img, (px0 as f64, gy), ((px0 + plot_w) as f64, gy), 1, GRID, 0);
         let label = format!("{v:.1}");
         // Ticks and their numbers.
-        draw_line(img, (gx, (py0 + plot_h) as f64), (gx, (py0 + plot_h + 5) as f64), 2, BLACK, 0);
+        draw_line(
+            img,
+            (gx, (py0 + plot_h) as f64),
+            (gx, (py0 + plot_h + 5) as f64),
+            2,
+            BLACK,
+            0,
+        );
         draw_text(
             img,
             gx as i64 - text_width(&label, 1) as i64 / 2,
@@ -167,7 +174,14 @@ fn draw_panel(img: &mut RgbImage, ox: i64, oy: i64, panel: &Panel, kind: CurveKi
             BLACK,
         );
         draw_line(img, ((px0 - 5) as f64, gy), (px0 as f64, gy), 2, BLACK, 0);
-        draw_text(img, px0 - 10 - text_width(&label, 1) as i64, gy as i64 - 3, &label, 1, BLACK);
+        draw_text(
+            img,
+            px0 - 10 - text_width(&label, 1) as i64,
+            gy as i64 - 3,
+            &label,
+            1,
+            BLACK,
+        );
     }
     if kind == CurveKind::Roc {
         draw_line(img, to_px(0.0, 0.0), to_px(1.0, 1.0), 1, CHANCE, 6);

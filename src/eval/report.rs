@@ -285,7 +285,10 @@ pub fn report_markdown(outcomes: &[MethodOutcome], ctx: &ReportContext<'_>) -> S
         "\n## Table 3: drop zones (lattice circles at r = {} px, positive = safe ratio ≥ η)\n",
         ctx.zone_radius
     );
-    let _ = writeln!(md, "| method | η | AP | ROC-AUC | MAE | skipped | pooled AP | pooled ROC-AUC |");
+    let _ = writeln!(
+        md,
+        "| method | η | AP | ROC-AUC | MAE | skipped | pooled AP | pooled ROC-AUC |"
+    );
     let _ = writeln!(md, "|---|---|---|---|---|---|---|---|");
     for o in outcomes {
         for eta in ETAS {
@@ -313,7 +316,10 @@ pub fn report_markdown(outcomes: &[MethodOutcome], ctx: &ReportContext<'_>) -> S
             p.label
         );
     }
-    let _ = writeln!(md, "\n## Pad decision (against `scene.json` `pad_safe`; a null verdict counts as wrong)\n");
+    let _ = writeln!(
+        md,
+        "\n## Pad decision (against `scene.json` `pad_safe`; a null verdict counts as wrong)\n"
+    );
     let _ = writeln!(md, "| method | success rate | labelled frames |");
     let _ = writeln!(md, "|---|---|---|");
     for o in outcomes {
@@ -366,7 +372,10 @@ mod tests {
 
     #[test]
     fn frames_without_ap_are_skipped_and_counted() {
-        let o = summarise("gradient", &[frame("a", 0.5, Some(0.8), Some(1.0)), frame("b", 1.0, None, None)]);
+        let o = summarise(
+            "gradient",
+            &[frame("a", 0.5, Some(0.8), Some(1.0)), frame("b", 1.0, None, None)],
+        );
         let z = &o.summary.zones["0.95"];
         assert_eq!(z.skipped, 1);
         assert_eq!(z.ap.unwrap().mean, 0.8);

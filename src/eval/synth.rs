@@ -208,7 +208,10 @@ struct Rect {
 
 impl Rect {
     fn overlaps(&self, other: &Rect, margin: f64) -> bool {
-        self.x0 - margin < other.x1 && other.x0 - margin < self.x1 && self.y0 - margin < other.y1 && other.y0 - margin < self.y1
+        self.x0 - margin < other.x1
+            && other.x0 - margin < self.x1
+            && self.y0 - margin < other.y1
+            && other.y0 - margin < self.y1
     }
 }
 
@@ -362,7 +365,10 @@ fn layout_scene(width: usize, height: usize, scene_seed: u64) -> Layout {
                 y0: footprint.y0 - lift,
                 ..footprint
             };
-            if seen.y0 >= -0.3 * (seen.y1 - seen.y0) && seen.y1 <= h && !taken.iter().any(|t| t.overlaps(&seen, 0.2 * ppm)) {
+            if seen.y0 >= -0.3 * (seen.y1 - seen.y0)
+                && seen.y1 <= h
+                && !taken.iter().any(|t| t.overlaps(&seen, 0.2 * ppm))
+            {
                 taken.push(seen);
                 return Some(footprint);
             }
@@ -600,10 +606,18 @@ fn ground(layout: &Layout, canvas: &mut Canvas) {
                 }
             } else if layout.patio.is_some_and(|r| inside(&r, fx, fy)) {
                 let joint = ((fx / ppm) % 0.5) < 0.03 || ((fy / (ppm * cam.sin_pitch)) % 0.5) < 0.03;
-                let c = if joint { [150.0, 140.0, 125.0] } else { [205.0, 190.0, 165.0] };
+                let c = if joint {
+                    [150.0, 140.0, 125.0]
+                } else {
+                    [205.0, 190.0, 165.0]
+                };
                 ([c[0] + 8.0 * n, c[1] + 8.0 * n, c[2] + 8.0 * n], Surface::Patio)
             } else {
-                let stripe = if ((fx / ppm) / 0.8).floor() as i64 % 2 == 0 { 1.0 } else { 0.88 };
+                let stripe = if ((fx / ppm) / 0.8).floor() as i64 % 2 == 0 {
+                    1.0
+                } else {
+                    0.88
+                };
                 let blade = 22.0 * n;
                 (
                     [
@@ -723,8 +737,16 @@ fn ball(layout: &Layout, at: (f64, f64), canvas: &mut Canvas) {
                 continue;
             }
             let z = 0.11 + 0.11 * (1.0 - d2).sqrt();
-            let patch = pixel_noise((x as f64 / (r * 0.5)) as i64, (y as f64 / (r * 0.5)) as i64, layout.salt) > 0.5;
-            let rgb = if patch { [40.0, 40.0, 45.0] } else { [245.0, 245.0, 245.0] };
+            let patch = pixel_noise(
+                (x as f64 / (r * 0.5)) as i64,
+                (y as f64 / (r * 0.5)) as i64,
+                layout.salt,
+            ) > 0.5;
+            let rgb = if patch {
+                [40.0, 40.0, 45.0]
+            } else {
+                [245.0, 245.0, 245.0]
+            };
             canvas.put(x, y, cam.disparity(at.1, z), rgb, Surface::Ball);
         }
     }
@@ -837,7 +859,11 @@ pub fn generate_batch(seed: u64, index: usize, width: usize, height: usize, fram
         }
     }
     let gt_unsafe = GrayImage::from_fn(width as u32, height as u32, |x, y| {
-        Luma([if unsafe_px[y as usize * width + x as usize] { 255 } else { 0 }])
+        Luma([if unsafe_px[y as usize * width + x as usize] {
+            255
+        } else {
+            0
+        }])
     });
     SyntheticBatch {
         frames: rgb_frames,
@@ -946,7 +972,9 @@ mod tests {
 
     #[test]
     fn scenes_vary_in_pad_verdict() {
-        let verdicts: Vec<bool> = (0..24).map(|i| generate_batch(1, i, 96, 64, 2).scene.pad_safe).collect();
+        let verdicts: Vec<bool> = (0..24)
+            .map(|i| generate_batch(1, i, 96, 64, 2).scene.pad_safe)
+            .collect();
         assert!(verdicts.iter().any(|&v| v) && verdicts.iter().any(|&v| !v));
     }
 }
