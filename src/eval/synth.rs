@@ -31,7 +31,7 @@
 //! | stairs | grey concrete steps up to the deck | one step edge per step | unsafe |
 //! | car | coloured body, dark windows, 0.9 m body and 1.45 m roof | raised, step edges | unsafe |
 //! | shed | dark red rooftop, 1.0-1.3 m | raised flat top | unsafe (rooftops are) |
-//! | person | shirt colour, skin-coloured head, dome up to 1.7 m | bump | unsafe |
+//! | person | shirt colour, skin-coloured head | torso cone from 0.5 to 1.4 m, arm gaps, head bump to 1.75 m | unsafe |
 //! | ball | white with dark patches, 0.11 m radius | sphere | unsafe |
 //! | hose | thin green or orange sine curve, 3 cm | tiny ridge | unsafe, dilated by 1 px |
 //!
@@ -712,15 +712,19 @@ fn person(layout: &Layout, w: &Walker, foot: (f64, f64), canvas: &mut Canvas) {
             if d2 > 1.0 {
                 continue;
             }
-            let z = 1.7 * (1.0 - d2).sqrt();
-            let disparity = cam.disparity(foot.1, z);
             let hx = x as f64 - head.0;
             let hy = y as f64 - head.1;
-            let rgb = if hx * hx + hy * hy <= head.2 * head.2 {
-                w.skin
+            let h2 = (hx * hx + hy * hy) / (head.2 * head.2);
+            // A torso sloping from 0.5 m at its rim to 1.4 m, the gaps beside the arms lower,
+            // the head a separate bump up to 1.75 m: a person is not flat.
+            let arm_gap = (0.55..0.7).contains(&dx.abs());
+            let (z, rgb) = if h2 <= 1.0 {
+                (1.55 + 0.2 * (1.0 - h2).sqrt(), w.skin)
             } else {
-                w.shirt
+                let torso = (0.5 + 0.9 * (1.0 - d2.sqrt())) * if arm_gap { 0.8 } else { 1.0 };
+                (torso, if arm_gap { shade(w.shirt, 0.75) } else { w.shirt })
             };
+            let disparity = cam.disparity(foot.1, z);
             canvas.put(x, y, disparity, rgb, Surface::Person);
         }
     }
