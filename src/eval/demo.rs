@@ -78,9 +78,10 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         None => "cannot be judged",
     };
     let truth = if generated.scene.pad_safe { "safe" } else { "unsafe" };
+    let source = serde_json::to_value(result.pad.source)?;
     println!(
-        "pad: {verdict} (decided by {:?}; the scene's truth: {truth})",
-        result.pad.source
+        "pad: {verdict} (decided by {}; the scene's truth: {truth})",
+        source.as_str().unwrap_or("unknown")
     );
     println!(
         "unsafe share of the decision frame: {:.1} %",
