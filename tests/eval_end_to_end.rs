@@ -108,6 +108,8 @@ fn several_methods_are_keyed_by_name_and_degraded_ones_warned() {
             "eval",
             "--method",
             "gradient,seesay",
+            "--runs",
+            "4",
             "--options",
             r#"{"radius_px": 12}"#,
         ],
@@ -125,6 +127,10 @@ fn several_methods_are_keyed_by_name_and_degraded_ones_warned() {
     assert!(
         warnings.iter().any(|w| w.as_str().unwrap().contains("ran gradient")),
         "{warnings:?}"
+    );
+    assert_eq!(
+        m["seesay"]["runs"], 1,
+        "degraded to the deterministic gradient: one run is enough"
     );
     assert!(out.join("pred/seesay/scene_000/safety_map.png").is_file());
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();

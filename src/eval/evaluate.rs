@@ -4,7 +4,8 @@
 //! Conventions beyond METHOD.md:
 //! - Stochastic methods (those calling a detector or a VLM: every method but
 //!   `gradient`) run `--runs` times per batch; `gradient` is deterministic
-//!   and runs once whatever `--runs` says. Per-frame figures are averaged
+//!   and runs once whatever `--runs` says (so does a method the backends
+//!   degraded to gradient). Per-frame figures are averaged
 //!   over runs first, then over frames.
 //! - The drop-zone circles are the lattice of the decision frame at the
 //!   options' `radius_px` (default 100 px, as METHOD.md), the same for every
@@ -138,7 +139,7 @@ async fn evaluate_batch(
             .await?,
         )
     };
-    let runs = if is_stochastic(method) { plan.runs.max(1) } else { 1 };
+    let mut runs = if is_stochastic(method) { plan.runs.max(1) } else { 1 };
     let mut safety_runs = Vec::new();
     let mut zone_runs: Vec<Vec<ZoneMetrics>> = Vec::new();
     let mut pooled: Vec<(Vec<f64>, Vec<bool>)> = vec![(Vec::new(), Vec::new()); ETAS.len()];
@@ -150,6 +151,7 @@ async fn evaluate_batch(
             .await
             .map_err(|e| anyhow::anyhow!("batch {batch_name}, method {method}: the run failed: {e}"))?;
         // A degraded method is named in the runner's warnings ("method X needs ...; ran Y instead").
+        let ran = output.result.method;
         for w in &output.result.warnings {
             if !warnings.contains(w) {
                 warnings.push(w.clone());
@@ -211,6 +213,11 @@ async fn evaluate_batch(
         for (k, &eta) in ETAS.iter().enumerate() {
             pooled[k].0.extend_from_slice(&predicted_ratios);
             pooled[k].1.extend(safe_labels(&true_ratios, eta));
+        }
+        // A method degraded to gradient gives the same answer every time.
+        if !is_stochastic(ran) {
+            runs = run + 1;
+            break;
         }
     }
     let zones = (0..ETAS.len())
