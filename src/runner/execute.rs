@@ -164,7 +164,7 @@ impl Runner {
                 if pad_bbox.is_none() {
                     prompts.push(self.pad_prompt.clone());
                 }
-                match run.timed(Stage::Detect, self.detect(&decision, &prompts)).await {
+                match run.timed_detect(Stage::Detect, self, &decision, &prompts).await {
                     Ok(detections) => {
                         let (pad, hazards) = self.split_pad(detections);
                         pad_bbox = pad_bbox.or(pad);
@@ -176,7 +176,7 @@ impl Runner {
             }
             Method::FlatGround => {
                 let prompts = vec![FLAT_GROUND_PROMPT.to_string()];
-                match run.timed(Stage::Detect, self.detect(&decision, &prompts)).await {
+                match run.timed_detect(Stage::Detect, self, &decision, &prompts).await {
                     Ok(detections) => {
                         let safe = hazards::detector_mask(&detections, width, height);
                         detector_unsafe = Some(or_optional(safe.inverted(), client_hazards.as_ref()));
@@ -243,7 +243,7 @@ impl Runner {
                     refined_unsafe = Some(mask);
                     continue;
                 }
-                match run.timed(Stage::DetectRefined, self.detect(&decision, &prompts)).await {
+                match run.timed_detect(Stage::DetectRefined, self, &decision, &prompts).await {
                     Ok(detections) => {
                         let (_, hazards) = self.split_pad_keeping_listed(detections, &prompts);
                         let mask =
@@ -417,13 +417,21 @@ impl Runner {
         Ok(maps)
     }
 
-    /// One detection pass; Err is a warning.
-    async fn detect(&self, frame: &Arc<RgbImage>, prompts: &[String]) -> Result<Vec<Detection>, String> {
+    /// One detection pass; its warnings (e.g. masks that did not decode) join the run's.
+    /// Err is a warning: the pass gave nothing.
+    async fn detect(
+        &self,
+        frame: &Arc<RgbImage>,
+        prompts: &[String],
+        warnings: &mut Vec<String>,
+    ) -> Result<Vec<Detection>, String> {
         let detector = self.backends.detector.as_ref().ok_or("no detector is configured")?;
-        detector
-            .detect(frame.clone(), prompts)
+        let report = detector
+            .detect_reporting(frame.clone(), prompts)
             .await
-            .map_err(|e| format!("the detector failed ({e}); its hazards are missing from this pass"))
+            .map_err(|e| format!("the detector failed ({e}); its hazards are missing from this pass"))?;
+        warnings.extend(report.warnings);
+        Ok(report.detections)
     }
 
     /// Separates the pad from the hazards: the best-scoring pad box `[x, y, w, h]`.
@@ -713,6 +721,20 @@ impl<'a> RunState<'a> {
         let out = work.await;
         self.finish(stage, started.elapsed().as_secs_f64() * 1000.0);
         out
+    }
+
+    /// A detection pass as a stage; the pass's warnings join the run's.
+    async fn timed_detect(
+        &mut self,
+        stage: Stage,
+        runner: &Runner,
+        frame: &Arc<RgbImage>,
+        prompts: &[String],
+    ) -> Result<Vec<Detection>, String> {
+        let mut warnings = Vec::new();
+        let found = self.timed(stage, runner.detect(frame, prompts, &mut warnings)).await;
+        self.warnings.extend(warnings);
+        found
     }
 
     fn finish(&mut self, stage: Stage, elapsed_ms: f64) {
