@@ -181,7 +181,13 @@ impl Runner {
                         let safe = hazards::detector_mask(&detections, width, height);
                         detector_unsafe = Some(or_optional(safe.inverted(), client_hazards.as_ref()));
                     }
-                    Err(warning) => run.warnings.push(warning),
+                    Err(warning) => {
+                        // No flat ground known means no safe area known: all unsafe (pessimistic).
+                        run.warnings.push(format!(
+                            "{warning}; flat-ground knows no safe area without it, so the whole frame is unsafe"
+                        ));
+                        detector_unsafe = Some(Mask::full(width, height));
+                    }
                 }
             }
             Method::VlmBoxes => {
