@@ -75,9 +75,7 @@ fn depth_png() -> Bytes {
 
 /// The five frames through the real decoder, with 16-bit depth maps or without.
 fn batch(with_depth: bool) -> Arc<Batch> {
-    let frames = (0..5)
-        .map(|i| png(&image::DynamicImage::ImageRgb8(frame(i))))
-        .collect();
+    let frames = (0..5).map(|i| png(&image::DynamicImage::ImageRgb8(frame(i)))).collect();
     let depth = if with_depth {
         (0..5).map(|_| depth_png()).collect()
     } else {
@@ -196,10 +194,7 @@ fn assessment(safe: bool, prompts: &[&str]) -> Reply {
 }
 
 fn ranking(entries: &[(i64, &str)]) -> Reply {
-    let ranked: Vec<Value> = entries
-        .iter()
-        .map(|(i, r)| json!({"index": i, "reason": r}))
-        .collect();
+    let ranked: Vec<Value> = entries.iter().map(|(i, r)| json!({"index": i, "reason": r})).collect();
     openai::content(json!({ "ranked": ranked }))
 }
 
@@ -219,7 +214,13 @@ fn assert_heuristic_zones(out: &RunOutput) {
     let zones = &out.result.zones;
     assert!(!zones.is_empty(), "no zones");
     assert!(zones.iter().all(|z| z.source == ZoneSource::Heuristic), "{zones:#?}");
-    let order: Vec<usize> = out.result.candidates.iter().take(zones.len()).map(|c| c.index).collect();
+    let order: Vec<usize> = out
+        .result
+        .candidates
+        .iter()
+        .take(zones.len())
+        .map(|c| c.index)
+        .collect();
     assert_eq!(zones.iter().map(|z| z.index).collect::<Vec<_>>(), order);
 }
 
@@ -249,7 +250,11 @@ struct Seesay {
 }
 
 async fn seesay_run(vlm_replies: Vec<Reply>, options: &RunOptions) -> Seesay {
-    let detector = dinox_server(vec![dinox::success(vec![person(), pad()]), dinox::success(vec![person()])]).await;
+    let detector = dinox_server(vec![
+        dinox::success(vec![person(), pad()]),
+        dinox::success(vec![person()]),
+    ])
+    .await;
     let vlm = openai::server(vlm_replies).await;
     let r = runner(Backends {
         depth: None,
@@ -311,11 +316,8 @@ async fn seesay_carries_the_refined_prompts_verdict_and_ranking_into_the_result(
         r.future_prediction.as_deref(),
         Some("The person walks away; the pad stays free.")
     );
-    let zones: Vec<(usize, &str, ZoneSource)> = r
-        .zones
-        .iter()
-        .map(|z| (z.index, z.reason.as_str(), z.source))
-        .collect();
+    let zones: Vec<(usize, &str, ZoneSource)> =
+        r.zones.iter().map(|z| (z.index, z.reason.as_str(), z.source)).collect();
     assert_eq!(
         zones,
         vec![
@@ -377,8 +379,17 @@ async fn two_refine_rounds_ask_agent_1_twice_with_the_previous_list() {
     let out = run(&r, batch(true), &opts).await;
     let chats = vlm.requests();
     assert_eq!(chats.len(), 3, "agent 1 twice, then agent 2");
-    let prompt_text = |i: usize| chats[i].json["messages"][1]["content"][0]["text"].as_str().unwrap().to_string();
-    assert!(prompt_text(0).contains(r#""person","pedestrian""#), "{}", prompt_text(0));
+    let prompt_text = |i: usize| {
+        chats[i].json["messages"][1]["content"][0]["text"]
+            .as_str()
+            .unwrap()
+            .to_string()
+    };
+    assert!(
+        prompt_text(0).contains(r#""person","pedestrian""#),
+        "{}",
+        prompt_text(0)
+    );
     assert_eq!(prompt_text(1), r#"Current prompt list: ["person","grey raised box"]"#);
     assert_eq!(
         dinox_prompts(&detector),
@@ -414,11 +425,39 @@ async fn three_vlm_samples_take_the_majority_verdict_with_its_agreement() {
     assert_eq!(s.vlm.requests().len(), 4, "three samples of agent 1, one ranking");
 }
 
+#[tokio::test]
+async fn a_failing_vlm_sample_is_a_warning_and_the_others_decide() {
+    let s = seesay_run(
+        vec![
+            Reply::status(400),
+            assessment(true, &["person"]),
+            assessment(true, &["person"]),
+            ranking(&[]),
+        ],
+        &RunOptions {
+            vlm_samples: 3,
+            ..options(Method::Seesay)
+        },
+    )
+    .await;
+    let pad = &s.out.result.pad;
+    assert_eq!(
+        (pad.safe, pad.source, pad.confidence),
+        (Some(true), PadSource::Vlm, Some(1.0))
+    );
+    assert_warned(&s.out, "1 of 3 pad assessment samples failed");
+    assert_eq!(s.out.result.prompts.refined, Some(vec!["person".to_string()]));
+}
+
 // ---------------------------------------------------------------- agent 1 faults
 
 /// See&Say whose agent 1 answers `agent_1` (repeating); agent 2 then ranks nothing.
 async fn seesay_with_failing_agent_1(agent_1: Vec<Reply>, pad_found: bool) -> (FakeServer, RunOutput) {
-    let first = if pad_found { vec![person(), pad()] } else { vec![person()] };
+    let first = if pad_found {
+        vec![person(), pad()]
+    } else {
+        vec![person()]
+    };
     let detector = dinox_server(vec![dinox::success(first)]).await;
     let mut replies = agent_1;
     replies.push(ranking(&[]));
@@ -611,7 +650,11 @@ async fn a_failed_dinox_task_is_a_warning_of_the_detector_method() {
     let out = run(&r, batch(true), &options(Method::Detector)).await;
     assert_eq!(out.result.method, Method::Detector);
     assert_warned(&out, "task crashed");
-    assert_eq!(out.safety_map.count(), 0, "no hazards found: the detector method has no others");
+    assert_eq!(
+        out.safety_map.count(),
+        0,
+        "no hazards found: the detector method has no others"
+    );
     assert_eq!(out.result.pad.source, PadSource::Unknown);
 }
 
@@ -633,7 +676,10 @@ async fn seesay_without_a_vlm_runs_detector_and_gradient_with_the_pad_by_geometr
     assert_eq!(out.result.pad.safe, Some(true));
     assert_heuristic_zones(&out);
     assert!(out.safety_map.get(20, 25), "detector hazard");
-    assert!(out.safety_map.get(RAISED[0] as usize, 35), "gradient hazard at the box's edge");
+    assert!(
+        out.safety_map.get(RAISED[0] as usize, 35),
+        "gradient hazard at the box's edge"
+    );
 }
 
 #[tokio::test]
@@ -657,7 +703,11 @@ async fn seesay_without_a_detector_runs_gradient_only() {
 #[tokio::test]
 async fn without_any_depth_seesay_counts_only_semantic_hazards() {
     let s = {
-        let detector = dinox_server(vec![dinox::success(vec![person(), pad()]), dinox::success(vec![person()])]).await;
+        let detector = dinox_server(vec![
+            dinox::success(vec![person(), pad()]),
+            dinox::success(vec![person()]),
+        ])
+        .await;
         let vlm = openai::server(vec![assessment(true, &["person"]), ranking(&[])]).await;
         let r = runner(Backends {
             depth: None,
@@ -672,7 +722,10 @@ async fn without_any_depth_seesay_counts_only_semantic_hazards() {
     assert!(out.safety_map.get(20, 25));
     assert!(!out.safety_map.get(RAISED[0] as usize, 35), "no gradient without depth");
     assert_eq!(out.result.pad.source, PadSource::Vlm);
-    assert!(!out.artifacts.iter().any(|a| a.name == "gradient_mask" || a.name == "depth"));
+    assert!(!out
+        .artifacts
+        .iter()
+        .any(|a| a.name == "gradient_mask" || a.name == "depth"));
     let images = vlm.requests()[0].json["messages"][1]["content"]
         .as_array()
         .unwrap()
@@ -760,7 +813,11 @@ async fn flat_ground_takes_the_detectors_mask_as_the_safe_area() {
     assert_eq!(dinox_prompts(&detector), vec!["flat_ground".to_string()]);
     assert_eq!(out.safety_map, box_mask(ground).inverted(), "unsafe = not flat ground");
     assert!(!out.result.zones.is_empty());
-    assert!(out.result.zones.iter().all(|z| z.cx + z.r <= 80.0), "{:#?}", out.result.zones);
+    assert!(
+        out.result.zones.iter().all(|z| z.cx + z.r <= 80.0),
+        "{:#?}",
+        out.result.zones
+    );
 }
 
 #[tokio::test]
@@ -774,7 +831,11 @@ async fn flat_ground_with_a_failing_detector_knows_no_safe_area() {
     let out = run(&r, batch(true), &options(Method::FlatGround)).await;
     assert_warned(&out, "no GPU");
     assert_warned(&out, "the whole frame is unsafe");
-    assert_eq!(out.safety_map.count(), (W * H) as usize, "no flat ground found: nothing is safe");
+    assert_eq!(
+        out.safety_map.count(),
+        (W * H) as usize,
+        "no flat ground found: nothing is safe"
+    );
     assert!(out.result.zones.is_empty());
 }
 
@@ -917,7 +978,11 @@ async fn seesay_estimates_the_depth_of_all_five_frames_for_agent_1() {
     let Some(lib) = ort_library() else { return };
     let dir = tempfile::tempdir().unwrap();
     let depth = recording_mean_depth(lib, &dir);
-    let detector = dinox_server(vec![dinox::success(vec![person(), pad()]), dinox::success(vec![person()])]).await;
+    let detector = dinox_server(vec![
+        dinox::success(vec![person(), pad()]),
+        dinox::success(vec![person()]),
+    ])
+    .await;
     let vlm = openai::server(vec![assessment(true, &["person"]), ranking(&[])]).await;
     let r = runner(Backends {
         depth: Some(depth.clone()),
@@ -937,7 +1002,10 @@ async fn seesay_estimates_the_depth_of_all_five_frames_for_agent_1() {
         .count();
     assert_eq!(images, 11, "5 frames, 5 estimated depths, the overlay");
     // The grey box is brighter than the grass, so the mean model sees it raised.
-    assert!(out.safety_map.get(RAISED[0] as usize, 35), "gradient from the estimated depth");
+    assert!(
+        out.safety_map.get(RAISED[0] as usize, 35),
+        "gradient from the estimated depth"
+    );
 }
 
 #[tokio::test]
@@ -982,10 +1050,7 @@ fn reshape_failing_model() -> Vec<u8> {
         .int(7, 7)
         .int(7, 7)
         .string(8, "shape");
-    let constant = Message::default()
-        .string(1, "value")
-        .message(5, shape)
-        .int(20, 4);
+    let constant = Message::default().string(1, "value").message(5, shape).int(20, 4);
     model(
         vec![
             node("Constant", &[], &["shape"], vec![constant]),

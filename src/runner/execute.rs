@@ -233,7 +233,12 @@ impl Runner {
                     .timed(Stage::Refine, self.assess_pad(&request, options.vlm_samples))
                     .await;
                 let (answer, agreement) = match answer {
-                    Ok(found) => found,
+                    Ok((answer, agreement, failed_samples)) => {
+                        if let Some(failed) = failed_samples {
+                            run.warnings.push(format!("refinement round {round}: {failed}"));
+                        }
+                        (answer, agreement)
+                    }
                     Err(warning) => {
                         run.warnings.push(format!("refinement round {round}: {warning}"));
                         break;
@@ -467,8 +472,13 @@ impl Runner {
     }
 
     /// Agent 1, asked `samples` times at once; the majority verdict wins.
-    /// Returns the first answer agreeing with the majority and the share agreeing.
-    async fn assess_pad(&self, request: &PadAssessmentRequest, samples: u32) -> Result<(PadAssessment, f64), String> {
+    /// Returns the first answer agreeing with the majority, the share of the
+    /// answers agreeing, and a warning when some samples failed.
+    async fn assess_pad(
+        &self,
+        request: &PadAssessmentRequest,
+        samples: u32,
+    ) -> Result<(PadAssessment, f64, Option<String>), String> {
         let vlm = self.backends.vlm.as_ref().ok_or("no VLM is configured")?;
         let asks = (0..samples.max(1)).map(|_| vlm.assess_pad(request));
         let answers = futures_util::future::join_all(asks).await;
@@ -495,11 +505,19 @@ impl Runner {
             }
         }
         let agreement = count(majority) as f64 / good.len() as f64;
+        let failed_samples = (!errors.is_empty()).then(|| {
+            format!(
+                "{} of {} pad assessment samples failed ({}); the verdict is the majority of the others",
+                errors.len(),
+                errors.len() + good.len(),
+                errors.join("; ")
+            )
+        });
         let chosen = good
             .into_iter()
             .find(|a| a.landing_pad_safe == majority)
             .expect("majority has a member");
-        Ok((chosen, agreement))
+        Ok((chosen, agreement, failed_samples))
     }
 
     /// Agent 2 when the method uses it, else the heuristic ranking.
