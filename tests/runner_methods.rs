@@ -449,6 +449,66 @@ async fn a_failing_vlm_sample_is_a_warning_and_the_others_decide() {
     assert_eq!(s.out.result.prompts.refined, Some(vec!["person".to_string()]));
 }
 
+#[tokio::test]
+async fn an_empty_refined_list_clears_the_semantic_hazards_without_a_second_pass() {
+    let s = seesay_run(vec![assessment(true, &[]), ranking(&[])], &options(Method::Seesay)).await;
+    assert_eq!(s.out.result.prompts.refined, Some(Vec::new()));
+    assert_eq!(dinox_prompts(&s.detector).len(), 1, "nothing left to detect");
+    assert!(!s.out.safety_map.get(20, 25), "agent 1 judged the person no hazard");
+    assert!(
+        s.out.safety_map.get(RAISED[0] as usize, 35),
+        "the gradient still counts"
+    );
+}
+
+#[tokio::test]
+async fn a_single_frame_batch_sends_three_images_and_may_leave_the_pad_unknown() {
+    let detector = dinox_server(vec![
+        dinox::success(vec![person(), pad()]),
+        dinox::success(vec![person()]),
+    ])
+    .await;
+    let vlm = openai::server(vec![
+        openai::content(json!({
+            "landing_pad_safe": null,
+            "reasoning": "No pad is visible.",
+            "future_prediction": "Unclear from one image.",
+            "updated_prompt_list": ["person"],
+        })),
+        ranking(&[]),
+    ])
+    .await;
+    let r = runner(Backends {
+        depth: None,
+        detector: Some(dinox_detector(&detector, GENEROUS)),
+        vlm: Some(vlm_client(&vlm, GENEROUS)),
+    });
+    let full = batch(true);
+    let single = Arc::new(Batch {
+        frames: vec![full.frames[4].clone()],
+        depth: full.depth.as_ref().map(|d| vec![d[4].clone()]),
+        hazard_mask: None,
+    });
+    let out = run(&r, single, &options(Method::Seesay)).await;
+    let pad = &out.result.pad;
+    assert_eq!(
+        (pad.safe, pad.source, pad.confidence),
+        (None, PadSource::Vlm, Some(1.0))
+    );
+    let chat = &vlm.requests()[0].json;
+    let images = chat["messages"][1]["content"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|p| p["type"] == "image_url")
+        .count();
+    assert_eq!(images, 3, "the frame, its depth, the overlay");
+    assert_eq!(
+        chat["response_format"]["json_schema"]["schema"]["properties"]["landing_pad_safe"]["type"],
+        json!(["boolean", "null"])
+    );
+}
+
 // ---------------------------------------------------------------- agent 1 faults
 
 /// See&Say whose agent 1 answers `agent_1` (repeating); agent 2 then ranks nothing.
