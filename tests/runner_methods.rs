@@ -854,6 +854,38 @@ async fn detector_and_gradient_with_roboflow_sam3_or_both_hazards() {
 }
 
 #[tokio::test]
+async fn detector_with_roboflow_grounding_dino_fills_its_boxes() {
+    let gdino = roboflow::server(
+        vec![Reply::status(404)],
+        vec![roboflow::gdino_answer(
+            W,
+            H,
+            vec![
+                roboflow::gdino_prediction((20.0, 25.0), (20.0, 30.0), 0.8, "person", 0),
+                roboflow::gdino_prediction((72.0, 42.0), (24.0, 24.0), 0.7, PAD_PROMPT, 10),
+            ],
+        )],
+    )
+    .await;
+    let mut config = RoboflowConfig::new(RoboflowModel::GroundingDino, Some(&gdino.base_url), 0.25, GENEROUS);
+    config.retry = fast_retries();
+    let r = runner(Backends {
+        depth: None,
+        detector: Some(Arc::new(RoboflowDetector::new(config).unwrap())),
+        vlm: None,
+    });
+    let out = run(&r, batch(true), &options(Method::Detector)).await;
+    assert_eq!(
+        out.safety_map,
+        box_mask(PERSON),
+        "the person's box filled, the pad not a hazard"
+    );
+    assert_eq!(out.result.pad.bbox, Some([60.0, 30.0, 24.0, 24.0]));
+    assert_eq!(out.result.pad.source, PadSource::Geometry);
+    assert_eq!(out.result.pad.safe, Some(true));
+}
+
+#[tokio::test]
 async fn flat_ground_takes_the_detectors_mask_as_the_safe_area() {
     let ground = [0.0, 0.0, 80.0, 96.0];
     let detector = dinox_server(vec![dinox::success(vec![dinox::object(

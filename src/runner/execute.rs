@@ -492,7 +492,8 @@ impl Runner {
         }
         if good.is_empty() {
             return Err(format!(
-                "the VLM's pad assessment failed ({}); kept the initial prompts and judged the pad by geometry",
+                "the VLM's pad assessment failed ({}); kept the initial prompts, and the pad is judged by geometry \
+                 where its box is known",
                 errors.join("; ")
             ));
         }
