@@ -1180,7 +1180,7 @@ async fn a_failing_depth_model_leaves_the_semantic_hazards() {
     });
     let out = run(&r, batch(false), &options(Method::DetectorGradient)).await;
     assert_eq!(out.result.method, Method::DetectorGradient);
-    assert_warned(&out, "depth estimation failed");
+    assert_warned(&out, "depth estimation of frame 4 failed");
     assert_warned(&out, "only semantic hazards count");
     assert!(out.safety_map.get(20, 25));
     assert!(!out.safety_map.get(RAISED[0] as usize, 35));

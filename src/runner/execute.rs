@@ -123,20 +123,18 @@ impl Runner {
         } else {
             vec![batch.frames.len() - 1]
         };
-        let normalized_depth = run.timed(Stage::Depth, self.depth_maps(&batch, &depth_frames)).await;
-        let normalized_depth = match normalized_depth {
-            Ok(maps) => maps,
-            Err(warning) => {
-                run.warnings.push(warning);
-                BTreeMap::new()
-            }
-        };
+        let (normalized_depth, depth_warnings) = run.timed(Stage::Depth, self.depth_maps(&batch, &depth_frames)).await;
+        run.warnings.extend(depth_warnings);
         let decision_depth = normalized_depth.get(&(batch.frames.len() - 1)).cloned();
         if needs_depth && decision_depth.is_none() {
             run.warnings.push(
-                "no depth for the decision frame (none given and no depth model configured): \
-                 geometric hazards were skipped, only semantic hazards count"
-                    .into(),
+                if batch.depth.is_none() && self.backends.depth.is_none() {
+                    "no depth for the decision frame (none given and no depth model configured): \
+                     geometric hazards were skipped, only semantic hazards count"
+                } else {
+                    "no depth for the decision frame: geometric hazards were skipped, only semantic hazards count"
+                }
+                .into(),
             );
         }
 
@@ -254,9 +252,18 @@ impl Runner {
                     refined_unsafe = Some(mask);
                     continue;
                 }
-                match run.timed_detect(Stage::DetectRefined, self, &decision, &prompts).await {
+                // The pad is looked for again when the first pass did not find it.
+                let mut pass_prompts = prompts.clone();
+                if pad_bbox.is_none() && !self.lists_pad(&prompts) {
+                    pass_prompts.push(self.pad_prompt.clone());
+                }
+                match run
+                    .timed_detect(Stage::DetectRefined, self, &decision, &pass_prompts)
+                    .await
+                {
                     Ok(detections) => {
-                        let (_, hazards) = self.split_pad_keeping_listed(detections, &prompts);
+                        let (pad, hazards) = self.split_pad_keeping_listed(detections, &prompts);
+                        pad_bbox = pad_bbox.or(pad);
                         let mask =
                             or_optional(hazards::detector_mask(&hazards, width, height), client_hazards.as_ref());
                         current_unsafe = fuse(gradient_unsafe.as_ref(), Some(&mask), width, height);
@@ -388,44 +395,30 @@ impl Runner {
     }
 
     /// Normalised depth of the frames asked for: given maps win over the model.
-    /// Err is a warning: no depth at all.
-    async fn depth_maps(&self, batch: &Arc<Batch>, frames: &[usize]) -> Result<BTreeMap<usize, Plane>, String> {
+    /// A frame whose depth failed is left out, with a warning.
+    async fn depth_maps(&self, batch: &Arc<Batch>, frames: &[usize]) -> (BTreeMap<usize, Plane>, Vec<String>) {
         let mut maps = BTreeMap::new();
-        if frames.is_empty() {
-            return Ok(maps);
+        let mut warnings = Vec::new();
+        let model = self.backends.depth.clone();
+        if batch.depth.is_none() && model.is_none() {
+            return (maps, warnings);
         }
-        if let Some(given) = &batch.depth {
-            for &i in frames {
-                let raw = given[i].clone();
-                let map = self
-                    .cpu(move || depth::normalize(&raw))
-                    .await
-                    .map_err(|e| e.to_string())?;
-                maps.insert(i, map);
-            }
-            return Ok(maps);
-        }
-        let Some(model) = self.backends.depth.clone() else {
-            return Ok(maps);
-        };
         for &i in frames {
-            let (model, batch) = (model.clone(), batch.clone());
-            let estimated = self
-                .cpu(move || model.estimate(&batch.frames[i]).map(|raw| depth::normalize(&raw)))
-                .await
-                .map_err(|e| e.to_string())?;
-            match estimated {
-                Ok(map) => {
+            let (batch, model) = (batch.clone(), model.clone());
+            let work = move || match (&batch.depth, model) {
+                (Some(given), _) => Ok(depth::normalize(&given[i])),
+                (None, Some(model)) => model.estimate(&batch.frames[i]).map(|raw| depth::normalize(&raw)),
+                (None, None) => unreachable!("checked above"),
+            };
+            match self.cpu(work).await {
+                Ok(Ok(map)) => {
                     maps.insert(i, map);
                 }
-                Err(error) => {
-                    return Err(format!(
-                        "depth estimation failed ({error}); geometric hazards were skipped"
-                    ));
-                }
+                Ok(Err(error)) => warnings.push(format!("depth estimation of frame {i} failed ({error})")),
+                Err(error) => warnings.push(format!("depth of frame {i} failed ({error})")),
             }
         }
-        Ok(maps)
+        (maps, warnings)
     }
 
     /// One detection pass; its warnings (e.g. masks that did not decode) join the run's.
@@ -457,14 +450,19 @@ impl Runner {
         )
     }
 
+    /// Whether `prompts` name the pad (the VLM lists it when it is unsafe).
+    fn lists_pad(&self, prompts: &[String]) -> bool {
+        let pad_label = self.pad_prompt.trim().to_lowercase();
+        prompts.iter().any(|p| p.trim().to_lowercase() == pad_label)
+    }
+
     /// Like [`Self::split_pad`], but the pad stays a hazard when the VLM listed it.
     fn split_pad_keeping_listed(
         &self,
         detections: Vec<Detection>,
         prompts: &[String],
     ) -> (Option<[f64; 4]>, Vec<Detection>) {
-        let pad_label = self.pad_prompt.trim().to_lowercase();
-        if prompts.iter().any(|p| p.trim().to_lowercase() == pad_label) {
+        if self.lists_pad(prompts) {
             (None, detections)
         } else {
             self.split_pad(detections)
