@@ -246,8 +246,8 @@ pub fn report_markdown(outcomes: &[MethodOutcome], ctx: &ReportContext<'_>) -> S
     let _ = writeln!(md, "# seesay evaluation\n");
     let _ = writeln!(
         md,
-        "Dataset `{}`: {} batches. Backends: {}. Stochastic methods run {} times per batch, \
-         deterministic ones (gradient) once; per-frame figures are averaged over runs, then over \
+        "Dataset `{}`: {} batches. Backends: {}. Runs per batch: {} for stochastic methods \
+         (detector, VLM), 1 for gradient; per-frame figures are averaged over runs, then over \
          frames (mean ± population std).\n",
         ctx.dataset, ctx.batches, ctx.backends, ctx.runs_asked
     );
