@@ -253,7 +253,7 @@ pub struct SynthArgs {
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
     /// Frame size, WxH.
-    #[arg(long, default_value = "640x360", value_parser = parse_frame_size)]
+    #[arg(long, default_value = "1280x720", value_parser = parse_frame_size)]
     pub size: (u32, u32),
     /// Frames per batch.
     #[arg(long, default_value_t = 5)]
