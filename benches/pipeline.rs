@@ -1,7 +1,13 @@
 //! The pipeline core from a decoded depth map and hazard mask to ranked zones,
 //! each step on its own, and the pictures: `cargo bench --bench pipeline`.
+//!
+//! Times are the benchmark thread's CPU time (`CLOCK_THREAD_CPUTIME_ID` on
+//! Linux), not wall time: the build machines are shared, and CPU time does
+//! not count the time the thread waits for a core. Set `SEESAY_BENCH_WALL=1`
+//! to measure wall time instead. Everything runs single-threaded.
 
-use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
+use criterion::measurement::{Measurement, ValueFormatter, WallTime};
+use criterion::{BenchmarkId, Criterion, Throughput};
 use image::{Rgb, RgbImage};
 use seesay::pipeline::candidates::{feasible_in_order, score_lattice, DEFAULT_RADIUS_PX};
 use seesay::pipeline::depth::normalize;
@@ -12,6 +18,90 @@ use seesay::pipeline::options::GradientParams;
 use seesay::pipeline::ranking::heuristic_zones;
 use seesay::pipeline::render::{candidates_overlay, encode_png, mask_image, ranked_overlay, safety_overlay};
 use seesay::pipeline::{Mask, Plane};
+
+/// CPU time of the calling thread, in nanoseconds.
+#[cfg(target_os = "linux")]
+fn thread_cpu_ns() -> u64 {
+    #[repr(C)]
+    struct Timespec {
+        tv_sec: i64,
+        tv_nsec: i64,
+    }
+    extern "C" {
+        fn clock_gettime(clock: i32, ts: *mut Timespec) -> i32;
+    }
+    const CLOCK_THREAD_CPUTIME_ID: i32 = 3;
+    let mut ts = Timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: clock_gettime writes one timespec through a valid pointer.
+    let rc = unsafe { clock_gettime(CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    assert_eq!(rc, 0, "clock_gettime(CLOCK_THREAD_CPUTIME_ID) failed");
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+/// Elsewhere, wall time since the first call (the thread's CPU time is not read).
+#[cfg(not(target_os = "linux"))]
+fn thread_cpu_ns() -> u64 {
+    static START: std::sync::OnceLock<std::time::Instant> = std::sync::OnceLock::new();
+    START.get_or_init(std::time::Instant::now).elapsed().as_nanos() as u64
+}
+
+/// The benchmark thread's CPU time.
+struct ThreadCpuTime;
+
+struct NanosFormatter;
+
+impl ValueFormatter for NanosFormatter {
+    fn scale_values(&self, typical: f64, values: &mut [f64]) -> &'static str {
+        let (factor, unit) = if typical < 1e3 {
+            (1.0, "ns")
+        } else if typical < 1e6 {
+            (1e-3, "µs")
+        } else if typical < 1e9 {
+            (1e-6, "ms")
+        } else {
+            (1e-9, "s")
+        };
+        values.iter_mut().for_each(|v| *v *= factor);
+        unit
+    }
+
+    fn scale_throughputs(&self, _typical: f64, throughput: &Throughput, values: &mut [f64]) -> &'static str {
+        // The benchmarks set no throughput; this keeps the trait whole.
+        let per_iteration = match throughput {
+            Throughput::Bytes(n) | Throughput::BytesDecimal(n) | Throughput::Elements(n) => *n as f64,
+            _ => 1.0,
+        };
+        values.iter_mut().for_each(|v| *v = per_iteration * 1e9 / *v);
+        "/s"
+    }
+
+    fn scale_for_machines(&self, _values: &mut [f64]) -> &'static str {
+        "ns"
+    }
+}
+
+impl Measurement for ThreadCpuTime {
+    type Intermediate = u64;
+    type Value = u64;
+    fn start(&self) -> u64 {
+        thread_cpu_ns()
+    }
+    fn end(&self, start: u64) -> u64 {
+        thread_cpu_ns() - start
+    }
+    fn add(&self, a: &u64, b: &u64) -> u64 {
+        a + b
+    }
+    fn zero(&self) -> u64 {
+        0
+    }
+    fn to_f64(&self, value: &u64) -> f64 {
+        *value as f64
+    }
+    fn formatter(&self) -> &dyn ValueFormatter {
+        &NanosFormatter
+    }
+}
 
 const SIZES: [(usize, usize); 2] = [(1280, 720), (1920, 1080)];
 
@@ -58,7 +148,7 @@ fn core(raw: &Plane, hazards: &Mask, params: &GradientParams) -> usize {
     heuristic_zones(&ordered, 3, w, h).len()
 }
 
-fn bench_core(c: &mut Criterion) {
+fn bench_core<M: Measurement>(c: &mut Criterion<M>) {
     let params = GradientParams::default();
     let mut group = c.benchmark_group("core");
     for (w, h) in SIZES {
@@ -70,7 +160,7 @@ fn bench_core(c: &mut Criterion) {
     group.finish();
 }
 
-fn bench_steps(c: &mut Criterion) {
+fn bench_steps<M: Measurement>(c: &mut Criterion<M>) {
     let params = GradientParams::default();
     let mut group = c.benchmark_group("steps");
     for (w, h) in SIZES {
@@ -119,7 +209,7 @@ fn bench_steps(c: &mut Criterion) {
     group.finish();
 }
 
-fn bench_render(c: &mut Criterion) {
+fn bench_render<M: Measurement>(c: &mut Criterion<M>) {
     let params = GradientParams::default();
     let mut group = c.benchmark_group("render");
     group.sample_size(20);
@@ -148,5 +238,20 @@ fn bench_render(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench_core, bench_steps, bench_render);
-criterion_main!(benches);
+fn run<M: Measurement>(mut c: Criterion<M>) {
+    bench_core(&mut c);
+    bench_steps(&mut c);
+    bench_render(&mut c);
+}
+
+fn main() {
+    let wall = std::env::var_os("SEESAY_BENCH_WALL").is_some_and(|v| v == "1");
+    if wall {
+        run(Criterion::default().with_measurement(WallTime).configure_from_args());
+    } else {
+        run(Criterion::default()
+            .with_measurement(ThreadCpuTime)
+            .configure_from_args());
+    }
+    Criterion::default().configure_from_args().final_summary();
+}

@@ -13,13 +13,7 @@ pub const NORMALISATION_EPSILON: f32 = 1e-6;
 /// Computed in `f64` and stored as `f32`. Values that are not finite (a
 /// model's NaN) take no part in the minimum and maximum and map to 0.
 pub fn normalize(raw: &Plane) -> Plane {
-    let (min, max) = raw
-        .data
-        .iter()
-        .filter(|v| v.is_finite())
-        .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| {
-            (lo.min(v), hi.max(v))
-        });
+    let (min, max) = finite_range(&raw.data);
     if min > max {
         return Plane::filled(raw.width, raw.height, 0.0);
     }
@@ -36,6 +30,32 @@ pub fn normalize(raw: &Plane) -> Plane {
         })
         .collect();
     Plane::from_vec(raw.width, raw.height, data)
+}
+
+/// The smallest and largest finite values (`(inf, -inf)` when there are none).
+fn finite_range(values: &[f32]) -> (f32, f32) {
+    // Sixteen independent lanes of compare-and-select, so the loop vectorises
+    // instead of running one long dependency chain.
+    const LANES: usize = 16;
+    let mut lo = [f32::INFINITY; LANES];
+    let mut hi = [f32::NEG_INFINITY; LANES];
+    let mut chunks = values.chunks_exact(LANES);
+    for chunk in &mut chunks {
+        for i in 0..LANES {
+            let v = chunk[i];
+            let finite = v.abs() < f32::INFINITY;
+            lo[i] = if finite && v < lo[i] { v } else { lo[i] };
+            hi[i] = if finite && v > hi[i] { v } else { hi[i] };
+        }
+    }
+    let (mut min, mut max) = (f32::INFINITY, f32::NEG_INFINITY);
+    for &v in chunks.remainder().iter().chain(&lo).chain(&hi) {
+        if v.is_finite() {
+            min = min.min(v);
+            max = max.max(v);
+        }
+    }
+    (min, max)
 }
 
 /// The 8-bit picture of a normalised depth map, nearer brighter: `round(255·D̂)`

@@ -61,8 +61,10 @@ fn smooth_scaled(plane: &Plane, sigma: f32, scale: f32) -> Plane {
     // plain slices with no border test; sums run over the taps in order.
     let mut padded = vec![0.0f32; w + 2 * radius];
     for (src, dst) in plane.data.chunks_exact(w).zip(horizontal.data.chunks_exact_mut(w)) {
-        for (j, p) in padded.iter_mut().enumerate() {
-            *p = src[reflect101(j as isize - radius as isize, w)];
+        // Only the 2·radius border entries need the reflect index.
+        padded[radius..radius + w].copy_from_slice(src);
+        for j in (0..radius).chain(radius + w..w + 2 * radius) {
+            padded[j] = src[reflect101(j as isize - radius as isize, w)];
         }
         for (k, &wk) in kernel.iter().enumerate() {
             for (o, &p) in dst.iter_mut().zip(&padded[k..k + w]) {
