@@ -95,50 +95,70 @@ pub fn gaussian_smooth(plane: &Plane, sigma: f32) -> Plane {
     smooth_scaled(plane, sigma, 1.0)
 }
 
-/// The derivative of a line: central differences inside, one-sided at the ends.
-#[inline(always)]
-fn derivative_at(prev: f32, next: f32, one_sided: bool) -> f32 {
-    if one_sided {
-        next - prev
-    } else {
-        (next - prev) * 0.5
+/// The gradient magnitudes of one row of `g` (already scaled to depth
+/// levels), given the rows above and below it.
+///
+/// `gy` is `(down - up) / 2` inside and `down - up` when `one_sided` (the
+/// first or last row, where `up` or `down` is the row itself); `gx` likewise
+/// along the row. The inner loop runs over zipped slices so it vectorises.
+fn gradient_row(up: &[f32], row: &[f32], down: &[f32], one_sided: bool, out: &mut [f32]) {
+    let w = row.len();
+    let gy_at = |x: usize| {
+        if one_sided {
+            down[x] - up[x]
+        } else {
+            (down[x] - up[x]) * 0.5
+        }
+    };
+    if w == 1 {
+        let gy = gy_at(0);
+        out[0] = (0.0 * 0.0 + gy * gy).sqrt();
+        return;
+    }
+    let gx = row[1] - row[0];
+    let gy = gy_at(0);
+    out[0] = (gx * gx + gy * gy).sqrt();
+    let gx = row[w - 1] - row[w - 2];
+    let gy = gy_at(w - 1);
+    out[w - 1] = (gx * gx + gy * gy).sqrt();
+    let vertical_scale = if one_sided { 1.0 } else { 0.5 };
+    let inner = out[1..w - 1]
+        .iter_mut()
+        .zip(row[2..].iter().zip(&row[..w - 2]))
+        .zip(down[1..w - 1].iter().zip(&up[1..w - 1]));
+    for ((o, (&right, &left)), (&below, &above)) in inner {
+        // Multiplying by 1.0 is exact, so one loop serves both cases.
+        let gx = (right - left) * 0.5;
+        let gy = (below - above) * vertical_scale;
+        *o = (gx * gx + gy * gy).sqrt();
     }
 }
 
-/// Calls `f(x, gx, gy)` for each pixel of row `y` of `g`.
-#[inline(always)]
-fn row_gradients(g: &Plane, y: usize, mut f: impl FnMut(usize, f32, f32)) {
-    let (w, h) = (g.width, g.height);
-    let row = &g.data[y * w..(y + 1) * w];
-    let (up, down, vertical_one_sided) = if h == 1 {
-        (row, row, true)
+/// Rows `(up, down, one_sided)` around row `y` of a plane of `h` rows, each
+/// found through `row(i)`.
+fn neighbours<'a>(y: usize, h: usize, row: impl Fn(usize) -> &'a [f32]) -> (&'a [f32], &'a [f32], bool) {
+    if h == 1 {
+        (row(0), row(0), true)
     } else if y == 0 {
-        (row, &g.data[w..2 * w], true)
+        (row(0), row(1), true)
     } else if y == h - 1 {
-        (&g.data[(y - 1) * w..y * w], row, true)
+        (row(h - 2), row(h - 1), true)
     } else {
-        (&g.data[(y - 1) * w..y * w], &g.data[(y + 1) * w..(y + 2) * w], false)
-    };
-    let gy_at = |x: usize| derivative_at(up[x], down[x], vertical_one_sided);
-    if w == 1 {
-        f(0, 0.0, gy_at(0));
-        return;
+        (row(y - 1), row(y + 1), false)
     }
-    f(0, row[1] - row[0], gy_at(0));
-    // Inside: (f[x+1] - f[x-1]) / 2 on both axes, over zipped slices.
-    let inner = row[2..]
-        .iter()
-        .zip(&row[..w - 2])
-        .zip(down[1..w - 1].iter().zip(&up[1..w - 1]));
-    for (i, ((&right, &left), (&below, &above))) in inner.enumerate() {
-        let gy = if vertical_one_sided {
-            below - above
-        } else {
-            (below - above) * 0.5
-        };
-        f(i + 1, (right - left) * 0.5, gy);
+}
+
+fn gradient_magnitude_of_scaled(g: &Plane) -> Plane {
+    let (w, h) = (g.width, g.height);
+    let mut out = Plane::filled(w, h, 0.0);
+    if w == 0 {
+        return out;
     }
-    f(w - 1, row[w - 1] - row[w - 2], gy_at(w - 1));
+    for (y, dst) in out.data.chunks_exact_mut(w).enumerate() {
+        let (up, down, one_sided) = neighbours(y, h, |i| &g.data[i * w..(i + 1) * w]);
+        gradient_row(up, &g.data[y * w..(y + 1) * w], down, one_sided, dst);
+    }
+    out
 }
 
 /// `sqrt(gx² + gy²)` of `depth_levels × plane`: central differences inside,
@@ -153,32 +173,19 @@ pub fn gradient_magnitude(plane: &Plane, depth_levels: f32) -> Plane {
     gradient_magnitude_of_scaled(&scaled)
 }
 
-fn gradient_magnitude_of_scaled(g: &Plane) -> Plane {
-    let mut out = Plane::filled(g.width, g.height, 0.0);
-    for y in 0..g.height {
-        let dst = &mut out.data[y * g.width..(y + 1) * g.width];
-        row_gradients(g, y, |x, gx, gy| dst[x] = (gx * gx + gy * gy).sqrt());
+/// 0/1 bytes: magnitude strictly below `tau_g`.
+fn threshold_row(magnitudes: &[f32], tau_g: f32, out: &mut [u8]) {
+    for (o, &m) in out.iter_mut().zip(magnitudes) {
+        *o = (m < tau_g) as u8;
     }
-    out
 }
 
 /// 1 where the gradient magnitude of `depth_levels × smoothed` is strictly
-/// below `tau_g`; gradient and threshold in one pass.
+/// below `tau_g`.
 pub fn sub_threshold_mask(smoothed: &Plane, depth_levels: f32, tau_g: f32) -> Mask {
-    let scaled = Plane {
-        width: smoothed.width,
-        height: smoothed.height,
-        data: smoothed.data.iter().map(|&v| depth_levels * v).collect(),
-    };
-    sub_threshold_of_scaled(&scaled, tau_g)
-}
-
-fn sub_threshold_of_scaled(g: &Plane, tau_g: f32) -> Mask {
-    let mut out = Mask::empty(g.width, g.height);
-    for y in 0..g.height {
-        let dst = &mut out.data[y * g.width..(y + 1) * g.width];
-        row_gradients(g, y, |x, gx, gy| dst[x] = ((gx * gx + gy * gy).sqrt() < tau_g) as u8);
-    }
+    let magnitudes = gradient_magnitude(smoothed, depth_levels);
+    let mut out = Mask::empty(smoothed.width, smoothed.height);
+    threshold_row(&magnitudes.data, tau_g, &mut out.data);
     out
 }
 
@@ -194,43 +201,80 @@ fn min_counts(window: usize, gamma: f32) -> Vec<u32> {
         .collect()
 }
 
-/// Calls `f(y, row)` with the flat pixels of each row (0/1 bytes): flat where
+/// The window rule, fed one sub-threshold row at a time and giving flat rows
+/// (0/1 bytes) as soon as every row of their window has arrived: flat where
 /// the sub-threshold pixels of the `window × window` window, clipped at the
 /// border, are at least `gamma` of the window's pixels inside the image.
-fn for_each_flat_row(sub: &Mask, window: usize, gamma: f32, mut f: impl FnMut(usize, &[u8])) {
-    let (w, h) = (sub.width, sub.height);
-    if w == 0 || h == 0 {
-        return;
+struct WindowRule {
+    width: usize,
+    height: usize,
+    half: usize,
+    window: usize,
+    thresholds: Vec<u32>,
+    /// Column sums of the rows now in the window.
+    columns: Vec<u16>,
+    counts: Vec<u16>,
+    flat: Vec<u8>,
+    /// The last `2·half + 2` rows pushed, by row index modulo that.
+    ring: Vec<u8>,
+    pushed: usize,
+    removed: usize,
+    emitted: usize,
+}
+
+impl WindowRule {
+    fn new(width: usize, height: usize, window: usize, gamma: f32) -> Self {
+        let half = window / 2;
+        Self {
+            width,
+            height,
+            half,
+            window,
+            thresholds: min_counts(window, gamma),
+            columns: vec![0; width],
+            counts: vec![0; width],
+            flat: vec![0; width],
+            ring: vec![0; (2 * half + 2) * width],
+            pushed: 0,
+            removed: 0,
+            emitted: 0,
+        }
     }
-    let half = window / 2;
-    let thresholds = min_counts(window, gamma);
-    // Column sums of the rows in the window, kept up to date as it slides down.
-    let mut columns = vec![0u16; w];
-    for row in sub.data.chunks_exact(w).take(half.min(h - 1) + 1) {
-        for (c, &v) in columns.iter_mut().zip(row) {
+
+    fn slot(&self, row: usize) -> std::ops::Range<usize> {
+        let s = row % (2 * self.half + 2);
+        s * self.width..(s + 1) * self.width
+    }
+
+    /// Adds the next sub-threshold row and hands out every flat row now complete.
+    fn push(&mut self, row: &[u8], mut emit: impl FnMut(usize, &[u8])) {
+        let slot = self.slot(self.pushed);
+        self.ring[slot].copy_from_slice(row);
+        for (c, &v) in self.columns.iter_mut().zip(row) {
             *c += v as u16;
         }
-    }
-    let mut counts = vec![0u16; w];
-    let mut flat = vec![0u8; w];
-    for y in 0..h {
-        if y > 0 {
-            if y + half < h {
-                let entering = &sub.data[(y + half) * w..(y + half + 1) * w];
-                for (c, &v) in columns.iter_mut().zip(entering) {
-                    *c += v as u16;
-                }
-            }
-            if y > half {
-                let leaving = &sub.data[(y - half - 1) * w..(y - half) * w];
-                for (c, &v) in columns.iter_mut().zip(leaving) {
+        self.pushed += 1;
+        while self.emitted < self.height && self.pushed > (self.emitted + self.half).min(self.height - 1) {
+            let y = self.emitted;
+            while self.removed + self.half < y {
+                let slot = self.slot(self.removed);
+                for (c, &v) in self.columns.iter_mut().zip(&self.ring[slot]) {
                     *c -= v as u16;
                 }
+                self.removed += 1;
             }
+            self.flat_row(y);
+            emit(y, &self.flat);
+            self.emitted += 1;
         }
+    }
+
+    fn flat_row(&mut self, y: usize) {
+        let (w, h, half) = (self.width, self.height, self.half);
         let rows_in = (y + half).min(h - 1) - y.saturating_sub(half) + 1;
         // Window sums over the columns, summed shift by shift (clipped).
-        counts.copy_from_slice(&columns);
+        let (columns, counts) = (&self.columns, &mut self.counts);
+        counts.copy_from_slice(columns);
         for d in 1..=half.min(w - 1) {
             for (c, &v) in counts[..w - d].iter_mut().zip(&columns[d..]) {
                 *c += v;
@@ -239,27 +283,97 @@ fn for_each_flat_row(sub: &Mask, window: usize, gamma: f32, mut f: impl FnMut(us
                 *c += v;
             }
         }
-        let cols_full = window.min(w);
-        let inner_threshold = thresholds[rows_in * cols_full] as u16;
-        for (o, &c) in flat.iter_mut().zip(&counts) {
+        let inner_threshold = self.thresholds[rows_in * self.window.min(w)] as u16;
+        for (o, &c) in self.flat.iter_mut().zip(counts.iter()) {
             *o = (c >= inner_threshold) as u8;
         }
         // Near the left and right borders fewer columns lie inside.
         for x in (0..half.min(w)).chain(w.saturating_sub(half).max(half.min(w))..w) {
             let cols_in = (x + half).min(w - 1) - x.saturating_sub(half) + 1;
-            flat[x] = (counts[x] as u32 >= thresholds[rows_in * cols_in]) as u8;
+            self.flat[x] = (counts[x] as u32 >= self.thresholds[rows_in * cols_in]) as u8;
         }
-        f(y, &flat);
     }
+}
+
+/// Gaussian smoothing, gradient, threshold and window rule in one streaming
+/// sweep down the image: only a few rows are alive at once, so nothing but
+/// the input and the flat rows handed to `emit` touches main memory.
+fn stream_flat_rows(depth: &Plane, params: &GradientParams, mut emit: impl FnMut(usize, &[u8])) {
+    let (w, h) = (depth.width, depth.height);
+    if w == 0 || h == 0 {
+        return;
+    }
+    let kernel = gaussian_kernel(params.sigma);
+    let radius = kernel.len() / 2;
+    let ring_rows = 2 * radius + 1;
+    // Horizontally smoothed rows, by row index modulo `ring_rows`: the rows a
+    // vertical window needs, reflected ones included, lie within
+    // [y - radius, y + radius], so they never share a slot.
+    let mut horizontal = vec![0.0f32; ring_rows * w];
+    let mut padded = vec![0.0f32; w + 2 * radius];
+    let mut smooth_row = |yy: usize, dst: &mut [f32]| {
+        let src = &depth.data[yy * w..(yy + 1) * w];
+        padded[radius..radius + w].copy_from_slice(src);
+        for j in (0..radius).chain(radius + w..w + 2 * radius) {
+            padded[j] = src[reflect101(j as isize - radius as isize, w)];
+        }
+        dst.fill(0.0);
+        for (k, &wk) in kernel.iter().enumerate() {
+            for (o, &p) in dst.iter_mut().zip(&padded[k..k + w]) {
+                *o += wk * p;
+            }
+        }
+    };
+    // Scaled smoothed rows y-1, y, y+1 by index modulo 3.
+    let mut scaled = vec![0.0f32; 3 * w];
+    let mut magnitudes = vec![0.0f32; w];
+    let mut sub = vec![0u8; w];
+    let mut rule = WindowRule::new(w, h, params.window, params.gamma);
+    let mut horizontal_done = 0;
+    let (levels, tau) = (params.depth_levels, params.tau_g);
+    let mut gradient_of = |y: usize, scaled: &[f32], rule: &mut WindowRule, emit: &mut dyn FnMut(usize, &[u8])| {
+        let (up, down, one_sided) = neighbours(y, h, |i| &scaled[(i % 3) * w..(i % 3 + 1) * w]);
+        let row = &scaled[(y % 3) * w..(y % 3 + 1) * w];
+        gradient_row(up, row, down, one_sided, &mut magnitudes);
+        threshold_row(&magnitudes, tau, &mut sub);
+        rule.push(&sub, emit);
+    };
+    for y in 0..h {
+        while horizontal_done <= (y + radius).min(h - 1) {
+            let s = horizontal_done % ring_rows;
+            smooth_row(horizontal_done, &mut horizontal[s * w..(s + 1) * w]);
+            horizontal_done += 1;
+        }
+        let dst = &mut scaled[(y % 3) * w..(y % 3 + 1) * w];
+        dst.fill(0.0);
+        for (k, &wk) in kernel.iter().enumerate() {
+            let yy = reflect101(y as isize + k as isize - radius as isize, h) % ring_rows;
+            for (o, &p) in dst.iter_mut().zip(&horizontal[yy * w..(yy + 1) * w]) {
+                *o += wk * p;
+            }
+        }
+        for o in dst.iter_mut() {
+            *o *= levels;
+        }
+        // Row y - 1 has both its neighbours now.
+        if y >= 1 {
+            gradient_of(y - 1, &scaled, &mut rule, &mut emit);
+        }
+    }
+    gradient_of(h - 1, &scaled, &mut rule, &mut emit);
 }
 
 /// The flat mask of a sub-threshold mask by the clipped window rule.
 pub fn flat_by_window(sub_threshold: &Mask, window: usize, gamma: f32) -> Mask {
-    let mut out = Mask::empty(sub_threshold.width, sub_threshold.height);
-    let w = sub_threshold.width;
-    for_each_flat_row(sub_threshold, window, gamma, |y, row| {
-        out.data[y * w..(y + 1) * w].copy_from_slice(row)
-    });
+    let (w, h) = (sub_threshold.width, sub_threshold.height);
+    let mut out = Mask::empty(w, h);
+    if w == 0 || h == 0 {
+        return out;
+    }
+    let mut rule = WindowRule::new(w, h, window, gamma);
+    for row in sub_threshold.data.chunks_exact(w) {
+        rule.push(row, |y, flat| out.data[y * w..(y + 1) * w].copy_from_slice(flat));
+    }
     out
 }
 
@@ -299,11 +413,9 @@ pub fn flat_mask(normalized_depth: &Plane, params: &GradientParams) -> Mask {
 
 fn flat_bits(normalized_depth: &Plane, params: &GradientParams) -> BitMask {
     let (w, h) = (normalized_depth.width, normalized_depth.height);
-    let scaled = smooth_scaled(normalized_depth, params.sigma, params.depth_levels);
-    let sub = sub_threshold_of_scaled(&scaled, params.tau_g);
     let mut flat = BitMask::empty(w, h);
     let stride = flat.stride;
-    for_each_flat_row(&sub, params.window, params.gamma, |y, row| {
+    stream_flat_rows(normalized_depth, params, |y, row| {
         BitMask::pack_row(row, &mut flat.words[y * stride..(y + 1) * stride])
     });
     let k = params.morph_kernel;
