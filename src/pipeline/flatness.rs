@@ -95,12 +95,49 @@ pub fn gaussian_smooth(plane: &Plane, sigma: f32) -> Plane {
     smooth_scaled(plane, sigma, 1.0)
 }
 
+/// `dst[x] = scale · Σ_k kernel[k] · buf[offsets[k] + x]`, the taps summed in
+/// order from 0. Sixteen outputs are accumulated in registers at a time, so
+/// each tap costs one load per pixel and the result is stored once.
+#[inline(always)]
+fn weighted_sum(kernel: &[f32], offsets: &[usize], buf: &[f32], dst: &mut [f32], scale: Option<f32>) {
+    const LANES: usize = 16;
+    let len = dst.len();
+    let mut x = 0;
+    while x + LANES <= len {
+        let mut acc = [0.0f32; LANES];
+        for (&wk, &off) in kernel.iter().zip(offsets) {
+            let src: &[f32; LANES] = buf[off + x..off + x + LANES].try_into().expect("a full chunk");
+            for i in 0..LANES {
+                acc[i] += wk * src[i];
+            }
+        }
+        if let Some(scale) = scale {
+            for a in acc.iter_mut() {
+                *a *= scale;
+            }
+        }
+        dst[x..x + LANES].copy_from_slice(&acc);
+        x += LANES;
+    }
+    for (i, o) in dst.iter_mut().enumerate().skip(x) {
+        let mut acc = 0.0f32;
+        for (&wk, &off) in kernel.iter().zip(offsets) {
+            acc += wk * buf[off + i];
+        }
+        *o = match scale {
+            Some(scale) => acc * scale,
+            None => acc,
+        };
+    }
+}
+
 /// The gradient magnitudes of one row of `g` (already scaled to depth
 /// levels), given the rows above and below it.
 ///
 /// `gy` is `(down - up) / 2` inside and `down - up` when `one_sided` (the
 /// first or last row, where `up` or `down` is the row itself); `gx` likewise
 /// along the row. The inner loop runs over zipped slices so it vectorises.
+#[inline(always)]
 fn gradient_row(up: &[f32], row: &[f32], down: &[f32], one_sided: bool, out: &mut [f32]) {
     let w = row.len();
     let gy_at = |x: usize| {
@@ -247,6 +284,7 @@ impl WindowRule {
     }
 
     /// Adds the next sub-threshold row and hands out every flat row now complete.
+    #[inline(always)]
     fn push(&mut self, row: &[u8], mut emit: impl FnMut(usize, &[u8])) {
         let slot = self.slot(self.pushed);
         self.ring[slot].copy_from_slice(row);
@@ -269,6 +307,7 @@ impl WindowRule {
         }
     }
 
+    #[inline(always)]
     fn flat_row(&mut self, y: usize) {
         let (w, h, half) = (self.width, self.height, self.half);
         let rows_in = (y + half).min(h - 1) - y.saturating_sub(half) + 1;
@@ -298,7 +337,25 @@ impl WindowRule {
 /// Gaussian smoothing, gradient, threshold and window rule in one streaming
 /// sweep down the image: only a few rows are alive at once, so nothing but
 /// the input and the flat rows handed to `emit` touches main memory.
-fn stream_flat_rows(depth: &Plane, params: &GradientParams, mut emit: impl FnMut(usize, &[u8])) {
+fn stream_flat_rows(depth: &Plane, params: &GradientParams, emit: &mut dyn FnMut(usize, &[u8])) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU supports AVX2, checked just above.
+        return unsafe { stream_flat_rows_avx2(depth, params, emit) };
+    }
+    stream_flat_rows_portable(depth, params, emit)
+}
+
+/// The same code compiled for AVX2: twice the lanes. No FMA is enabled, so
+/// every sum rounds exactly as in the portable build.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn stream_flat_rows_avx2(depth: &Plane, params: &GradientParams, emit: &mut dyn FnMut(usize, &[u8])) {
+    stream_flat_rows_portable(depth, params, emit)
+}
+
+#[inline(always)]
+fn stream_flat_rows_portable(depth: &Plane, params: &GradientParams, mut emit: &mut dyn FnMut(usize, &[u8])) {
     let (w, h) = (depth.width, depth.height);
     if w == 0 || h == 0 {
         return;
@@ -311,18 +368,15 @@ fn stream_flat_rows(depth: &Plane, params: &GradientParams, mut emit: impl FnMut
     // [y - radius, y + radius], so they never share a slot.
     let mut horizontal = vec![0.0f32; ring_rows * w];
     let mut padded = vec![0.0f32; w + 2 * radius];
+    let tap_offsets: Vec<usize> = (0..kernel.len()).collect();
+    let mut row_offsets = vec![0usize; kernel.len()];
     let mut smooth_row = |yy: usize, dst: &mut [f32]| {
         let src = &depth.data[yy * w..(yy + 1) * w];
         padded[radius..radius + w].copy_from_slice(src);
         for j in (0..radius).chain(radius + w..w + 2 * radius) {
             padded[j] = src[reflect101(j as isize - radius as isize, w)];
         }
-        dst.fill(0.0);
-        for (k, &wk) in kernel.iter().enumerate() {
-            for (o, &p) in dst.iter_mut().zip(&padded[k..k + w]) {
-                *o += wk * p;
-            }
-        }
+        weighted_sum(&kernel, &tap_offsets, &padded, dst, None);
     };
     // Scaled smoothed rows y-1, y, y+1 by index modulo 3.
     let mut scaled = vec![0.0f32; 3 * w];
@@ -344,17 +398,11 @@ fn stream_flat_rows(depth: &Plane, params: &GradientParams, mut emit: impl FnMut
             smooth_row(horizontal_done, &mut horizontal[s * w..(s + 1) * w]);
             horizontal_done += 1;
         }
+        for (k, off) in row_offsets.iter_mut().enumerate() {
+            *off = (reflect101(y as isize + k as isize - radius as isize, h) % ring_rows) * w;
+        }
         let dst = &mut scaled[(y % 3) * w..(y % 3 + 1) * w];
-        dst.fill(0.0);
-        for (k, &wk) in kernel.iter().enumerate() {
-            let yy = reflect101(y as isize + k as isize - radius as isize, h) % ring_rows;
-            for (o, &p) in dst.iter_mut().zip(&horizontal[yy * w..(yy + 1) * w]) {
-                *o += wk * p;
-            }
-        }
-        for o in dst.iter_mut() {
-            *o *= levels;
-        }
+        weighted_sum(&kernel, &row_offsets, &horizontal, dst, Some(levels));
         // Row y - 1 has both its neighbours now.
         if y >= 1 {
             gradient_of(y - 1, &scaled, &mut rule, &mut emit);
@@ -415,7 +463,7 @@ fn flat_bits(normalized_depth: &Plane, params: &GradientParams) -> BitMask {
     let (w, h) = (normalized_depth.width, normalized_depth.height);
     let mut flat = BitMask::empty(w, h);
     let stride = flat.stride;
-    stream_flat_rows(normalized_depth, params, |y, row| {
+    stream_flat_rows(normalized_depth, params, &mut |y, row| {
         BitMask::pack_row(row, &mut flat.words[y * stride..(y + 1) * stride])
     });
     let k = params.morph_kernel;
