@@ -173,6 +173,7 @@ fn gradient_row(up: &[f32], row: &[f32], down: &[f32], one_sided: bool, out: &mu
 
 /// Rows `(up, down, one_sided)` around row `y` of a plane of `h` rows, each
 /// found through `row(i)`.
+#[inline(always)]
 fn neighbours<'a>(y: usize, h: usize, row: impl Fn(usize) -> &'a [f32]) -> (&'a [f32], &'a [f32], bool) {
     if h == 1 {
         (row(0), row(0), true)
@@ -211,6 +212,7 @@ pub fn gradient_magnitude(plane: &Plane, depth_levels: f32) -> Plane {
 }
 
 /// 0/1 bytes: magnitude strictly below `tau_g`.
+#[inline(always)]
 fn threshold_row(magnitudes: &[f32], tau_g: f32, out: &mut [u8]) {
     for (o, &m) in out.iter_mut().zip(magnitudes) {
         *o = (m < tau_g) as u8;
@@ -370,14 +372,6 @@ fn stream_flat_rows_portable(depth: &Plane, params: &GradientParams, mut emit: &
     let mut padded = vec![0.0f32; w + 2 * radius];
     let tap_offsets: Vec<usize> = (0..kernel.len()).collect();
     let mut row_offsets = vec![0usize; kernel.len()];
-    let mut smooth_row = |yy: usize, dst: &mut [f32]| {
-        let src = &depth.data[yy * w..(yy + 1) * w];
-        padded[radius..radius + w].copy_from_slice(src);
-        for j in (0..radius).chain(radius + w..w + 2 * radius) {
-            padded[j] = src[reflect101(j as isize - radius as isize, w)];
-        }
-        weighted_sum(&kernel, &tap_offsets, &padded, dst, None);
-    };
     // Scaled smoothed rows y-1, y, y+1 by index modulo 3.
     let mut scaled = vec![0.0f32; 3 * w];
     let mut magnitudes = vec![0.0f32; w];
@@ -385,30 +379,42 @@ fn stream_flat_rows_portable(depth: &Plane, params: &GradientParams, mut emit: &
     let mut rule = WindowRule::new(w, h, params.window, params.gamma);
     let mut horizontal_done = 0;
     let (levels, tau) = (params.depth_levels, params.tau_g);
-    let mut gradient_of = |y: usize, scaled: &[f32], rule: &mut WindowRule, emit: &mut dyn FnMut(usize, &[u8])| {
-        let (up, down, one_sided) = neighbours(y, h, |i| &scaled[(i % 3) * w..(i % 3 + 1) * w]);
-        let row = &scaled[(y % 3) * w..(y % 3 + 1) * w];
-        gradient_row(up, row, down, one_sided, &mut magnitudes);
-        threshold_row(&magnitudes, tau, &mut sub);
-        rule.push(&sub, emit);
-    };
-    for y in 0..h {
-        while horizontal_done <= (y + radius).min(h - 1) {
-            let s = horizontal_done % ring_rows;
-            smooth_row(horizontal_done, &mut horizontal[s * w..(s + 1) * w]);
-            horizontal_done += 1;
+    // Plain loops, no closures: a closure would be compiled apart from this
+    // function and miss its target features.
+    for y in 0..=h {
+        if y < h {
+            while horizontal_done <= (y + radius).min(h - 1) {
+                let src = &depth.data[horizontal_done * w..(horizontal_done + 1) * w];
+                padded[radius..radius + w].copy_from_slice(src);
+                for j in (0..radius).chain(radius + w..w + 2 * radius) {
+                    padded[j] = src[reflect101(j as isize - radius as isize, w)];
+                }
+                let s = horizontal_done % ring_rows;
+                weighted_sum(
+                    &kernel,
+                    &tap_offsets,
+                    &padded,
+                    &mut horizontal[s * w..(s + 1) * w],
+                    None,
+                );
+                horizontal_done += 1;
+            }
+            for (k, off) in row_offsets.iter_mut().enumerate() {
+                *off = (reflect101(y as isize + k as isize - radius as isize, h) % ring_rows) * w;
+            }
+            let dst = &mut scaled[(y % 3) * w..(y % 3 + 1) * w];
+            weighted_sum(&kernel, &row_offsets, &horizontal, dst, Some(levels));
         }
-        for (k, off) in row_offsets.iter_mut().enumerate() {
-            *off = (reflect101(y as isize + k as isize - radius as isize, h) % ring_rows) * w;
-        }
-        let dst = &mut scaled[(y % 3) * w..(y % 3 + 1) * w];
-        weighted_sum(&kernel, &row_offsets, &horizontal, dst, Some(levels));
-        // Row y - 1 has both its neighbours now.
+        // Row y - 1 has both its neighbours now (the last row has no row below).
         if y >= 1 {
-            gradient_of(y - 1, &scaled, &mut rule, &mut emit);
+            let g = y - 1;
+            let (up, down, one_sided) = neighbours(g, h, |i| &scaled[(i % 3) * w..(i % 3 + 1) * w]);
+            let row = &scaled[(g % 3) * w..(g % 3 + 1) * w];
+            gradient_row(up, row, down, one_sided, &mut magnitudes);
+            threshold_row(&magnitudes, tau, &mut sub);
+            rule.push(&sub, &mut emit);
         }
     }
-    gradient_of(h - 1, &scaled, &mut rule, &mut emit);
 }
 
 /// The flat mask of a sub-threshold mask by the clipped window rule.
