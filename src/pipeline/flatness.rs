@@ -47,9 +47,9 @@ pub fn reflect101(i: isize, n: usize) -> usize {
     }
 }
 
-/// Separable Gaussian smoothing with the reflect-101 border, each output
-/// multiplied by `scale` at the end.
-fn smooth_scaled(plane: &Plane, sigma: f32, scale: f32) -> Plane {
+/// Gaussian smoothing with the reflect-101 border (METHOD.md, exact conventions),
+/// separable: rows, then columns, each tap sum in kernel order.
+pub fn gaussian_smooth(plane: &Plane, sigma: f32) -> Plane {
     let (w, h) = (plane.width, plane.height);
     let kernel = gaussian_kernel(sigma);
     let radius = kernel.len() / 2;
@@ -60,39 +60,24 @@ fn smooth_scaled(plane: &Plane, sigma: f32, scale: f32) -> Plane {
     // Each row is copied once into a padded line, so the inner loop runs over
     // plain slices with no border test; sums run over the taps in order.
     let mut padded = vec![0.0f32; w + 2 * radius];
+    let tap_offsets: Vec<usize> = (0..kernel.len()).collect();
     for (src, dst) in plane.data.chunks_exact(w).zip(horizontal.data.chunks_exact_mut(w)) {
         // Only the 2·radius border entries need the reflect index.
         padded[radius..radius + w].copy_from_slice(src);
         for j in (0..radius).chain(radius + w..w + 2 * radius) {
             padded[j] = src[reflect101(j as isize - radius as isize, w)];
         }
-        for (k, &wk) in kernel.iter().enumerate() {
-            for (o, &p) in dst.iter_mut().zip(&padded[k..k + w]) {
-                *o += wk * p;
-            }
-        }
+        weighted_sum(&kernel, &tap_offsets, &padded, dst, None);
     }
     let mut out = Plane::filled(w, h, 0.0);
+    let mut row_offsets = vec![0usize; kernel.len()];
     for (y, dst) in out.data.chunks_exact_mut(w).enumerate() {
-        for (k, &wk) in kernel.iter().enumerate() {
-            let yy = reflect101(y as isize + k as isize - radius as isize, h);
-            let src = &horizontal.data[yy * w..(yy + 1) * w];
-            for (o, &p) in dst.iter_mut().zip(src) {
-                *o += wk * p;
-            }
+        for (k, off) in row_offsets.iter_mut().enumerate() {
+            *off = reflect101(y as isize + k as isize - radius as isize, h) * w;
         }
-        if scale != 1.0 {
-            for o in dst.iter_mut() {
-                *o *= scale;
-            }
-        }
+        weighted_sum(&kernel, &row_offsets, &horizontal.data, dst, None);
     }
     out
-}
-
-/// Gaussian smoothing with the reflect-101 border (METHOD.md, exact conventions).
-pub fn gaussian_smooth(plane: &Plane, sigma: f32) -> Plane {
-    smooth_scaled(plane, sigma, 1.0)
 }
 
 /// `dst[x] = scale · Σ_k kernel[k] · buf[offsets[k] + x]`, the taps summed in
