@@ -111,13 +111,37 @@ impl Mask {
         }
     }
 
-    /// Fills the axis-aligned box `[x0, y0, x1, y1)` (pixel coordinates, clipped to the image).
+    /// Fills the axis-aligned box `[x0, y0, x1, y1)` (pixel coordinates, clipped to the image;
+    /// corners in either order; a box with a non-finite corner fills nothing).
     pub fn fill_box(&mut self, x0: f64, y0: f64, x1: f64, y1: f64) {
+        if ![x0, y0, x1, y1].iter().all(|v| v.is_finite()) {
+            return;
+        }
         let clip = |v: f64, max: usize| -> usize { v.round().clamp(0.0, max as f64) as usize };
-        let (x0, x1) = (clip(x0, self.width), clip(x1, self.width));
-        let (y0, y1) = (clip(y0, self.height), clip(y1, self.height));
+        let (x0, x1) = (clip(x0.min(x1), self.width), clip(x0.max(x1), self.width));
+        let (y0, y1) = (clip(y0.min(y1), self.height), clip(y0.max(y1), self.height));
         for y in y0..y1 {
             self.data[y * self.width + x0..y * self.width + x1].fill(1);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fill_box_takes_corners_in_either_order_and_clips() {
+        let mut a = Mask::empty(10, 10);
+        a.fill_box(8.0, 8.0, 2.0, 2.0);
+        let mut b = Mask::empty(10, 10);
+        b.fill_box(2.0, 2.0, 8.0, 8.0);
+        assert_eq!(a, b);
+        assert_eq!(a.count(), 36);
+        let mut c = Mask::empty(10, 10);
+        c.fill_box(-5.0, -5.0, 50.0, f64::NAN);
+        assert_eq!(c.count(), 0);
+        c.fill_box(-5.0, -5.0, 50.0, 3.0);
+        assert_eq!(c.count(), 30);
     }
 }
