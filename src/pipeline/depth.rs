@@ -13,29 +13,68 @@ pub const NORMALISATION_EPSILON: f32 = 1e-6;
 /// Computed in `f64` and stored as `f32`. Values that are not finite (a
 /// model's NaN) take no part in the minimum and maximum and map to 0.
 pub fn normalize(raw: &Plane) -> Plane {
-    let (min, max) = raw
-        .data
-        .iter()
-        .filter(|v| v.is_finite())
-        .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| {
-            (lo.min(v), hi.max(v))
-        });
+    let (min, max) = finite_range(&raw.data);
     if min > max {
         return Plane::filled(raw.width, raw.height, 0.0);
     }
     let (min, range) = (min as f64, max as f64 - min as f64 + NORMALISATION_EPSILON as f64);
-    let data = raw
-        .data
-        .iter()
-        .map(|&v| {
-            if v.is_finite() {
-                (((v as f64 - min) / range) as f32).clamp(0.0, 1.0)
-            } else {
-                0.0
-            }
-        })
-        .collect();
+    let mut data = vec![0.0f32; raw.data.len()];
+    normalize_into(&raw.data, &mut data, min, range);
     Plane::from_vec(raw.width, raw.height, data)
+}
+
+fn normalize_into(src: &[f32], dst: &mut [f32], min: f64, range: f64) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU supports AVX2, checked just above.
+        return unsafe { normalize_into_avx2(src, dst, min, range) };
+    }
+    normalize_into_portable(src, dst, min, range)
+}
+
+/// The same loop compiled for AVX2: four divisions at a time, same rounding.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn normalize_into_avx2(src: &[f32], dst: &mut [f32], min: f64, range: f64) {
+    normalize_into_portable(src, dst, min, range)
+}
+
+#[inline(always)]
+fn normalize_into_portable(src: &[f32], dst: &mut [f32], min: f64, range: f64) {
+    // Selects rather than `clamp` and branches, so the loop vectorises; a
+    // NaN fails both comparisons and lands on 0, as do the infinities.
+    for (o, &v) in dst.iter_mut().zip(src) {
+        let q = ((v as f64 - min) / range) as f32;
+        let q = if q > 0.0 { q } else { 0.0 };
+        let q = if q < 1.0 { q } else { 1.0 };
+        *o = if v.abs() < f32::INFINITY { q } else { 0.0 };
+    }
+}
+
+/// The smallest and largest finite values (`(inf, -inf)` when there are none).
+fn finite_range(values: &[f32]) -> (f32, f32) {
+    // Sixteen independent lanes of compare-and-select, so the loop vectorises
+    // instead of running one long dependency chain.
+    const LANES: usize = 16;
+    let mut lo = [f32::INFINITY; LANES];
+    let mut hi = [f32::NEG_INFINITY; LANES];
+    let mut chunks = values.chunks_exact(LANES);
+    for chunk in &mut chunks {
+        for i in 0..LANES {
+            let v = chunk[i];
+            let finite = v.abs() < f32::INFINITY;
+            lo[i] = if finite && v < lo[i] { v } else { lo[i] };
+            hi[i] = if finite && v > hi[i] { v } else { hi[i] };
+        }
+    }
+    let (mut min, mut max) = (f32::INFINITY, f32::NEG_INFINITY);
+    for &v in chunks.remainder().iter().chain(&lo).chain(&hi) {
+        if v.is_finite() {
+            min = min.min(v);
+            max = max.max(v);
+        }
+    }
+    (min, max)
 }
 
 /// The 8-bit picture of a normalised depth map, nearer brighter: `round(255·D̂)`

@@ -123,20 +123,18 @@ impl Runner {
         } else {
             vec![batch.frames.len() - 1]
         };
-        let normalized_depth = run.timed(Stage::Depth, self.depth_maps(&batch, &depth_frames)).await;
-        let normalized_depth = match normalized_depth {
-            Ok(maps) => maps,
-            Err(warning) => {
-                run.warnings.push(warning);
-                BTreeMap::new()
-            }
-        };
+        let (normalized_depth, depth_warnings) = run.timed(Stage::Depth, self.depth_maps(&batch, &depth_frames)).await;
+        run.warnings.extend(depth_warnings);
         let decision_depth = normalized_depth.get(&(batch.frames.len() - 1)).cloned();
         if needs_depth && decision_depth.is_none() {
             run.warnings.push(
-                "no depth for the decision frame (none given and no depth model configured): \
-                 geometric hazards were skipped, only semantic hazards count"
-                    .into(),
+                if batch.depth.is_none() && self.backends.depth.is_none() {
+                    "no depth for the decision frame (none given and no depth model configured): \
+                     geometric hazards were skipped, only semantic hazards count"
+                } else {
+                    "no depth for the decision frame: geometric hazards were skipped, only semantic hazards count"
+                }
+                .into(),
             );
         }
 
@@ -164,7 +162,7 @@ impl Runner {
                 if pad_bbox.is_none() {
                     prompts.push(self.pad_prompt.clone());
                 }
-                match run.timed(Stage::Detect, self.detect(&decision, &prompts)).await {
+                match run.timed_detect(Stage::Detect, self, &decision, &prompts).await {
                     Ok(detections) => {
                         let (pad, hazards) = self.split_pad(detections);
                         pad_bbox = pad_bbox.or(pad);
@@ -176,12 +174,18 @@ impl Runner {
             }
             Method::FlatGround => {
                 let prompts = vec![FLAT_GROUND_PROMPT.to_string()];
-                match run.timed(Stage::Detect, self.detect(&decision, &prompts)).await {
+                match run.timed_detect(Stage::Detect, self, &decision, &prompts).await {
                     Ok(detections) => {
                         let safe = hazards::detector_mask(&detections, width, height);
                         detector_unsafe = Some(or_optional(safe.inverted(), client_hazards.as_ref()));
                     }
-                    Err(warning) => run.warnings.push(warning),
+                    Err(warning) => {
+                        // No flat ground known means no safe area known: all unsafe (pessimistic).
+                        run.warnings.push(format!(
+                            "{warning}; flat-ground knows no safe area without it, so the whole frame is unsafe"
+                        ));
+                        detector_unsafe = Some(Mask::full(width, height));
+                    }
                 }
             }
             Method::VlmBoxes => {
@@ -227,7 +231,12 @@ impl Runner {
                     .timed(Stage::Refine, self.assess_pad(&request, options.vlm_samples))
                     .await;
                 let (answer, agreement) = match answer {
-                    Ok(found) => found,
+                    Ok((answer, agreement, failed_samples)) => {
+                        if let Some(failed) = failed_samples {
+                            run.warnings.push(format!("refinement round {round}: {failed}"));
+                        }
+                        (answer, agreement)
+                    }
                     Err(warning) => {
                         run.warnings.push(format!("refinement round {round}: {warning}"));
                         break;
@@ -243,9 +252,18 @@ impl Runner {
                     refined_unsafe = Some(mask);
                     continue;
                 }
-                match run.timed(Stage::DetectRefined, self.detect(&decision, &prompts)).await {
+                // The pad is looked for again when the first pass did not find it.
+                let mut pass_prompts = prompts.clone();
+                if pad_bbox.is_none() && !self.lists_pad(&prompts) {
+                    pass_prompts.push(self.pad_prompt.clone());
+                }
+                match run
+                    .timed_detect(Stage::DetectRefined, self, &decision, &pass_prompts)
+                    .await
+                {
                     Ok(detections) => {
-                        let (_, hazards) = self.split_pad_keeping_listed(detections, &prompts);
+                        let (pad, hazards) = self.split_pad_keeping_listed(detections, &prompts);
+                        pad_bbox = pad_bbox.or(pad);
                         let mask =
                             or_optional(hazards::detector_mask(&hazards, width, height), client_hazards.as_ref());
                         current_unsafe = fuse(gradient_unsafe.as_ref(), Some(&mask), width, height);
@@ -377,53 +395,47 @@ impl Runner {
     }
 
     /// Normalised depth of the frames asked for: given maps win over the model.
-    /// Err is a warning: no depth at all.
-    async fn depth_maps(&self, batch: &Arc<Batch>, frames: &[usize]) -> Result<BTreeMap<usize, Plane>, String> {
+    /// A frame whose depth failed is left out, with a warning.
+    async fn depth_maps(&self, batch: &Arc<Batch>, frames: &[usize]) -> (BTreeMap<usize, Plane>, Vec<String>) {
         let mut maps = BTreeMap::new();
-        if frames.is_empty() {
-            return Ok(maps);
+        let mut warnings = Vec::new();
+        let model = self.backends.depth.clone();
+        if batch.depth.is_none() && model.is_none() {
+            return (maps, warnings);
         }
-        if let Some(given) = &batch.depth {
-            for &i in frames {
-                let raw = given[i].clone();
-                let map = self
-                    .cpu(move || depth::normalize(&raw))
-                    .await
-                    .map_err(|e| e.to_string())?;
-                maps.insert(i, map);
-            }
-            return Ok(maps);
-        }
-        let Some(model) = self.backends.depth.clone() else {
-            return Ok(maps);
-        };
         for &i in frames {
-            let (model, batch) = (model.clone(), batch.clone());
-            let estimated = self
-                .cpu(move || model.estimate(&batch.frames[i]).map(|raw| depth::normalize(&raw)))
-                .await
-                .map_err(|e| e.to_string())?;
-            match estimated {
-                Ok(map) => {
+            let (batch, model) = (batch.clone(), model.clone());
+            let work = move || match (&batch.depth, model) {
+                (Some(given), _) => Ok(depth::normalize(&given[i])),
+                (None, Some(model)) => model.estimate(&batch.frames[i]).map(|raw| depth::normalize(&raw)),
+                (None, None) => unreachable!("checked above"),
+            };
+            match self.cpu(work).await {
+                Ok(Ok(map)) => {
                     maps.insert(i, map);
                 }
-                Err(error) => {
-                    return Err(format!(
-                        "depth estimation failed ({error}); geometric hazards were skipped"
-                    ));
-                }
+                Ok(Err(error)) => warnings.push(format!("depth estimation of frame {i} failed ({error})")),
+                Err(error) => warnings.push(format!("depth of frame {i} failed ({error})")),
             }
         }
-        Ok(maps)
+        (maps, warnings)
     }
 
-    /// One detection pass; Err is a warning.
-    async fn detect(&self, frame: &Arc<RgbImage>, prompts: &[String]) -> Result<Vec<Detection>, String> {
+    /// One detection pass; its warnings (e.g. masks that did not decode) join the run's.
+    /// Err is a warning: the pass gave nothing.
+    async fn detect(
+        &self,
+        frame: &Arc<RgbImage>,
+        prompts: &[String],
+        warnings: &mut Vec<String>,
+    ) -> Result<Vec<Detection>, String> {
         let detector = self.backends.detector.as_ref().ok_or("no detector is configured")?;
-        detector
-            .detect(frame.clone(), prompts)
+        let report = detector
+            .detect_reporting(frame.clone(), prompts)
             .await
-            .map_err(|e| format!("the detector failed ({e}); its hazards are missing from this pass"))
+            .map_err(|e| format!("the detector failed ({e}); its hazards are missing from this pass"))?;
+        warnings.extend(report.warnings);
+        Ok(report.detections)
     }
 
     /// Separates the pad from the hazards: the best-scoring pad box `[x, y, w, h]`.
@@ -438,14 +450,19 @@ impl Runner {
         )
     }
 
+    /// Whether `prompts` name the pad (the VLM lists it when it is unsafe).
+    fn lists_pad(&self, prompts: &[String]) -> bool {
+        let pad_label = self.pad_prompt.trim().to_lowercase();
+        prompts.iter().any(|p| p.trim().to_lowercase() == pad_label)
+    }
+
     /// Like [`Self::split_pad`], but the pad stays a hazard when the VLM listed it.
     fn split_pad_keeping_listed(
         &self,
         detections: Vec<Detection>,
         prompts: &[String],
     ) -> (Option<[f64; 4]>, Vec<Detection>) {
-        let pad_label = self.pad_prompt.trim().to_lowercase();
-        if prompts.iter().any(|p| p.trim().to_lowercase() == pad_label) {
+        if self.lists_pad(prompts) {
             (None, detections)
         } else {
             self.split_pad(detections)
@@ -453,8 +470,13 @@ impl Runner {
     }
 
     /// Agent 1, asked `samples` times at once; the majority verdict wins.
-    /// Returns the first answer agreeing with the majority and the share agreeing.
-    async fn assess_pad(&self, request: &PadAssessmentRequest, samples: u32) -> Result<(PadAssessment, f64), String> {
+    /// Returns the first answer agreeing with the majority, the share of the
+    /// answers agreeing, and a warning when some samples failed.
+    async fn assess_pad(
+        &self,
+        request: &PadAssessmentRequest,
+        samples: u32,
+    ) -> Result<(PadAssessment, f64, Option<String>), String> {
         let vlm = self.backends.vlm.as_ref().ok_or("no VLM is configured")?;
         let asks = (0..samples.max(1)).map(|_| vlm.assess_pad(request));
         let answers = futures_util::future::join_all(asks).await;
@@ -468,7 +490,8 @@ impl Runner {
         }
         if good.is_empty() {
             return Err(format!(
-                "the VLM's pad assessment failed ({}); kept the initial prompts and judged the pad by geometry",
+                "the VLM's pad assessment failed ({}); kept the initial prompts, and the pad is judged by geometry \
+                 where its box is known",
                 errors.join("; ")
             ));
         }
@@ -481,11 +504,19 @@ impl Runner {
             }
         }
         let agreement = count(majority) as f64 / good.len() as f64;
+        let failed_samples = (!errors.is_empty()).then(|| {
+            format!(
+                "{} of {} pad assessment samples failed ({}); the verdict is the majority of the others",
+                errors.len(),
+                errors.len() + good.len(),
+                errors.join("; ")
+            )
+        });
         let chosen = good
             .into_iter()
             .find(|a| a.landing_pad_safe == majority)
             .expect("majority has a member");
-        Ok((chosen, agreement))
+        Ok((chosen, agreement, failed_samples))
     }
 
     /// Agent 2 when the method uses it, else the heuristic ranking.
@@ -713,6 +744,20 @@ impl<'a> RunState<'a> {
         let out = work.await;
         self.finish(stage, started.elapsed().as_secs_f64() * 1000.0);
         out
+    }
+
+    /// A detection pass as a stage; the pass's warnings join the run's.
+    async fn timed_detect(
+        &mut self,
+        stage: Stage,
+        runner: &Runner,
+        frame: &Arc<RgbImage>,
+        prompts: &[String],
+    ) -> Result<Vec<Detection>, String> {
+        let mut warnings = Vec::new();
+        let found = self.timed(stage, runner.detect(frame, prompts, &mut warnings)).await;
+        self.warnings.extend(warnings);
+        found
     }
 
     fn finish(&mut self, stage: Stage, elapsed_ms: f64) {
