@@ -297,12 +297,7 @@ fn read_json(body: &[u8]) -> Result<(EncodedBatch, Option<RunOptions>), ApiError
     };
     let options = match request.options {
         None => None,
-        Some(value) => {
-            let options: RunOptions = serde_json::from_value(value)
-                .map_err(|e| ApiError::InvalidOptions(format!("options are not valid: {e}")))?;
-            options.validate()?;
-            Some(options)
-        }
+        Some(value) => Some(RunOptions::from_value(value)?),
     };
     Ok((batch, options))
 }

@@ -229,8 +229,18 @@ impl Default for RunOptions {
 impl RunOptions {
     /// Parses and validates the JSON of run options.
     pub fn from_json(text: &str) -> Result<Self, PipelineError> {
-        let options: RunOptions = serde_json::from_str(text)
-            .map_err(|e| PipelineError::InvalidOptions(format!("options are not valid: {e}")))?;
+        let options: RunOptions = serde_json::from_str(text).map_err(|e| {
+            let value: Option<serde_json::Value> = serde_json::from_str(text).ok();
+            PipelineError::InvalidOptions(describe_error(value.as_ref(), &e))
+        })?;
+        options.validate()?;
+        Ok(options)
+    }
+
+    /// Options from a parsed JSON value (the `options` of a JSON batch), validated.
+    pub fn from_value(value: serde_json::Value) -> Result<Self, PipelineError> {
+        let options: RunOptions = serde_json::from_value(value.clone())
+            .map_err(|e| PipelineError::InvalidOptions(describe_error(Some(&value), &e)))?;
         options.validate()?;
         Ok(options)
     }
@@ -332,6 +342,31 @@ impl RunOptions {
     }
 }
 
+/// serde's message names the wrong type but not where it is: find the key whose value alone
+/// fails to parse (`gradient.x` for nested ones), so the caller knows which option to fix.
+fn describe_error(value: Option<&serde_json::Value>, error: &serde_json::Error) -> String {
+    let location = value.and_then(|v| v.as_object()).and_then(|object| {
+        object.iter().find_map(|(key, v)| {
+            let alone = serde_json::json!({ key: v });
+            serde_json::from_value::<RunOptions>(alone).err()?;
+            let nested = match (key.as_str(), v.as_object()) {
+                ("gradient", Some(inner)) => inner
+                    .iter()
+                    .find(|(k, x)| {
+                        serde_json::from_value::<GradientParams>(serde_json::json!({ k.as_str(): x })).is_err()
+                    })
+                    .map(|(k, _)| format!("gradient.{k}")),
+                _ => None,
+            };
+            Some(nested.unwrap_or_else(|| key.clone()))
+        })
+    });
+    match location {
+        Some(key) => format!("options are not valid: {key}: {error}"),
+        None => format!("options are not valid: {error}"),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -352,6 +387,22 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("sigmaa"), "{err}");
+    }
+
+    #[test]
+    fn values_of_the_wrong_type_are_refused_with_their_key() {
+        for (json, key) in [
+            (r#"{"eta": "high"}"#, "eta: "),
+            (r#"{"top_k": -1}"#, "top_k: "),
+            (r#"{"top_n": 99999999999999999999999}"#, "top_n: "),
+            (r#"{"gradient": {"window": "wide"}}"#, "gradient.window: "),
+        ] {
+            let err = RunOptions::from_json(json).unwrap_err().to_string();
+            assert!(err.contains(key), "{json}: {err}");
+            let value: serde_json::Value = serde_json::from_str(json).unwrap();
+            let err = RunOptions::from_value(value).unwrap_err().to_string();
+            assert!(err.contains(key), "{json}: {err}");
+        }
     }
 
     #[test]
