@@ -1,0 +1,234 @@
+//! Overload against the real server: one worker, a queue of three, dozens of posts at once.
+//! The excess gets 429 with `Retry-After`, nothing is a 5xx, every accepted run succeeds and
+//! none is lost. The test prints the figures of tests/RELIABILITY.md: posts, accepted,
+//! rejected, lost, the server's peak resident memory and the p99 latency of the answers.
+
+mod service_support;
+mod support;
+
+use std::time::{Duration, Instant};
+
+use serde_json::{json, Value};
+use service_support::*;
+use support::dinox;
+
+const CAPACITY: usize = 3;
+
+/// The pid of the server using `data_dir` (its command line names the folder).
+fn server_pid(server: &Server) -> u32 {
+    let wanted = server.data_dir.to_string_lossy().to_string();
+    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = entry.file_name().to_string_lossy().parse::<u32>() else {
+            continue;
+        };
+        let Ok(cmdline) = std::fs::read(format!("/proc/{pid}/cmdline")) else {
+            continue;
+        };
+        let args: Vec<String> = cmdline
+            .split(|b| *b == 0)
+            .map(|a| String::from_utf8_lossy(a).to_string())
+            .collect();
+        if args.iter().any(|a| a == "serve") && args.iter().any(|a| *a == wanted) {
+            return pid;
+        }
+    }
+    panic!("no server process for {wanted}");
+}
+
+/// A field of /proc/PID/status in KiB (VmHWM: peak resident set).
+fn status_kib(pid: u32, field: &str) -> u64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix(field))
+        .and_then(|rest| rest.trim_start_matches(':').split_whitespace().next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("{field} in /proc/{pid}/status"))
+}
+
+struct Answer {
+    status: u16,
+    retry_after: Option<String>,
+    content_type: String,
+    body: Value,
+    latency: Duration,
+}
+
+/// Posts `count` batches at once; answers each post's outcome.
+async fn post_at_once(server: &Server, count: usize, parts: impl Fn() -> Vec<Part>) -> Vec<Answer> {
+    let bodies: Vec<(String, Vec<u8>)> = (0..count).map(|_| multipart(&parts())).collect();
+    let http = client();
+    let posts = bodies.into_iter().map(|(content_type, body)| {
+        let request = http
+            .post(server.url("/v1/runs"))
+            .header("content-type", content_type)
+            .body(body);
+        tokio::spawn(async move {
+            let started = Instant::now();
+            let response = request.send().await.unwrap();
+            let status = response.status().as_u16();
+            let header = |name: &str| {
+                response
+                    .headers()
+                    .get(name)
+                    .and_then(|v| v.to_str().ok())
+                    .map(str::to_string)
+            };
+            let retry_after = header("retry-after");
+            let content_type = header("content-type").unwrap_or_default();
+            let text = response.text().await.unwrap();
+            Answer {
+                status,
+                retry_after,
+                content_type,
+                body: serde_json::from_str(&text).unwrap_or(Value::String(text)),
+                latency: started.elapsed(),
+            }
+        })
+    });
+    let mut answers = Vec::new();
+    for post in posts.collect::<Vec<_>>() {
+        answers.push(post.await.unwrap());
+    }
+    answers
+}
+
+fn p99(answers: &[Answer]) -> Duration {
+    let mut latencies: Vec<Duration> = answers.iter().map(|a| a.latency).collect();
+    latencies.sort();
+    let index = ((latencies.len() as f64 * 0.99).ceil() as usize).clamp(1, latencies.len()) - 1;
+    latencies[index]
+}
+
+/// Checks every answer is 202 or a 429 problem with `Retry-After`; answers the accepted ids.
+fn accepted_ids(answers: &[Answer]) -> Vec<String> {
+    let mut ids = Vec::new();
+    for answer in answers {
+        assert!(answer.status < 500, "a {}: {}", answer.status, answer.body);
+        match answer.status {
+            202 => ids.push(answer.body["id"].as_str().unwrap().to_string()),
+            429 => {
+                assert_eq!(answer.content_type, "application/problem+json");
+                let after: u64 = answer.retry_after.as_deref().expect("Retry-After").parse().unwrap();
+                assert!(after >= 1);
+                let detail = answer.body["detail"].as_str().unwrap();
+                assert!(detail.contains("queue is full"), "{detail}");
+            }
+            other => panic!("a {other}: {}", answer.body),
+        }
+    }
+    ids
+}
+
+/// Every accepted run succeeds, and the listing holds exactly those runs: none lost or doubled.
+async fn assert_none_lost(server: &Server, ids: &[String], timeout: Duration) {
+    for id in ids {
+        let run = wait_until_final(server, id, timeout).await;
+        assert_eq!(run["status"], "succeeded", "{run}");
+    }
+    let (_, list) = get_json(server, "/v1/runs?limit=500").await;
+    let mut listed: Vec<String> = list["runs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["id"].as_str().unwrap().to_string())
+        .collect();
+    let mut expected = ids.to_vec();
+    listed.sort();
+    expected.sort();
+    assert_eq!(listed, expected, "the stored runs are exactly the accepted ones");
+}
+
+fn report(label: &str, server: &Server, answers: &[Answer], accepted: usize) {
+    let pid = server_pid(server);
+    println!(
+        "overload ({label}): posts {}, accepted {accepted}, rejected {}, lost 0, peak RSS {:.1} MiB, p99 answer {:.0} ms",
+        answers.len(),
+        answers.len() - accepted,
+        status_kib(pid, "VmHWM") as f64 / 1024.0,
+        p99(answers).as_secs_f64() * 1000.0,
+    );
+}
+
+#[tokio::test]
+async fn forty_posts_at_once_on_a_queue_of_three_lose_nothing() {
+    let capacity = CAPACITY.to_string();
+    let server = Server::start(&["--workers", "1", "--queue-capacity", &capacity], &[]);
+    let options = json!({"method": "gradient", "radius_px": 6});
+    let answers = post_at_once(&server, 40, || batch_parts(4, 320, 240, &options)).await;
+    let ids = accepted_ids(&answers);
+    assert!(!ids.is_empty(), "some posts are accepted");
+    assert!(
+        ids.len() < answers.len(),
+        "a queue of {CAPACITY} cannot take 40 runs at once"
+    );
+    assert_none_lost(&server, &ids, Duration::from_secs(120)).await;
+    report("CPU, 4 frames 320x240", &server, &answers, ids.len());
+    // A full queue is not a broken one: once it drains, posts are accepted again.
+    let (status, _, run) = post_batch(&server, "?wait=60", &batch_parts(1, 64, 48, &options), None).await;
+    assert_eq!((status, run["status"].as_str()), (200, Some("succeeded")), "{run}");
+}
+
+#[tokio::test]
+async fn the_limit_on_runs_in_flight_holds_while_runs_wait_on_a_slow_detector() {
+    // Each detection pass creates a task and polls it after the client's 500 ms interval:
+    // the runs sit waiting on the upstream, not on the CPU.
+    let detector = dinox::server(vec![dinox::task_created()], vec![dinox::success(vec![])]).await;
+    let capacity = CAPACITY.to_string();
+    let server = Server::start(
+        &[
+            "--workers",
+            "1",
+            "--queue-capacity",
+            &capacity,
+            "--detector",
+            "dinox",
+            "--detector-url",
+            &detector.base_url,
+            "--detector-timeout",
+            "10s",
+        ],
+        &[("DINOX_API_TOKEN", "overload-test-token")],
+    );
+    let options = json!({"method": "detector", "radius_px": 6});
+    let started = Instant::now();
+    let answers = post_at_once(&server, 24, || batch_parts(1, 64, 48, &options)).await;
+    let ids = accepted_ids(&answers);
+    assert!(
+        !ids.is_empty() && ids.len() <= CAPACITY,
+        "at most {CAPACITY} of 24 accepted: {}",
+        ids.len()
+    );
+    // While they wait on the detector the queue stays full.
+    let (_, ready) = get_json(&server, "/readyz").await;
+    assert!(
+        ready["queue"]["in_flight"].as_u64().unwrap() <= CAPACITY as u64,
+        "{ready}"
+    );
+    let (status, headers, body) = post_batch(&server, "", &batch_parts(1, 64, 48, &options), None).await;
+    if status == 429 {
+        assert_problem(status, &headers, &body, 429);
+    } else {
+        assert_eq!(status, 202, "{body}");
+    }
+    let mut all = ids.clone();
+    if status == 202 {
+        all.push(body["id"].as_str().unwrap().to_string());
+    }
+    // Within the detector's timeout (10 s per pass), not only eventually.
+    assert_none_lost(&server, &all, Duration::from_secs(30)).await;
+    println!(
+        "slow detector: {} runs finished {:.1} s after the posts",
+        all.len(),
+        started.elapsed().as_secs_f64()
+    );
+    for id in &all {
+        let (_, run) = get_json(&server, &format!("/v1/runs/{id}")).await;
+        assert_eq!(run["result"]["warnings"], json!([]), "{run}");
+    }
+    assert!(
+        !detector.requests_to(dinox::CREATE_PATH).is_empty(),
+        "the runs used the detector"
+    );
+    report("slow DINO-X", &server, &answers, ids.len());
+}
