@@ -148,6 +148,15 @@ impl From<PipelineError> for ApiError {
 
 impl From<StoreError> for ApiError {
     fn from(error: StoreError) -> Self {
+        if error.is_storage_unavailable() {
+            // The full message (with paths) goes to the log; the caller learns what it can do.
+            tracing::error!(%error, "storage unavailable");
+            return ApiError::NotReady(
+                "the service's storage cannot be written (disk full or read-only); nothing was stored, \
+                 retry later"
+                    .into(),
+            );
+        }
         ApiError::Internal(error.to_string())
     }
 }
@@ -187,6 +196,16 @@ mod tests {
         assert_eq!(options.status(), StatusCode::UNPROCESSABLE_ENTITY);
         let image: ApiError = PipelineError::Count("no frames".into()).into();
         assert_eq!(image.status(), StatusCode::BAD_REQUEST);
+    }
+
+    #[test]
+    fn a_full_disk_is_503_not_500() {
+        let full = StoreError::Io(std::io::Error::from_raw_os_error(28));
+        let error: ApiError = full.into();
+        assert_eq!(error.status(), StatusCode::SERVICE_UNAVAILABLE);
+        assert!(error.problem().detail.contains("storage"));
+        let corrupt: ApiError = StoreError::Corrupt("bad row".into()).into();
+        assert_eq!(corrupt.status(), StatusCode::INTERNAL_SERVER_ERROR);
     }
 
     #[test]

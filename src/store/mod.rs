@@ -69,6 +69,26 @@ pub enum StoreError {
     Corrupt(String),
 }
 
+impl StoreError {
+    /// True when the data folder cannot take writes (disk full, read-only, I/O failing):
+    /// the service is unavailable for new runs, not broken, and recovers with the storage.
+    pub fn is_storage_unavailable(&self) -> bool {
+        // ENOSPC, EROFS, EDQUOT, EIO.
+        let os_error = |e: &std::io::Error| matches!(e.raw_os_error(), Some(28 | 30 | 122 | 5));
+        match self {
+            StoreError::Io(e) => os_error(e),
+            StoreError::Database(sqlx::Error::Io(e)) => os_error(e),
+            StoreError::Database(sqlx::Error::Database(e)) => {
+                // SQLite's primary result codes are the low byte of the extended ones:
+                // IOERR 10, FULL 13, READONLY 8, CANTOPEN 14.
+                let code = e.code().and_then(|c| c.parse::<i32>().ok()).unwrap_or(0);
+                matches!(code & 0xff, 8 | 10 | 13 | 14)
+            }
+            _ => false,
+        }
+    }
+}
+
 /// The size of a run's frames.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, ToSchema)]
 pub struct FrameInfo {
