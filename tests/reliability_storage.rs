@@ -135,3 +135,46 @@ async fn a_full_data_folder_answers_503_and_recovers() {
     assert_eq!(integrity_check(&data_dir).await, "ok");
     println!("storage: {tried} posts refused with 503 while the disk was full, then 2 accepted and succeeded; integrity_check ok");
 }
+
+#[tokio::test]
+async fn a_run_that_ends_while_the_disk_is_full_is_stored_once_space_returns() {
+    let Some(tmpfs) = Tmpfs::mount("24m") else {
+        println!("skipped: this process may not mount a tmpfs (needs root)");
+        return;
+    };
+    let data_dir = tmpfs.path().join("data");
+    std::fs::create_dir(&data_dir).unwrap();
+    let server = Server::start_in(&data_dir, &["--workers", "1"], &[]);
+    let options = json!({"method": "gradient", "radius_px": 6});
+    let (status, _, run) = post_batch(&server, "", &batch_parts(4, 640, 480, &options), None).await;
+    assert_eq!(status, 202, "{run}");
+    let id = run["id"].as_str().unwrap().to_string();
+    let filler = fill(tmpfs.path());
+    let (_, now) = get_json(&server, &format!("/v1/runs/{id}")).await;
+    assert!(
+        matches!(now["status"].as_str(), Some("queued" | "running")),
+        "the run is still under way when the disk fills: {now}"
+    );
+    // Long enough for the run to reach its end and fail to store its pictures.
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    let (status, during) = get_json(&server, &format!("/v1/runs/{id}")).await;
+    assert_eq!(status, 200, "{during}");
+    assert_ne!(
+        during["status"], "succeeded",
+        "nothing can be stored while the disk is full: {during}"
+    );
+    std::fs::remove_file(&filler).unwrap();
+    let run = wait_until_final(&server, &id, Duration::from_secs(30)).await;
+    assert_eq!(run["status"], "succeeded", "{run}");
+    let picture = client()
+        .get(server.url(&format!("/v1/runs/{id}/artifacts/safety_map")))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(picture.status(), 200);
+    let (_, ready) = get_json(&server, "/readyz").await;
+    assert_eq!(ready["queue"]["in_flight"], 0, "{ready}");
+    drop(server);
+    assert_eq!(integrity_check(&data_dir).await, "ok");
+    println!("storage: a run ending while the disk was full succeeded once space returned");
+}

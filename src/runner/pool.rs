@@ -432,6 +432,7 @@ struct Context {
     runner: Arc<Runner>,
     journal: Arc<dyn RunJournal>,
     limits: DecodeLimits,
+    shutdown: watch::Receiver<bool>,
 }
 
 /// How the pool is set up.
@@ -463,6 +464,7 @@ impl Pool {
             runner,
             journal,
             limits: config.limits,
+            shutdown: shutdown.clone(),
         });
         let handle = tokio::spawn(dispatch(context, jobs, run_slots, config.shutdown_grace, shutdown));
         (Arc::new(Pool { hub, queue, run_slots }), handle)
@@ -655,7 +657,7 @@ async fn decode_stored(context: &Context, id: Uuid) -> Result<(Arc<Batch>, f64),
 
 async fn finish(context: &Context, id: Uuid, outcome: RunOutcome) {
     let history = context.hub.history(id);
-    let terminal = match context.journal.finish(id, &outcome, &history).await {
+    let terminal = match store_outcome(context, id, &outcome, &history).await {
         Ok(Some(run)) => match &outcome {
             RunOutcome::Succeeded(_) => {
                 tracing::info!("run succeeded");
@@ -682,6 +684,32 @@ async fn finish(context: &Context, id: Uuid, outcome: RunOutcome) {
     };
     context.hub.publish(id, terminal);
     context.hub.close(id);
+}
+
+/// Stores a run's outcome. While that fails (a full disk, say) it tries again with a growing
+/// pause, so the run ends once storage works again instead of reading `running` until a
+/// restart; a shutdown stops the tries (the run is then re-run at the next start).
+async fn store_outcome(
+    context: &Context,
+    id: Uuid,
+    outcome: &RunOutcome,
+    history: &[SentEvent],
+) -> Result<Option<serde_json::Value>, String> {
+    let mut pause = Duration::from_millis(250);
+    let mut shutdown = context.shutdown.clone();
+    loop {
+        match context.journal.finish(id, outcome, history).await {
+            Err(error) if !*shutdown.borrow() => {
+                tracing::warn!(%error, retry_in_ms = pause.as_millis() as u64, "could not store the outcome; trying again");
+                tokio::select! {
+                    _ = tokio::time::sleep(pause) => {}
+                    _ = stopped(&mut shutdown) => return Err(error),
+                }
+                pause = (pause * 2).min(Duration::from_secs(5));
+            }
+            other => return other,
+        }
+    }
 }
 
 /// Turns the runner's stage reports into events and metrics.
