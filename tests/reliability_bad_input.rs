@@ -621,6 +621,23 @@ fn cases() -> Vec<Case> {
             status: 422,
             detail: "options are not valid",
         },
+        Case {
+            name: "JSON depth count mismatch",
+            send: json_body(
+                json!({"frames": [b64(&frame_png(W, H, 0))], "depth": [b64(&depth_png(W, H)), b64(&depth_png(W, H))]}),
+            ),
+            status: 400,
+            detail: "got 2 depth maps for 1 frames",
+        },
+        Case {
+            name: "multipart/mixed body",
+            send: Send::Body {
+                content_type: Some("multipart/mixed; boundary=abc"),
+                body: b"--abc--".to_vec(),
+            },
+            status: 415,
+            detail: "multipart/mixed",
+        },
         // --- listing ---
         Case {
             name: "limit negative",
@@ -774,6 +791,25 @@ fn cases() -> Vec<Case> {
             send: get("/v1/runs/{run}/artifacts/detector_mask"),
             status: 404,
             detail: "has no detector_mask",
+        },
+        // --- WebSocket routes without an upgrade ---
+        Case {
+            name: "run events of a run id no UUID",
+            send: get("/v1/runs/nope/events"),
+            status: 404,
+            detail: "run ids are UUIDs",
+        },
+        Case {
+            name: "run events without an upgrade",
+            send: get("/v1/runs/{run}/events"),
+            status: 400,
+            detail: "WebSocket",
+        },
+        Case {
+            name: "all events without an upgrade",
+            send: get("/v1/events"),
+            status: 400,
+            detail: "WebSocket",
         },
         // --- routes and methods ---
         Case {
