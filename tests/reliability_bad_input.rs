@@ -638,6 +638,18 @@ fn cases() -> Vec<Case> {
             status: 415,
             detail: "multipart/mixed",
         },
+        Case {
+            name: "JSON body over --max-body",
+            send: json_body(json!({"frames": ["A".repeat(3 << 20)]})),
+            status: 413,
+            detail: "larger than the limit (--max-body)",
+        },
+        Case {
+            name: "10000 tiny frame parts",
+            send: multipart("", (0..10_000).map(|_| Part::png("frame", vec![1])).collect()),
+            status: 400,
+            detail: "1 to 16 frames, got 10000",
+        },
         // --- listing ---
         Case {
             name: "limit negative",
