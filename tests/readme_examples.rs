@@ -1,7 +1,7 @@
 //! The curl examples of the README run against a real server, so they never rot.
 //!
 //! The examples live between `<!-- api-examples:start -->` and `<!-- api-examples:end -->`
-//! in README.md; until that section is there, they are read from docs-draft/API-EXAMPLES.md.
+//! in README.md.
 //! Each ```sh block whose first line is `# example: NAME` runs with bash in a folder
 //! holding a small batch, with `SEESAY` (the base URL), `RUN` (a fresh finished run) and
 //! `SEESAY_KEY` set. Blocks that use `$SEESAY_KEY` run against a server that requires it.
@@ -23,12 +23,7 @@ struct Example {
 
 fn examples_text() -> String {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let readme = std::fs::read_to_string(root.join("README.md")).unwrap_or_default();
-    let text = if readme.contains(START) {
-        readme
-    } else {
-        std::fs::read_to_string(root.join("docs-draft/API-EXAMPLES.md")).expect("docs-draft/API-EXAMPLES.md exists")
-    };
+    let text = std::fs::read_to_string(root.join("README.md")).expect("README.md exists");
     let start = text.find(START).expect("the examples section starts with its marker");
     let end = text.find(END).expect("the examples section ends with its marker");
     text[start..end].to_string()
