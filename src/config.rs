@@ -193,11 +193,11 @@ pub struct ServeArgs {
 /// `seesay run`.
 #[derive(Debug, Clone, Args)]
 pub struct RunArgs {
-    /// Frames, oldest first; the last is the decision frame (repeat the flag).
-    #[arg(long = "frame", required = true, num_args = 1)]
+    /// Frames, oldest first; the last is the decision frame (`--frame a.png b.png` or the flag repeated).
+    #[arg(long = "frame", required = true, num_args = 1..)]
     pub frames: Vec<PathBuf>,
     /// Depth maps, one per frame (8- or 16-bit grayscale PNG).
-    #[arg(long = "depth", num_args = 1)]
+    #[arg(long = "depth", num_args = 1..)]
     pub depth: Vec<PathBuf>,
     /// Semantic hazard mask of the decision frame (PNG, >= 128 = unsafe), instead of a detector.
     #[arg(long)]

@@ -201,3 +201,18 @@ fn invalid_options_are_refused_with_the_option_named() {
     args.extend(["--options".into(), r#"{"eta": 2}"#.into()]);
     assert_fails_with(&args, "eta");
 }
+
+#[test]
+fn several_frames_may_follow_one_flag() {
+    let dir = tempfile::tempdir().unwrap();
+    let (frames, depth) = write_batch(dir.path(), 3);
+    let out = dir.path().join("out");
+    let mut args = vec!["run".to_string(), "--frame".into()];
+    args.extend(frames.iter().map(|f| f.display().to_string()));
+    args.push("--depth".into());
+    args.extend(depth.iter().map(|d| d.display().to_string()));
+    args.extend(["--out".into(), out.display().to_string()]);
+    let output = seesay(&as_strs(&args));
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    assert!(out.join("result.json").exists());
+}
