@@ -38,9 +38,9 @@ pub struct SentImage {
 /// CPU work: runs on a blocking thread.
 pub async fn prepare_image(frame: std::sync::Arc<RgbImage>, max_edge: u32) -> Result<SentImage, BackendError> {
     tokio::task::spawn_blocking(move || {
-        let sent = images::downscale_rgb(&frame, max_edge);
+        let sent = images::downscale(&frame, max_edge);
         Ok(SentImage {
-            png: images::png_rgb(&sent)?,
+            png: crate::pipeline::render::encode_png(&sent),
             width: sent.width(),
             height: sent.height(),
             scale_x: frame.width() as f64 / sent.width() as f64,

@@ -5,7 +5,7 @@ use std::io::Cursor;
 use base64::Engine;
 use image::codecs::jpeg::JpegEncoder;
 use image::imageops::FilterType;
-use image::{GrayImage, ImageEncoder, RgbImage};
+use image::{ImageBuffer, ImageEncoder, Pixel, RgbImage};
 
 use super::BackendError;
 
@@ -33,51 +33,16 @@ pub fn shrunk_size(width: u32, height: u32, long_side: u32) -> (u32, u32) {
 }
 
 /// `image` shrunk so its long side is at most `long_side` (a copy either way).
-pub fn downscale_rgb(image: &RgbImage, long_side: u32) -> RgbImage {
+pub fn downscale<P: Pixel + 'static>(
+    image: &ImageBuffer<P, Vec<P::Subpixel>>,
+    long_side: u32,
+) -> ImageBuffer<P, Vec<P::Subpixel>> {
     let (w, h) = shrunk_size(image.width(), image.height(), long_side);
     if (w, h) == image.dimensions() {
         image.clone()
     } else {
         image::imageops::resize(image, w, h, FilterType::Triangle)
     }
-}
-
-/// `image` shrunk so its long side is at most `long_side` (a copy either way).
-pub fn downscale_gray(image: &GrayImage, long_side: u32) -> GrayImage {
-    let (w, h) = shrunk_size(image.width(), image.height(), long_side);
-    if (w, h) == image.dimensions() {
-        image.clone()
-    } else {
-        image::imageops::resize(image, w, h, FilterType::Triangle)
-    }
-}
-
-/// PNG bytes of an RGB image (lossless: what detectors get).
-pub fn png_rgb(image: &RgbImage) -> Result<Vec<u8>, BackendError> {
-    let mut out = Vec::new();
-    image::codecs::png::PngEncoder::new(&mut out)
-        .write_image(
-            image.as_raw(),
-            image.width(),
-            image.height(),
-            image::ExtendedColorType::Rgb8,
-        )
-        .map_err(|e| BackendError::Inference(format!("cannot encode PNG: {e}")))?;
-    Ok(out)
-}
-
-/// PNG bytes of a grayscale image (depth views: smooth, they compress well).
-pub fn png_gray(image: &GrayImage) -> Result<Vec<u8>, BackendError> {
-    let mut out = Vec::new();
-    image::codecs::png::PngEncoder::new(&mut out)
-        .write_image(
-            image.as_raw(),
-            image.width(),
-            image.height(),
-            image::ExtendedColorType::L8,
-        )
-        .map_err(|e| BackendError::Inference(format!("cannot encode PNG: {e}")))?;
-    Ok(out)
 }
 
 /// JPEG bytes of an RGB image at [`JPEG_QUALITY`].
@@ -119,7 +84,7 @@ mod tests {
         assert_eq!(shrunk_size(2048, 1024, 1024), (1024, 512));
         assert_eq!(shrunk_size(1080, 1920, 1536), (864, 1536));
         let image = RgbImage::new(300, 100);
-        assert_eq!(downscale_rgb(&image, 150).dimensions(), (150, 50));
+        assert_eq!(downscale(&image, 150).dimensions(), (150, 50));
     }
 
     #[test]
@@ -130,7 +95,7 @@ mod tests {
     #[test]
     fn data_urls_carry_the_mime_type_and_decodable_bytes() {
         let image = RgbImage::from_pixel(4, 3, image::Rgb([10, 200, 30]));
-        let url = data_url("image/png", &png_rgb(&image).unwrap());
+        let url = data_url("image/png", &crate::pipeline::render::encode_png(&image));
         let payload = url.strip_prefix("data:image/png;base64,").unwrap();
         let bytes = base64::engine::general_purpose::STANDARD.decode(payload).unwrap();
         assert_eq!(image::load_from_memory(&bytes).unwrap().to_rgb8(), image);

@@ -16,6 +16,7 @@ use super::images;
 use super::retry::{self, Attempt, RetryPolicy};
 use super::{BackendError, PadAssessment, PadAssessmentRequest, RankingRequest, UnsafeBox, Vlm};
 use crate::config::{BackendArgs, TokenLimitField};
+use crate::pipeline::render;
 
 /// How to reach and drive the chat-completions server.
 #[derive(Debug, Clone)]
@@ -144,12 +145,12 @@ impl OpenAiVlm {
                 .into_iter()
                 .map(|picture| match picture {
                     Picture::Photo(caption, image) => {
-                        let small = images::downscale_rgb(&image, long_side);
+                        let small = images::downscale(&image, long_side);
                         Ok((caption, images::data_url("image/jpeg", &images::jpeg_rgb(&small)?)))
                     }
                     Picture::Depth(caption, image) => {
-                        let small = images::downscale_gray(&image, long_side);
-                        Ok((caption, images::data_url("image/png", &images::png_gray(&small)?)))
+                        let small = images::downscale(&image, long_side);
+                        Ok((caption, images::data_url("image/png", &render::encode_png(&small))))
                     }
                 })
                 .collect()
@@ -178,39 +179,10 @@ impl OpenAiVlm {
         if let Some(key) = &self.config.api_key {
             request = request.bearer_auth(key);
         }
-        let transport = |e| retry::transport_error(&self.service, self.config.timeout, e);
-        let response = match request.send().await {
-            Ok(r) => r,
-            Err(e) => {
-                return Attempt::Retry {
-                    error: transport(e),
-                    retry_after: None,
-                }
-            }
+        let text = match retry::send_for_text(request, &self.service, self.config.timeout, error_message).await {
+            Ok(text) => text,
+            Err(attempt) => return attempt,
         };
-        let status = response.status();
-        let retry_after = retry::retry_after(response.headers());
-        let text = match response.text().await {
-            Ok(t) => t,
-            Err(e) => {
-                return Attempt::Retry {
-                    error: transport(e),
-                    retry_after: None,
-                }
-            }
-        };
-        if !status.is_success() {
-            let error = BackendError::Upstream {
-                service: self.service.clone(),
-                status: status.as_u16().to_string(),
-                message: error_message(&text),
-            };
-            return if retry::is_transient(status) {
-                Attempt::Retry { error, retry_after }
-            } else {
-                Attempt::Fail(error)
-            };
-        }
         match parse_completion(&self.service, &text) {
             Ok(v) => Attempt::Done(v),
             Err(e) => Attempt::Fail(e),

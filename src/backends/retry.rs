@@ -106,6 +106,39 @@ where
     }
 }
 
+/// Sends one request and reads its body. A success gives the body's text; a
+/// transport error or a transient status (429, 5xx) gives the attempt to
+/// retry, any other status a failure whose message `error_message` takes
+/// from the body.
+pub async fn send_for_text<T>(
+    request: reqwest::RequestBuilder,
+    service: &str,
+    timeout: Duration,
+    error_message: impl FnOnce(&str) -> String,
+) -> Result<String, Attempt<T>> {
+    let transport = |e| Attempt::Retry {
+        error: transport_error(service, timeout, e),
+        retry_after: None,
+    };
+    let response = request.send().await.map_err(transport)?;
+    let status = response.status();
+    let retry_after = retry_after(response.headers());
+    let text = response.text().await.map_err(transport)?;
+    if status.is_success() {
+        return Ok(text);
+    }
+    let error = BackendError::Upstream {
+        service: service.to_string(),
+        status: status.as_u16().to_string(),
+        message: error_message(&text),
+    };
+    Err(if is_transient(status) {
+        Attempt::Retry { error, retry_after }
+    } else {
+        Attempt::Fail(error)
+    })
+}
+
 /// `Retry-After` as delay-seconds or an HTTP date.
 pub fn retry_after(headers: &HeaderMap) -> Option<Duration> {
     let text = headers.get(RETRY_AFTER)?.to_str().ok()?.trim();

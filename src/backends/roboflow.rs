@@ -141,39 +141,11 @@ impl RoboflowDetector {
             });
         };
         let request = self.client.post(self.endpoint.clone()).timeout(left).json(body);
-        let transport = |e| retry::transport_error(service, self.config.timeout, e);
-        let response = match request.send().await {
-            Ok(r) => r,
-            Err(e) => {
-                return Attempt::Retry {
-                    error: transport(e),
-                    retry_after: None,
-                }
-            }
+        let excerpt = |text: &str| retry::excerpt(text.trim(), 300);
+        let text = match retry::send_for_text(request, service, self.config.timeout, excerpt).await {
+            Ok(text) => text,
+            Err(attempt) => return attempt,
         };
-        let status = response.status();
-        let retry_after = retry::retry_after(response.headers());
-        let text = match response.text().await {
-            Ok(t) => t,
-            Err(e) => {
-                return Attempt::Retry {
-                    error: transport(e),
-                    retry_after: None,
-                }
-            }
-        };
-        if !status.is_success() {
-            let error = BackendError::Upstream {
-                service: service.into(),
-                status: status.as_u16().to_string(),
-                message: retry::excerpt(text.trim(), 300),
-            };
-            return if retry::is_transient(status) {
-                Attempt::Retry { error, retry_after }
-            } else {
-                Attempt::Fail(error)
-            };
-        }
         match serde_json::from_str::<Value>(&text) {
             Ok(v) if v.is_object() => Attempt::Done(v),
             _ => Attempt::Fail(self.invalid(format!(
