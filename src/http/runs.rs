@@ -455,7 +455,7 @@ pub async fn delete_run(
     params(
         ("id" = Uuid, Path, description = "The run's id"),
         ("name" = String, Path, description = "safety_map, depth, gradient_mask, detector_mask, \
-            detector_mask_refined, overlay_initial, overlay, ranked_overlay or no_candidate_overlay"),
+            detector_mask_refined, overlay_initial, overlay, candidates_overlay, ranked_overlay or no_candidate_overlay"),
     ),
     responses(
         (status = 200, description = "The picture", content_type = "image/png"),

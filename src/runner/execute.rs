@@ -19,6 +19,21 @@ use crate::pipeline::{depth, flatness, render, Mask, PipelineError, Plane};
 /// The prompt of the `flat-ground` baseline; its mask is the safe area.
 pub const FLAT_GROUND_PROMPT: &str = "flat_ground";
 
+/// The pictures a run may make (API.md, plus the numbered candidates the
+/// ranking agent sees); the only names that reach the file system.
+pub const ARTIFACT_NAMES: [&str; 10] = [
+    "safety_map",
+    "depth",
+    "gradient_mask",
+    "detector_mask",
+    "detector_mask_refined",
+    "overlay_initial",
+    "overlay",
+    "candidates_overlay",
+    "ranked_overlay",
+    "no_candidate_overlay",
+];
+
 /// A picture a run made, PNG-encoded.
 #[derive(Debug, Clone)]
 pub struct Artifact {
@@ -770,6 +785,28 @@ impl<'a> RunState<'a> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn every_picture_a_run_makes_has_a_known_name() {
+        let mut mask = Mask::empty(40, 30);
+        mask.fill_box(0.0, 0.0, 10.0, 10.0);
+        let pictures = Pictures {
+            decision: Arc::new(RgbImage::new(40, 30)),
+            depth: Some(Plane::filled(40, 30, 0.5)),
+            depth_convention: Default::default(),
+            gradient_unsafe: Some(mask.clone()),
+            detector_unsafe: Some(mask.clone()),
+            refined_unsafe: Some(mask.clone()),
+            initial_unsafe: mask.clone(),
+            final_unsafe: mask.clone(),
+            final_overlay: RgbImage::new(40, 30),
+            candidates_overlay: RgbImage::new(40, 30),
+            zones: Vec::new(),
+        };
+        for artifact in pictures.render() {
+            assert!(ARTIFACT_NAMES.contains(&artifact.name), "{}", artifact.name);
+        }
+    }
 
     #[test]
     fn a_pad_box_with_hazards_inside_is_unsafe_by_geometry() {

@@ -9,4 +9,4 @@ pub mod pool;
 
 pub use cpu::CpuPool;
 pub use events::{EventSink, NoEvents, Stage, StageState};
-pub use execute::{Artifact, RunError, RunOutput, Runner};
+pub use execute::{Artifact, RunError, RunOutput, Runner, ARTIFACT_NAMES};

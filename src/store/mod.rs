@@ -34,18 +34,7 @@ use crate::pipeline::result::{ArtifactRef, RunResult};
 use crate::runner::pool::{Progress, RunFailure, RunJournal, RunOutcome, RunStatus, SentEvent, MAX_ATTEMPTS};
 use crate::runner::Stage;
 
-/// The pictures a run may have (API.md), the only names that reach the file system.
-pub const ARTIFACT_NAMES: [&str; 9] = [
-    "safety_map",
-    "depth",
-    "gradient_mask",
-    "detector_mask",
-    "detector_mask_refined",
-    "overlay_initial",
-    "overlay",
-    "ranked_overlay",
-    "no_candidate_overlay",
-];
+pub use crate::runner::ARTIFACT_NAMES;
 
 /// The fixed artifact name equal to `name`, if any.
 pub fn artifact_name(name: &str) -> Option<&'static str> {
