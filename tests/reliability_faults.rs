@@ -252,14 +252,22 @@ async fn two_sigkills_while_runs_are_queued_and_running_lose_none_and_keep_the_d
     // The second life is killed too, while it works through the recovered queue.
     let mut server = Server::start_in(data.path(), &args, &[]);
     let deadline = Instant::now() + Duration::from_secs(60);
-    loop {
+    let at_second_kill = loop {
         let now = statuses(&server).await;
         if now.iter().any(|s| s == "running") || Instant::now() > deadline {
-            break;
+            break now;
         }
         tokio::time::sleep(Duration::from_millis(20)).await;
-    }
+    };
     server.kill();
+    let unfinished = at_second_kill
+        .iter()
+        .filter(|s| *s == "queued" || *s == "running")
+        .count();
+    assert!(
+        unfinished > 0,
+        "runs are under way at the second kill: {at_second_kill:?}"
+    );
     assert_eq!(integrity_check(data.path()).await, "ok", "after the second SIGKILL");
 
     let server = Server::start_in(data.path(), &args, &[]);
@@ -296,8 +304,9 @@ async fn two_sigkills_while_runs_are_queued_and_running_lose_none_and_keep_the_d
             .collect();
         assert!(leftovers.is_empty(), "no half-written pictures: {leftovers:?}");
     }
+    let first = before.iter().filter(|s| *s == "queued" || *s == "running").count();
     println!(
-        "sigkill: {} runs, 2 kills, 0 lost, 0 doubled, integrity_check ok 3 times",
+        "sigkill: {} runs, 2 kills ({first} then {unfinished} under way), 0 lost, 0 doubled, integrity_check ok 3 times",
         ids.len()
     );
 }

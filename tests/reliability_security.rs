@@ -210,6 +210,24 @@ async fn without_the_right_key_every_v1_route_is_401_and_says_nothing_about_the_
 }
 
 #[tokio::test]
+async fn cors_allows_only_the_configured_origins() {
+    let server = Server::start(&["--cors-origins", "https://dash.example"], &[]);
+    let preflight = |origin: &'static str| {
+        client()
+            .request(reqwest::Method::OPTIONS, server.url("/v1/runs"))
+            .header("origin", origin)
+            .header("access-control-request-method", "POST")
+            .send()
+    };
+    let allowed = preflight("https://dash.example").await.unwrap();
+    assert_eq!(allowed.headers()["access-control-allow-origin"], "https://dash.example");
+    let other = preflight("https://evil.example").await.unwrap();
+    assert!(other.headers().get("access-control-allow-origin").is_none());
+    let prefix = preflight("https://dash.example.evil.example").await.unwrap();
+    assert!(prefix.headers().get("access-control-allow-origin").is_none());
+}
+
+#[tokio::test]
 async fn upstream_keys_appear_only_in_their_headers() {
     let openai_key = format!("sk-marker-{}", uuid::Uuid::new_v4().simple());
     let dinox_token = format!("dinox-marker-{}", uuid::Uuid::new_v4().simple());
