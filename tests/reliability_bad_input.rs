@@ -1071,3 +1071,51 @@ async fn every_bad_request_gets_a_named_4xx_and_the_service_stays_whole() {
     assert_eq!(ready["queue"]["in_flight"], 0, "{ready}");
     wait_until_final(&server, &id, Duration::from_secs(5)).await;
 }
+
+/// The peak resident memory (VmHWM, KiB) of the server using `server.data_dir`.
+fn peak_rss_kib(server: &Server) -> u64 {
+    let wanted = server.data_dir.to_string_lossy().to_string();
+    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(cmdline) = std::fs::read(entry.path().join("cmdline")) else {
+            continue;
+        };
+        let args: Vec<String> = cmdline
+            .split(|b| *b == 0)
+            .map(|a| String::from_utf8_lossy(a).to_string())
+            .collect();
+        if args.iter().any(|a| a == "serve") && args.contains(&wanted) {
+            let status = std::fs::read_to_string(entry.path().join("status")).unwrap();
+            return status
+                .lines()
+                .find_map(|l| l.strip_prefix("VmHWM:"))
+                .and_then(|v| v.split_whitespace().next())
+                .and_then(|n| n.parse().ok())
+                .unwrap();
+        }
+    }
+    panic!("no server process for {wanted}");
+}
+
+#[tokio::test]
+async fn the_default_pixel_limit_refuses_a_huge_header_before_allocating() {
+    // No --max-frame-pixels: the safe default (40 M pixels) applies.
+    let server = Server::start(&["--workers", "1"], &[]);
+    let before = peak_rss_kib(&server);
+    for _ in 0..5 {
+        let parts = vec![Part::png("frame", png_header_claiming(60_000, 60_000))];
+        let (status, headers, body) = post_batch(&server, "", &parts, None).await;
+        assert_problem(status, &headers, &body, 400);
+        let detail = body["detail"].as_str().unwrap();
+        assert!(
+            detail.contains("60000x60000 pixels, more than the limit of 40000000"),
+            "{detail}"
+        );
+    }
+    let after = peak_rss_kib(&server);
+    // 60000 × 60000 RGB would be 10.8 GB; the peak grows by far less than one such row block.
+    assert!(
+        after < before + 64 * 1024,
+        "peak RSS went from {before} KiB to {after} KiB"
+    );
+    println!("huge header: 5 refused at the default limit, peak RSS {before} -> {after} KiB");
+}
