@@ -228,7 +228,16 @@ async fn cors_allows_only_the_configured_origins() {
 }
 
 #[tokio::test]
-async fn upstream_keys_appear_only_in_their_headers() {
+async fn upstream_keys_appear_only_in_their_headers_with_text_logs() {
+    upstream_keys_appear_only_in_their_headers("text").await;
+}
+
+#[tokio::test]
+async fn upstream_keys_appear_only_in_their_headers_with_json_logs() {
+    upstream_keys_appear_only_in_their_headers("json").await;
+}
+
+async fn upstream_keys_appear_only_in_their_headers(log_format: &str) {
     let openai_key = format!("sk-marker-{}", uuid::Uuid::new_v4().simple());
     let dinox_token = format!("dinox-marker-{}", uuid::Uuid::new_v4().simple());
     // The VLM fails in several ways (its errors reach warnings and logs); the detector works.
@@ -247,6 +256,8 @@ async fn upstream_keys_appear_only_in_their_headers() {
     let vlm_url = openai::base_url(&vlm);
     let mut server = LoggedServer::start(
         &[
+            "--log-format",
+            log_format,
             "--workers",
             "1",
             "--vlm",
@@ -351,7 +362,7 @@ async fn upstream_keys_appear_only_in_their_headers() {
         assert!(!request.query.clone().unwrap_or_default().contains(&dinox_token));
     }
     println!(
-        "upstream keys: 2 keys searched in logs, {} stored files, {} answers and {} upstream requests; found only in their headers ({places} checks)",
+        "upstream keys ({log_format} logs): 2 keys searched in logs, {} stored files, {} answers and {} upstream requests; found only in their headers ({places} checks)",
         files_under(server.data.path()).len(),
         answers.len(),
         vlm_requests.len() + detector_requests.len()
