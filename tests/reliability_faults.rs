@@ -163,7 +163,7 @@ async fn run_through(scenario: &Scenario) -> (Value, Duration) {
             ("DINOX_API_TOKEN", "fault-test-token"),
         ],
     );
-    let options = json!({"method": "seesay", "radius_px": 6, "refine_rounds": 1});
+    let options = json!({"method": "seesay", "radius_px": 6, "refine_rounds": 0});
     let started = Instant::now();
     let (status, _, run) = post_batch(&server, "?wait=110", &batch_parts(2, 64, 48, &options), None).await;
     let elapsed = started.elapsed();
@@ -186,6 +186,12 @@ async fn every_upstream_fault_ends_in_a_succeeded_run_with_warnings() {
             scenario.name
         );
         assert_eq!(run["result"]["pad"]["source"], "unknown", "{}: {run}", scenario.name);
+        let text = run["result"]["warnings"].to_string();
+        assert!(
+            text.contains("DINO-X") && text.contains("VLM"),
+            "{}: both faults are named: {text}",
+            scenario.name
+        );
         println!(
             "fault \"{}\": succeeded in {:.1} s with {} warnings, first: {}",
             scenario.name,
