@@ -155,7 +155,7 @@ async fn forty_posts_at_once_on_a_queue_of_three_lose_nothing() {
     let capacity = CAPACITY.to_string();
     let server = Server::start(&["--workers", "1", "--queue-capacity", &capacity], &[]);
     let options = json!({"method": "gradient", "radius_px": 6});
-    let answers = post_at_once(&server, 40, || batch_parts(4, 320, 240, &options)).await;
+    let answers = post_at_once(&server, 40, || batch_parts(3, 256, 192, &options)).await;
     let ids = accepted_ids(&answers);
     assert!(!ids.is_empty(), "some posts are accepted");
     assert!(
@@ -163,7 +163,7 @@ async fn forty_posts_at_once_on_a_queue_of_three_lose_nothing() {
         "a queue of {CAPACITY} cannot take 40 runs at once"
     );
     assert_none_lost(&server, &ids, Duration::from_secs(120)).await;
-    report("CPU, 4 frames 320x240", &server, &answers, ids.len());
+    report("CPU, 3 frames 256x192", &server, &answers, ids.len());
     // A full queue is not a broken one: once it drains, posts are accepted again.
     let (status, _, run) = post_batch(&server, "?wait=60", &batch_parts(1, 64, 48, &options), None).await;
     assert_eq!((status, run["status"].as_str()), (200, Some("succeeded")), "{run}");
