@@ -232,3 +232,33 @@ async fn the_limit_on_runs_in_flight_holds_while_runs_wait_on_a_slow_detector() 
     );
     report("slow DINO-X", &server, &answers, ids.len());
 }
+
+#[tokio::test]
+async fn hundreds_of_half_sent_requests_do_not_stop_the_service() {
+    use tokio::io::AsyncWriteExt;
+    let server = Server::start(&["--workers", "1"], &[]);
+    let address = server.base.trim_start_matches("http://").to_string();
+    // Slow clients: a request line and part of a header, then nothing.
+    let mut idle = Vec::new();
+    for i in 0..300 {
+        let mut stream = tokio::net::TcpStream::connect(&address).await.unwrap();
+        let partial = if i % 2 == 0 {
+            "GET /v1/runs HTTP/1.1\r\nHost: x\r\nX-Slow: ".to_string()
+        } else {
+            // A body announced and never sent.
+            format!("POST /v1/runs HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 1000000\r\n\r\n{{\"frames\": [")
+        };
+        stream.write_all(partial.as_bytes()).await.unwrap();
+        idle.push(stream);
+    }
+    let (status, health) = get_json(&server, "/healthz").await;
+    assert_eq!((status, health["status"].as_str()), (200, Some("ok")));
+    let options = json!({"method": "gradient", "radius_px": 6});
+    let (status, _, run) = post_batch(&server, "?wait=60", &batch_parts(1, 64, 48, &options), None).await;
+    assert_eq!((status, run["status"].as_str()), (200, Some("succeeded")), "{run}");
+    println!(
+        "slow clients: {} half-sent requests held open, the service answered; peak RSS {:.1} MiB",
+        idle.len(),
+        status_kib(server_pid(&server), "VmHWM") as f64 / 1024.0
+    );
+}
