@@ -246,7 +246,7 @@ async fn hundreds_of_half_sent_requests_do_not_stop_the_service() {
             "GET /v1/runs HTTP/1.1\r\nHost: x\r\nX-Slow: ".to_string()
         } else {
             // A body announced and never sent.
-            format!("POST /v1/runs HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 1000000\r\n\r\n{{\"frames\": [")
+            "POST /v1/runs HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 1000000\r\n\r\n{\"frames\": [".to_string()
         };
         stream.write_all(partial.as_bytes()).await.unwrap();
         idle.push(stream);
