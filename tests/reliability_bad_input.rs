@@ -256,15 +256,14 @@ fn cases() -> Vec<Case> {
             name: "a URL part",
             send: multipart(
                 "",
-                vec![frame(), options_text("http://127.0.0.1:9/x.png")]
-                    .into_iter()
-                    .map(|mut p| {
-                        if p.name == "options" {
-                            p.name = "frame_url";
-                        }
-                        p
-                    })
-                    .collect(),
+                vec![
+                    frame(),
+                    Part {
+                        name: "frame_url",
+                        content_type: "text/plain",
+                        bytes: b"http://127.0.0.1:9/x.png".to_vec(),
+                    },
+                ],
             ),
             status: 400,
             detail: "unknown part \"frame_url\"",
