@@ -183,6 +183,9 @@ pub struct ServeArgs {
     /// How long running stages may finish after SIGTERM or Ctrl-C.
     #[arg(long, env = "SEESAY_SHUTDOWN_GRACE", value_parser = humantime::parse_duration, default_value = "10s")]
     pub shutdown_grace: Duration,
+    /// A client that has not sent its request headers within this is disconnected.
+    #[arg(long, env = "SEESAY_HEADER_READ_TIMEOUT", value_parser = humantime::parse_duration, default_value = "30s")]
+    pub header_read_timeout: Duration,
     /// Comma-separated origins allowed by CORS; none: CORS closed.
     #[arg(long, env = "SEESAY_CORS_ORIGINS")]
     pub cors_origins: Option<String>,

@@ -262,3 +262,23 @@ async fn hundreds_of_half_sent_requests_do_not_stop_the_service() {
         status_kib(server_pid(&server), "VmHWM") as f64 / 1024.0
     );
 }
+
+#[tokio::test]
+async fn a_client_that_never_finishes_its_headers_is_disconnected() {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let server = Server::start(&["--header-read-timeout", "300ms"], &[]);
+    let address = server.base.trim_start_matches("http://").to_string();
+    let mut stream = tokio::net::TcpStream::connect(&address).await.unwrap();
+    stream
+        .write_all(b"GET /v1/runs HTTP/1.1\r\nHost: x\r\nX-Slow: ")
+        .await
+        .unwrap();
+    // The server closes the connection (after a 408 at most); a bound keeps a failure from hanging.
+    let mut answer = Vec::new();
+    let read = tokio::time::timeout(Duration::from_secs(20), stream.read_to_end(&mut answer)).await;
+    assert!(read.is_ok(), "the half-sent request was still held open after 20 s");
+    let text = String::from_utf8_lossy(&answer);
+    assert!(answer.is_empty() || text.starts_with("HTTP/1.1 408"), "{text}");
+    let (status, _) = get_json(&server, "/healthz").await;
+    assert_eq!(status, 200);
+}

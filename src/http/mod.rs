@@ -3,6 +3,7 @@
 mod auth;
 mod error;
 mod events;
+mod listen;
 mod openapi;
 mod runs;
 mod service;
@@ -137,14 +138,12 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     println!("listening on {address}");
     tracing::info!(%address, workers, run_slots, queue_capacity = args.queue_capacity,
         api_keys = state.keys.count(), "seesay is serving");
-    axum::serve(listener, app)
-        .with_graceful_shutdown(async move {
-            shutdown_signal().await;
-            tracing::info!("shutting down: no new requests; running runs may finish");
-            let _ = stop.send(true);
-        })
-        .await
-        .context("serving HTTP")?;
+    let signal = async move {
+        shutdown_signal().await;
+        tracing::info!("shutting down: no new requests; running runs may finish");
+        let _ = stop.send(true);
+    };
+    listen::serve(listener, app, args.header_read_timeout, args.shutdown_grace, signal).await;
     // The dispatcher lets running runs finish within the grace and queues the rest again.
     match tokio::time::timeout(args.shutdown_grace + Duration::from_secs(5), dispatcher).await {
         Ok(_) => tracing::info!("stopped"),
