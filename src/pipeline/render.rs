@@ -3,7 +3,7 @@
 use image::codecs::png::{CompressionType, FilterType, PngEncoder};
 use image::{GrayImage, ImageEncoder, Rgb, RgbImage};
 
-use super::candidates::Candidate;
+use super::candidates::{disk_row_span, Candidate};
 use super::font::{draw_label, label_scale};
 use super::ranking::RankedZone;
 use super::Mask;
@@ -54,6 +54,10 @@ pub fn safety_overlay(frame: &RgbImage, unsafe_mask: &Mask) -> RgbImage {
 }
 
 /// Paints the ring of pixels at distance `(r - thickness, r]` from `(cx, cy)`.
+///
+/// Row by row, the ring is the outer disk's span less the inner disk's span
+/// (`disk_row_span`, exact), so it holds the same pixels as testing each one
+/// of the bounding box, without visiting the inside of the circle.
 fn draw_ring(img: &mut RgbImage, cx: f64, cy: f64, r: f64, thickness: f64, colour: Rgb<u8>) {
     let (w, h) = (img.width() as i64, img.height() as i64);
     let outer = r * r;
@@ -63,14 +67,31 @@ fn draw_ring(img: &mut RgbImage, cx: f64, cy: f64, r: f64, thickness: f64, colou
     let y1 = ((cy + r).ceil() as i64).min(h - 1);
     let x0 = ((cx - r).floor() as i64).max(0);
     let x1 = ((cx + r).ceil() as i64).min(w - 1);
+    if x0 > x1 {
+        return;
+    }
+    let (width, box_lo, box_hi) = (w as usize, x0 as usize, x1 as usize + 1);
+    let pixels: &mut [u8] = img;
     for y in y0..=y1 {
         let dy = y as f64 - cy;
-        for x in x0..=x1 {
-            let dx = x as f64 - cx;
-            let d = dx * dx + dy * dy;
-            if d <= outer && d > inner {
-                img.put_pixel(x as u32, y as u32, colour);
+        let dy2 = dy * dy;
+        let (lo, hi) = disk_row_span(cx, dy2, outer, width);
+        let (lo, hi) = (lo.max(box_lo), hi.min(box_hi));
+        if lo >= hi {
+            continue;
+        }
+        let (hole_lo, hole_hi) = disk_row_span(cx, dy2, inner, width);
+        let row = &mut pixels[y as usize * width * 3..(y as usize + 1) * width * 3];
+        let mut paint = |a: usize, b: usize| {
+            if a < b {
+                row[a * 3..b * 3].chunks_exact_mut(3).for_each(|px| px.copy_from_slice(&colour.0));
             }
+        };
+        if hole_lo >= hole_hi {
+            paint(lo, hi);
+        } else {
+            paint(lo, hole_lo.min(hi));
+            paint(hole_hi.max(lo), hi);
         }
     }
 }
@@ -202,6 +223,52 @@ mod tests {
         let colours: Vec<Rgb<u8>> = zones.iter().map(|z| *out.get_pixel(z.cx as u32, 1)).collect();
         assert_eq!(colours, vec![rank_colour(1), rank_colour(2), rank_colour(3)]);
         assert!(colours[0] != colours[1] && colours[1] != colours[2] && colours[0] != colours[2]);
+    }
+
+    /// The ring by testing every pixel of its bounding box.
+    fn reference_ring(img: &mut RgbImage, cx: f64, cy: f64, r: f64, thickness: f64, colour: Rgb<u8>) {
+        let (w, h) = (img.width() as i64, img.height() as i64);
+        let (outer, inner_r) = (r * r, (r - thickness).max(0.0));
+        let inner = inner_r * inner_r;
+        for y in ((cy - r).floor() as i64).max(0)..=((cy + r).ceil() as i64).min(h - 1) {
+            for x in ((cx - r).floor() as i64).max(0)..=((cx + r).ceil() as i64).min(w - 1) {
+                let (dx, dy) = (x as f64 - cx, y as f64 - cy);
+                let d = dx * dx + dy * dy;
+                if d <= outer && d > inner {
+                    img.put_pixel(x as u32, y as u32, colour);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn ring_spans_paint_the_same_pixels_as_testing_each_one() {
+        let mut seed = 0x7269_6e67_u64;
+        let mut next = |scale: f64| {
+            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (seed >> 11) as f64 / (1u64 << 53) as f64 * scale
+        };
+        let mut cases = vec![
+            (50.0, 40.0, 30.0, 2.0),
+            (0.0, 0.0, 25.0, 3.0),
+            (99.5, 79.5, 40.0, 4.0),
+            (50.0, 40.0, 1.5, 2.0),
+            (50.0, 40.0, 0.0, 2.0),
+            (f64::NAN, 40.0, 10.0, 2.0),
+            (50.0, 40.0, f64::INFINITY, 2.0),
+        ];
+        for _ in 0..200 {
+            let (cx, cy, r, t) = (next(140.0) - 20.0, next(120.0) - 20.0, next(60.0), 1.0 + next(6.0).floor());
+            cases.push((cx, cy, r, t));
+            cases.push((cx.round(), cy.round(), r.round(), t));
+        }
+        for (cx, cy, r, t) in cases {
+            let mut fast = RgbImage::from_pixel(100, 80, Rgb([1, 2, 3]));
+            let mut reference = fast.clone();
+            draw_ring(&mut fast, cx, cy, r, t, Rgb([255, 255, 255]));
+            reference_ring(&mut reference, cx, cy, r, t, Rgb([255, 255, 255]));
+            assert!(fast == reference, "ring ({cx}, {cy}) r {r} thickness {t}");
+        }
     }
 
     #[test]
