@@ -18,37 +18,43 @@ pub fn normalize(raw: &Plane) -> Plane {
         return Plane::filled(raw.width, raw.height, 0.0);
     }
     let (min, range) = (min as f64, max as f64 - min as f64 + NORMALISATION_EPSILON as f64);
-    let mut data = vec![0.0f32; raw.data.len()];
-    normalize_into(&raw.data, &mut data, min, range);
-    Plane::from_vec(raw.width, raw.height, data)
+    Plane::from_vec(raw.width, raw.height, normalized(&raw.data, min, range))
 }
 
-fn normalize_into(src: &[f32], dst: &mut [f32], min: f64, range: f64) {
+fn normalized(src: &[f32], min: f64, range: f64) -> Vec<f32> {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         // SAFETY: the CPU supports AVX2, checked just above.
-        return unsafe { normalize_into_avx2(src, dst, min, range) };
+        return unsafe { normalized_avx2(src, min, range) };
     }
-    normalize_into_portable(src, dst, min, range)
+    normalized_portable(src, min, range)
 }
 
 /// The same loop compiled for AVX2: four divisions at a time, same rounding.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn normalize_into_avx2(src: &[f32], dst: &mut [f32], min: f64, range: f64) {
-    normalize_into_portable(src, dst, min, range)
+unsafe fn normalized_avx2(src: &[f32], min: f64, range: f64) -> Vec<f32> {
+    normalized_portable(src, min, range)
 }
 
 #[inline(always)]
-fn normalize_into_portable(src: &[f32], dst: &mut [f32], min: f64, range: f64) {
-    // Selects rather than `clamp` and branches, so the loop vectorises; a
-    // NaN fails both comparisons and lands on 0, as do the infinities.
-    for (o, &v) in dst.iter_mut().zip(src) {
-        let q = ((v as f64 - min) / range) as f32;
-        let q = if q > 0.0 { q } else { 0.0 };
-        let q = if q < 1.0 { q } else { 1.0 };
-        *o = if v.abs() < f32::INFINITY { q } else { 0.0 };
-    }
+fn normalized_portable(src: &[f32], min: f64, range: f64) -> Vec<f32> {
+    // Collected rather than written into a zeroed buffer: one pass over the
+    // output instead of two. Selects rather than `clamp` and branches, so the
+    // loop vectorises; a NaN fails both comparisons and lands on 0, as do the
+    // infinities.
+    src.iter()
+        .map(|&v| {
+            let q = ((v as f64 - min) / range) as f32;
+            let q = if q > 0.0 { q } else { 0.0 };
+            let q = if q < 1.0 { q } else { 1.0 };
+            if v.abs() < f32::INFINITY {
+                q
+            } else {
+                0.0
+            }
+        })
+        .collect()
 }
 
 /// The smallest and largest finite values (`(inf, -inf)` when there are none).
