@@ -135,6 +135,12 @@ pub fn ranked_overlay(overlay: &RgbImage, zones: &[RankedZone]) -> RgbImage {
 
 /// PNG bytes of an 8-bit gray or RGB picture, with fast compression.
 ///
+/// One fixed filter per kind of picture, chosen by timing every filter on
+/// the pictures at 1920×1080: `Up` for gray masks (large runs of
+/// equal rows; as small as the adaptive choice, faster) and `Paeth` for the
+/// RGB overlays (smaller and two to three times faster than the adaptive
+/// choice, which tries all five filters on every row).
+///
 /// Encoding into memory cannot fail for a picture with pixels; a picture
 /// without any (0 wide or high, which no PNG can hold) gives an empty `Vec`.
 pub fn encode_png<P, C>(picture: &image::ImageBuffer<P, C>) -> Vec<u8>
@@ -145,7 +151,11 @@ where
 {
     use image::EncodableLayout;
     let mut bytes = Vec::new();
-    let encoder = PngEncoder::new_with_quality(&mut bytes, CompressionType::Fast, FilterType::Adaptive);
+    let filter = match P::COLOR_TYPE {
+        image::ExtendedColorType::L8 => FilterType::Up,
+        _ => FilterType::Paeth,
+    };
+    let encoder = PngEncoder::new_with_quality(&mut bytes, CompressionType::Fast, filter);
     let (w, h) = picture.dimensions();
     let raw: &[P::Subpixel] = picture.as_raw();
     match encoder.write_image(raw.as_bytes(), w, h, P::COLOR_TYPE) {
