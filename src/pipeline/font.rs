@@ -46,10 +46,17 @@ pub fn label_size(text: &str, scale: usize) -> (usize, usize) {
 
 fn fill_rect(img: &mut RgbImage, x0: i64, y0: i64, w: usize, h: usize, colour: Rgb<u8>) {
     let (iw, ih) = (img.width() as i64, img.height() as i64);
+    let (xa, xb) = (x0.max(0), (x0 + w as i64).min(iw));
+    if xa >= xb {
+        return;
+    }
+    let pixels: &mut [u8] = img;
+    // Row slices rather than `put_pixel`: no bounds check per pixel.
     for y in y0.max(0)..(y0 + h as i64).min(ih) {
-        for x in x0.max(0)..(x0 + w as i64).min(iw) {
-            img.put_pixel(x as u32, y as u32, colour);
-        }
+        let row = (y * iw) as usize * 3;
+        pixels[row + xa as usize * 3..row + xb as usize * 3]
+            .chunks_exact_mut(3)
+            .for_each(|px| px.copy_from_slice(&colour.0));
     }
 }
 
@@ -102,6 +109,19 @@ mod tests {
         // '1' has 10 set font pixels, each 2×2.
         assert_eq!(red, 10 * 4);
         assert!(img.pixels().any(|p| *p == Rgb([20, 20, 20])));
+    }
+
+    #[test]
+    fn rectangles_paint_exactly_their_pixels_inside_the_picture() {
+        for (x0, y0, w, h) in [(2, 3, 4, 5), (-3, -2, 6, 4), (7, 8, 9, 9), (-20, 0, 5, 5), (0, 0, 0, 3), (9, 9, 1, 1)] {
+            let mut img = RgbImage::new(10, 10);
+            fill_rect(&mut img, x0, y0, w, h, Rgb([9, 8, 7]));
+            for (x, y, p) in img.enumerate_pixels() {
+                let (x, y) = (x as i64, y as i64);
+                let inside = x >= x0 && x < x0 + w as i64 && y >= y0 && y < y0 + h as i64;
+                assert_eq!(*p == Rgb([9, 8, 7]), inside, "rect ({x0}, {y0}, {w}, {h}) at ({x}, {y})");
+            }
+        }
     }
 
     #[test]
