@@ -113,13 +113,24 @@ mod tests {
 
     #[test]
     fn rectangles_paint_exactly_their_pixels_inside_the_picture() {
-        for (x0, y0, w, h) in [(2, 3, 4, 5), (-3, -2, 6, 4), (7, 8, 9, 9), (-20, 0, 5, 5), (0, 0, 0, 3), (9, 9, 1, 1)] {
+        for (x0, y0, w, h) in [
+            (2, 3, 4, 5),
+            (-3, -2, 6, 4),
+            (7, 8, 9, 9),
+            (-20, 0, 5, 5),
+            (0, 0, 0, 3),
+            (9, 9, 1, 1),
+        ] {
             let mut img = RgbImage::new(10, 10);
             fill_rect(&mut img, x0, y0, w, h, Rgb([9, 8, 7]));
             for (x, y, p) in img.enumerate_pixels() {
                 let (x, y) = (x as i64, y as i64);
                 let inside = x >= x0 && x < x0 + w as i64 && y >= y0 && y < y0 + h as i64;
-                assert_eq!(*p == Rgb([9, 8, 7]), inside, "rect ({x0}, {y0}, {w}, {h}) at ({x}, {y})");
+                assert_eq!(
+                    *p == Rgb([9, 8, 7]),
+                    inside,
+                    "rect ({x0}, {y0}, {w}, {h}) at ({x}, {y})"
+                );
             }
         }
     }

@@ -84,7 +84,9 @@ fn draw_ring(img: &mut RgbImage, cx: f64, cy: f64, r: f64, thickness: f64, colou
         let row = &mut pixels[y as usize * width * 3..(y as usize + 1) * width * 3];
         let mut paint = |a: usize, b: usize| {
             if a < b {
-                row[a * 3..b * 3].chunks_exact_mut(3).for_each(|px| px.copy_from_slice(&colour.0));
+                row[a * 3..b * 3]
+                    .chunks_exact_mut(3)
+                    .for_each(|px| px.copy_from_slice(&colour.0));
             }
         };
         if hole_lo >= hole_hi {
@@ -268,7 +270,12 @@ mod tests {
             (50.0, 40.0, f64::INFINITY, 2.0),
         ];
         for _ in 0..200 {
-            let (cx, cy, r, t) = (next(140.0) - 20.0, next(120.0) - 20.0, next(60.0), 1.0 + next(6.0).floor());
+            let (cx, cy, r, t) = (
+                next(140.0) - 20.0,
+                next(120.0) - 20.0,
+                next(60.0),
+                1.0 + next(6.0).floor(),
+            );
             cases.push((cx, cy, r, t));
             cases.push((cx.round(), cy.round(), r.round(), t));
         }
