@@ -137,11 +137,12 @@ pub fn ranked_overlay(overlay: &RgbImage, zones: &[RankedZone]) -> RgbImage {
 
 /// PNG bytes of an 8-bit gray or RGB picture, with fast compression.
 ///
-/// One fixed filter per kind of picture, chosen by timing every filter on
-/// the pictures at 1920×1080: `Up` for gray masks (large runs of
-/// equal rows; as small as the adaptive choice, faster) and `Paeth` for the
-/// RGB overlays (smaller and two to three times faster than the adaptive
-/// choice, which tries all five filters on every row).
+/// A fixed filter rather than the adaptive choice, which tries all five on
+/// every row; timed at 1920×1080. `Up` for 8-bit pictures: on masks and on
+/// overlays of a noisy photo-like frame it encodes faster than adaptive
+/// (about 25%) at about the same size, and decodes fastest (`Paeth` encodes
+/// fast too but doubles the decoding time of RGB pictures). `Sub` for 16-bit
+/// depth maps, where `Up` would be far larger.
 ///
 /// Encoding into memory cannot fail for a picture with pixels; a picture
 /// without any (0 wide or high, which no PNG can hold) gives an empty `Vec`.
@@ -154,8 +155,8 @@ where
     use image::EncodableLayout;
     let mut bytes = Vec::new();
     let filter = match P::COLOR_TYPE {
-        image::ExtendedColorType::L8 => FilterType::Up,
-        _ => FilterType::Paeth,
+        image::ExtendedColorType::L16 => FilterType::Sub,
+        _ => FilterType::Up,
     };
     let encoder = PngEncoder::new_with_quality(&mut bytes, CompressionType::Fast, filter);
     let (w, h) = picture.dimensions();
