@@ -196,63 +196,132 @@ pub fn decode_batch(input: &EncodedBatch, limits: DecodeLimits) -> Result<Batch,
             input.depth.len()
         )));
     }
-    let mut frames = Vec::with_capacity(count);
-    for (i, bytes) in input.frames.iter().enumerate() {
-        let what = format!("frame {}", i + 1);
-        let frame = decode_frame(bytes, &what, limits)?;
-        if let Some(first) = frames.first() {
-            let first: &RgbImage = first;
-            if frame.dimensions() != first.dimensions() {
-                return Err(size_mismatch(
-                    what,
-                    (frame.width() as usize, frame.height() as usize),
-                    "frame 1".to_string(),
-                    (first.width() as usize, first.height() as usize),
-                ));
-            }
-        }
-        frames.push(frame);
+    // Every image decodes on its own core; the checks below then run in
+    // batch order, so the first problem reported is the same as in a
+    // one-by-one decode.
+    let mut jobs: Vec<(ImageKind, String, &[u8])> = Vec::with_capacity(2 * count + 1);
+    jobs.extend(
+        input
+            .frames
+            .iter()
+            .enumerate()
+            .map(|(i, b)| (ImageKind::Frame, format!("frame {}", i + 1), &b[..])),
+    );
+    jobs.extend(
+        input
+            .depth
+            .iter()
+            .enumerate()
+            .map(|(i, b)| (ImageKind::Depth, format!("depth {}", i + 1), &b[..])),
+    );
+    if let Some(bytes) = &input.hazard_mask {
+        jobs.push((ImageKind::Mask, "hazard mask".to_string(), &bytes[..]));
     }
-    let size = (frames[0].width() as usize, frames[0].height() as usize);
-    let depth = if input.depth.is_empty() {
-        None
-    } else {
-        let mut maps = Vec::with_capacity(count);
-        for (i, bytes) in input.depth.iter().enumerate() {
-            let what = format!("depth {}", i + 1);
-            let map = decode_depth(bytes, &what, limits)?;
-            if (map.width, map.height) != size {
-                return Err(size_mismatch(
-                    what,
-                    (map.width, map.height),
-                    format!("frame {}", i + 1),
-                    size,
-                ));
+    let decoded = parallel_map(&jobs, |(kind, what, bytes)| match kind {
+        ImageKind::Frame => decode_frame(bytes, what, limits).map(Decoded::Frame),
+        ImageKind::Depth => decode_depth(bytes, what, limits).map(Decoded::Depth),
+        ImageKind::Mask => decode_mask(bytes, what, limits).map(Decoded::Mask),
+    });
+
+    let mut frames: Vec<RgbImage> = Vec::with_capacity(count);
+    let mut maps = Vec::with_capacity(input.depth.len());
+    let mut hazard_mask = None;
+    for ((_, what, _), image) in jobs.into_iter().zip(decoded) {
+        match image? {
+            Decoded::Frame(frame) => {
+                if let Some(first) = frames.first() {
+                    if frame.dimensions() != first.dimensions() {
+                        return Err(size_mismatch(
+                            what,
+                            (frame.width() as usize, frame.height() as usize),
+                            "frame 1".to_string(),
+                            (first.width() as usize, first.height() as usize),
+                        ));
+                    }
+                }
+                frames.push(frame);
             }
-            maps.push(map);
-        }
-        Some(maps)
-    };
-    let hazard_mask = match &input.hazard_mask {
-        None => None,
-        Some(bytes) => {
-            let mask = decode_mask(bytes, "hazard mask", limits)?;
-            if (mask.width, mask.height) != size {
-                return Err(size_mismatch(
-                    "hazard mask".to_string(),
-                    (mask.width, mask.height),
-                    format!("the decision frame (frame {count})"),
-                    size,
-                ));
+            Decoded::Depth(map) => {
+                let size = (frames[0].width() as usize, frames[0].height() as usize);
+                if (map.width, map.height) != size {
+                    return Err(size_mismatch(
+                        what,
+                        (map.width, map.height),
+                        format!("frame {}", maps.len() + 1),
+                        size,
+                    ));
+                }
+                maps.push(map);
             }
-            Some(mask)
+            Decoded::Mask(mask) => {
+                let size = (frames[0].width() as usize, frames[0].height() as usize);
+                if (mask.width, mask.height) != size {
+                    return Err(size_mismatch(
+                        what,
+                        (mask.width, mask.height),
+                        format!("the decision frame (frame {count})"),
+                        size,
+                    ));
+                }
+                hazard_mask = Some(mask);
+            }
         }
-    };
+    }
+    let depth = (!maps.is_empty()).then_some(maps);
     Ok(Batch {
         frames,
         depth,
         hazard_mask,
     })
+}
+
+enum ImageKind {
+    Frame,
+    Depth,
+    Mask,
+}
+
+enum Decoded {
+    Frame(RgbImage),
+    Depth(Plane),
+    Mask(Mask),
+}
+
+/// `work` applied to every item, spread over the machine's cores; results in item order.
+fn parallel_map<T: Sync, R: Send>(items: &[T], work: impl Fn(&T) -> R + Sync) -> Vec<R> {
+    let threads = std::thread::available_parallelism()
+        .map_or(1, |n| n.get())
+        .min(items.len());
+    if threads <= 1 {
+        return items.iter().map(work).collect();
+    }
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let mut results: Vec<Option<R>> = std::iter::repeat_with(|| None).take(items.len()).collect();
+    std::thread::scope(|scope| {
+        let workers: Vec<_> = (0..threads)
+            .map(|_| {
+                scope.spawn(|| {
+                    let mut done = Vec::new();
+                    loop {
+                        let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                        let Some(item) = items.get(i) else { return done };
+                        done.push((i, work(item)));
+                    }
+                })
+            })
+            .collect();
+        for worker in workers {
+            // A panic in `work` is passed on to the caller, as in a plain loop.
+            let done = worker.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic));
+            for (i, result) in done {
+                results[i] = Some(result);
+            }
+        }
+    });
+    results
+        .into_iter()
+        .map(|r| r.expect("every item was worked on"))
+        .collect()
 }
 
 #[cfg(test)]
@@ -513,5 +582,20 @@ mod tests {
         let input = batch(vec![rgb_png(6, 4)], vec![Bytes::from_static(b"nope")], None);
         let err = decode_batch(&input, limits()).unwrap_err();
         assert!(err.to_string().starts_with("depth 1 is not a decodable"), "{err}");
+    }
+
+    #[test]
+    fn the_first_problem_in_batch_order_is_reported() {
+        let frames = vec![rgb_png(6, 4), Bytes::from_static(b"junk"), rgb_png(6, 4)];
+        let depth = vec![gray_png(5, 4, 1), gray_png(6, 4, 1), gray_png(6, 4, 1)];
+        let err = decode_batch(&batch(frames, depth, None), limits()).unwrap_err().to_string();
+        assert!(err.starts_with("frame 2 "), "{err}");
+    }
+
+    #[test]
+    fn parallel_map_keeps_the_order_of_its_items() {
+        let items: Vec<usize> = (0..100).collect();
+        assert_eq!(parallel_map(&items, |i| i * 2), items.iter().map(|i| i * 2).collect::<Vec<_>>());
+        assert_eq!(parallel_map(&[] as &[usize], |i| *i), Vec::<usize>::new());
     }
 }
