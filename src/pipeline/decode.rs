@@ -588,14 +588,19 @@ mod tests {
     fn the_first_problem_in_batch_order_is_reported() {
         let frames = vec![rgb_png(6, 4), Bytes::from_static(b"junk"), rgb_png(6, 4)];
         let depth = vec![gray_png(5, 4, 1), gray_png(6, 4, 1), gray_png(6, 4, 1)];
-        let err = decode_batch(&batch(frames, depth, None), limits()).unwrap_err().to_string();
+        let err = decode_batch(&batch(frames, depth, None), limits())
+            .unwrap_err()
+            .to_string();
         assert!(err.starts_with("frame 2 "), "{err}");
     }
 
     #[test]
     fn parallel_map_keeps_the_order_of_its_items() {
         let items: Vec<usize> = (0..100).collect();
-        assert_eq!(parallel_map(&items, |i| i * 2), items.iter().map(|i| i * 2).collect::<Vec<_>>());
+        assert_eq!(
+            parallel_map(&items, |i| i * 2),
+            items.iter().map(|i| i * 2).collect::<Vec<_>>()
+        );
         assert_eq!(parallel_map(&[] as &[usize], |i| *i), Vec::<usize>::new());
     }
 }
