@@ -11,6 +11,7 @@ pub mod flatness;
 pub mod font;
 pub mod hazards;
 pub mod options;
+pub mod parallel;
 pub mod ranking;
 pub mod render;
 pub mod result;

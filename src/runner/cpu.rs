@@ -3,7 +3,8 @@ use std::sync::Arc;
 use tokio::sync::Semaphore;
 
 /// The CPU workers: at most `workers` CPU stages run at once, each on a
-/// blocking thread, so a run waiting on an upstream holds no worker.
+/// blocking thread, so a run waiting on an upstream holds no worker. (The
+/// PNG coding of a batch's many images spreads one stage over the cores.)
 #[derive(Clone, Debug)]
 pub struct CpuPool {
     permits: Arc<Semaphore>,

@@ -12,6 +12,7 @@ use crate::pipeline::candidates::{self, Candidate};
 use crate::pipeline::decode::Batch;
 use crate::pipeline::hazards::{self, Detection};
 use crate::pipeline::options::{Method, RunOptions};
+use crate::pipeline::parallel::parallel_map;
 use crate::pipeline::ranking::{self, RankedZone};
 use crate::pipeline::result::{ArtifactRef, PadSource, PadVerdict, Prompts, RunResult};
 use crate::pipeline::{depth, flatness, render, Mask, PipelineError, Plane};
@@ -680,57 +681,50 @@ struct Pictures {
     zones: Vec<RankedZone>,
 }
 
+/// One picture before encoding.
+enum Picture {
+    Gray(GrayImage),
+    Rgb(RgbImage),
+}
+
 impl Pictures {
+    /// Draws every picture, then encodes them as PNG on every core (PNG
+    /// coding is most of a run's time on photo-like frames).
     fn render(self) -> Vec<Artifact> {
-        let mut out = Vec::new();
-        let mut mask = |name: &'static str, m: &Mask| {
-            out.push(Artifact {
-                name,
-                png: render::encode_png(&render::mask_image(m)),
-            })
-        };
-        mask("safety_map", &self.final_unsafe);
-        if let Some(m) = &self.gradient_unsafe {
-            mask("gradient_mask", m);
-        }
-        if let Some(m) = &self.detector_unsafe {
-            mask("detector_mask", m);
-        }
-        if let Some(m) = &self.refined_unsafe {
-            mask("detector_mask_refined", m);
+        let mut pictures: Vec<(&'static str, Picture)> = Vec::new();
+        let masks = [
+            ("safety_map", Some(&self.final_unsafe)),
+            ("gradient_mask", self.gradient_unsafe.as_ref()),
+            ("detector_mask", self.detector_unsafe.as_ref()),
+            ("detector_mask_refined", self.refined_unsafe.as_ref()),
+        ];
+        for (name, mask) in masks {
+            if let Some(mask) = mask {
+                pictures.push((name, Picture::Gray(render::mask_image(mask))));
+            }
         }
         if let Some(d) = &self.depth {
-            out.push(Artifact {
-                name: "depth",
-                png: render::encode_png(&depth::depth_view(d, self.depth_convention)),
-            });
+            pictures.push(("depth", Picture::Gray(depth::depth_view(d, self.depth_convention))));
         }
         let initial_overlay = render::safety_overlay(&self.decision, &self.initial_unsafe);
-        out.push(Artifact {
-            name: "overlay_initial",
-            png: render::encode_png(&initial_overlay),
-        });
-        out.push(Artifact {
-            name: "overlay",
-            png: render::encode_png(&self.final_overlay),
-        });
-        out.push(Artifact {
-            name: "candidates_overlay",
-            png: render::encode_png(&self.candidates_overlay),
-        });
+        pictures.push(("overlay_initial", Picture::Rgb(initial_overlay)));
         if self.zones.is_empty() {
-            out.push(Artifact {
-                name: "no_candidate_overlay",
-                png: render::encode_png(&self.final_overlay),
-            });
+            pictures.push(("no_candidate_overlay", Picture::Rgb(self.final_overlay.clone())));
         } else {
-            let ranked = render::ranked_overlay(&self.final_overlay, &self.zones);
-            out.push(Artifact {
-                name: "ranked_overlay",
-                png: render::encode_png(&ranked),
-            });
+            pictures.push((
+                "ranked_overlay",
+                Picture::Rgb(render::ranked_overlay(&self.final_overlay, &self.zones)),
+            ));
         }
-        out
+        pictures.push(("overlay", Picture::Rgb(self.final_overlay)));
+        pictures.push(("candidates_overlay", Picture::Rgb(self.candidates_overlay)));
+        parallel_map(&pictures, |(name, picture)| Artifact {
+            name,
+            png: match picture {
+                Picture::Gray(gray) => render::encode_png(gray),
+                Picture::Rgb(rgb) => render::encode_png(rgb),
+            },
+        })
     }
 }
 
