@@ -14,21 +14,6 @@ use seesay::backends::onnx_depth::{self, OnnxDepth, OnnxDepthConfig, MEAN, STD};
 use seesay::backends::{BackendError, DepthEstimator};
 use support::onnx;
 
-fn library() -> Option<PathBuf> {
-    match std::env::var_os("ORT_DYLIB_PATH").filter(|p| !p.is_empty()) {
-        Some(p) => Some(PathBuf::from(p)),
-        None => {
-            let required = std::env::var("SEESAY_REQUIRE_ORT").is_ok_and(|v| v == "1");
-            assert!(
-                !required,
-                "SEESAY_REQUIRE_ORT=1 but ORT_DYLIB_PATH is not set: run tests/fetch-onnxruntime"
-            );
-            eprintln!("SKIPPED: ORT_DYLIB_PATH is not set; run tests/fetch-onnxruntime and export the path it prints");
-            None
-        }
-    }
-}
-
 fn write_model(dir: &Path, name: &str, bytes: &[u8]) -> PathBuf {
     let path = dir.join(name);
     std::fs::write(&path, bytes).unwrap();
@@ -51,7 +36,7 @@ fn expected_mean(rgb: [u8; 3]) -> f32 {
 
 #[test]
 fn the_mean_model_gives_the_normalised_channel_mean_at_frame_size() {
-    let Some(lib) = library() else { return };
+    let Some(lib) = onnx::runtime_library() else { return };
     let dir = tempfile::tempdir().unwrap();
     let model = write_model(dir.path(), "mean.onnx", &onnx::mean_depth_model());
     let depth = OnnxDepth::load(&config(model, lib)).unwrap();
@@ -72,7 +57,7 @@ fn the_mean_model_gives_the_normalised_channel_mean_at_frame_size() {
 
 #[test]
 fn depth_follows_the_image_left_to_right() {
-    let Some(lib) = library() else { return };
+    let Some(lib) = onnx::runtime_library() else { return };
     let dir = tempfile::tempdir().unwrap();
     let model = write_model(dir.path(), "mean.onnx", &onnx::mean_depth_model());
     let depth = OnnxDepth::load(&config(model, lib)).unwrap();
@@ -88,7 +73,7 @@ fn depth_follows_the_image_left_to_right() {
 
 #[test]
 fn a_model_with_fixed_dims_and_a_four_d_output_is_resized_back() {
-    let Some(lib) = library() else { return };
+    let Some(lib) = onnx::runtime_library() else { return };
     let dir = tempfile::tempdir().unwrap();
     let model = write_model(dir.path(), "fixed.onnx", &onnx::fixed_mean_depth_model(28, 42));
     let depth = OnnxDepth::load(&config(model, lib)).unwrap();
@@ -103,7 +88,7 @@ fn a_model_with_fixed_dims_and_a_four_d_output_is_resized_back() {
 
 #[test]
 fn a_model_with_a_three_channel_output_is_refused_naming_the_shapes() {
-    let Some(lib) = library() else { return };
+    let Some(lib) = onnx::runtime_library() else { return };
     let dir = tempfile::tempdir().unwrap();
     let model = write_model(dir.path(), "identity.onnx", &onnx::three_channel_output_model());
     let err = OnnxDepth::load(&config(model, lib)).err().unwrap();
@@ -117,7 +102,7 @@ fn a_model_with_a_three_channel_output_is_refused_naming_the_shapes() {
 
 #[test]
 fn a_model_with_a_rank_three_input_is_refused() {
-    let Some(lib) = library() else { return };
+    let Some(lib) = onnx::runtime_library() else { return };
     let dir = tempfile::tempdir().unwrap();
     let model = write_model(dir.path(), "rank3.onnx", &onnx::rank3_input_model());
     let err = OnnxDepth::load(&config(model, lib)).err().unwrap();
@@ -126,7 +111,7 @@ fn a_model_with_a_rank_three_input_is_refused() {
 
 #[test]
 fn bytes_that_are_not_a_model_are_refused() {
-    let Some(lib) = library() else { return };
+    let Some(lib) = onnx::runtime_library() else { return };
     let dir = tempfile::tempdir().unwrap();
     let model = write_model(dir.path(), "junk.onnx", b"definitely not protobuf");
     let err = OnnxDepth::load(&config(model, lib)).err().unwrap();
@@ -138,7 +123,7 @@ fn bytes_that_are_not_a_model_are_refused() {
 
 #[test]
 fn the_library_version_is_read_before_loading() {
-    let Some(lib) = library() else { return };
+    let Some(lib) = onnx::runtime_library() else { return };
     let version = onnx_depth::library_version(&lib).unwrap();
     assert!(version.starts_with("1.31."), "{version}");
 }
@@ -178,7 +163,7 @@ fn build_loads_the_depth_model_the_flags_name() {
         #[command(flatten)]
         backends: seesay::config::BackendArgs,
     }
-    let Some(lib) = library() else { return };
+    let Some(lib) = onnx::runtime_library() else { return };
     let dir = tempfile::tempdir().unwrap();
     let model = write_model(dir.path(), "mean.onnx", &onnx::mean_depth_model());
     let flags = Flags::try_parse_from([

@@ -1014,21 +1014,6 @@ async fn a_dinox_task_that_never_finishes_is_bounded_by_the_detector_timeout() {
 
 // ---------------------------------------------------------------- ONNX depth
 
-fn ort_library() -> Option<PathBuf> {
-    match std::env::var_os("ORT_DYLIB_PATH").filter(|p| !p.is_empty()) {
-        Some(p) => Some(PathBuf::from(p)),
-        None => {
-            let required = std::env::var("SEESAY_REQUIRE_ORT").is_ok_and(|v| v == "1");
-            assert!(
-                !required,
-                "SEESAY_REQUIRE_ORT=1 but ORT_DYLIB_PATH is not set: run tests/fetch-onnxruntime"
-            );
-            eprintln!("SKIPPED: ORT_DYLIB_PATH is not set; run tests/fetch-onnxruntime and export the path it prints");
-            None
-        }
-    }
-}
-
 /// The real ONNX model, noting which frames it was asked for (by their walking patch).
 struct RecordingDepth {
     model: OnnxDepth,
@@ -1067,7 +1052,9 @@ fn recording_mean_depth(lib: PathBuf, dir: &tempfile::TempDir) -> Arc<RecordingD
 
 #[tokio::test]
 async fn seesay_estimates_the_depth_of_all_five_frames_for_agent_1() {
-    let Some(lib) = ort_library() else { return };
+    let Some(lib) = support::onnx::runtime_library() else {
+        return;
+    };
     let dir = tempfile::tempdir().unwrap();
     let depth = recording_mean_depth(lib, &dir);
     let detector = dinox_server(vec![
@@ -1102,7 +1089,9 @@ async fn seesay_estimates_the_depth_of_all_five_frames_for_agent_1() {
 
 #[tokio::test]
 async fn gradient_estimates_only_the_decision_frame() {
-    let Some(lib) = ort_library() else { return };
+    let Some(lib) = support::onnx::runtime_library() else {
+        return;
+    };
     let dir = tempfile::tempdir().unwrap();
     let depth = recording_mean_depth(lib, &dir);
     let r = runner(Backends {
@@ -1118,7 +1107,9 @@ async fn gradient_estimates_only_the_decision_frame() {
 
 #[tokio::test]
 async fn given_depth_maps_win_over_the_model() {
-    let Some(lib) = ort_library() else { return };
+    let Some(lib) = support::onnx::runtime_library() else {
+        return;
+    };
     let dir = tempfile::tempdir().unwrap();
     let depth = recording_mean_depth(lib, &dir);
     let r = runner(Backends {
@@ -1169,7 +1160,9 @@ fn reshape_failing_model() -> Vec<u8> {
 
 #[tokio::test]
 async fn a_failing_depth_model_leaves_the_semantic_hazards() {
-    let Some(lib) = ort_library() else { return };
+    let Some(lib) = support::onnx::runtime_library() else {
+        return;
+    };
     let dir = tempfile::tempdir().unwrap();
     let depth = onnx_depth(&reshape_failing_model(), lib, &dir).expect("the model loads");
     let detector = dinox_server(vec![dinox::success(vec![person(), pad()])]).await;

@@ -5,6 +5,24 @@
 //! (field numbers from onnx.proto3): ModelProto, GraphProto, NodeProto,
 //! AttributeProto, ValueInfoProto, TypeProto and TensorShapeProto.
 
+/// The ONNX Runtime library the tests load: `ORT_DYLIB_PATH`. Unset, the
+/// ONNX tests skip with a message, unless `SEESAY_REQUIRE_ORT=1` (CI) makes
+/// that a failure.
+pub fn runtime_library() -> Option<std::path::PathBuf> {
+    match std::env::var_os("ORT_DYLIB_PATH").filter(|p| !p.is_empty()) {
+        Some(p) => Some(std::path::PathBuf::from(p)),
+        None => {
+            let required = std::env::var("SEESAY_REQUIRE_ORT").is_ok_and(|v| v == "1");
+            assert!(
+                !required,
+                "SEESAY_REQUIRE_ORT=1 but ORT_DYLIB_PATH is not set: run tests/fetch-onnxruntime"
+            );
+            eprintln!("SKIPPED: ORT_DYLIB_PATH is not set; run tests/fetch-onnxruntime and export the path it prints");
+            None
+        }
+    }
+}
+
 /// ONNX `TensorProto.DataType` FLOAT.
 pub const FLOAT: i64 = 1;
 /// ONNX `TensorProto.DataType` INT64.
