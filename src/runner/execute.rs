@@ -236,15 +236,16 @@ impl Runner {
             let frames: Vec<Arc<RgbImage>> = batch.frames.iter().map(|f| Arc::new(f.clone())).collect();
             let mut prompts = initial_prompts.clone();
             for round in 1..=options.refine_rounds {
-                let overlay = Arc::new(render::safety_overlay(&decision, &current_unsafe));
-                let request = PadAssessmentRequest {
-                    frames: frames.clone(),
-                    depth_views: depth_views.clone(),
-                    overlay,
-                    prompts: prompts.clone(),
-                };
                 let answer = run
-                    .timed(Stage::Refine, self.assess_pad(&request, options.vlm_samples))
+                    .timed(Stage::Refine, async {
+                        let request = PadAssessmentRequest {
+                            frames: frames.clone(),
+                            depth_views: depth_views.clone(),
+                            overlay: Arc::new(render::safety_overlay(&decision, &current_unsafe)),
+                            prompts: prompts.clone(),
+                        };
+                        self.assess_pad(&request, options.vlm_samples).await
+                    })
                     .await;
                 let (answer, agreement) = match answer {
                     Ok((answer, agreement, failed_samples)) => {
@@ -319,23 +320,32 @@ impl Runner {
 
         let pad = pad_verdict(pad_bbox, assessment.as_ref(), &final_unsafe, eta);
 
-        // 7. Ranking.
-        let final_overlay = render::safety_overlay(&decision, &final_unsafe);
-        let candidates_overlay = render::candidates_overlay(&final_overlay, &feasible);
-        let zones = run
-            .timed(
-                Stage::Rank,
-                self.rank(
-                    &batch,
-                    &feasible,
-                    &candidates_overlay,
-                    options,
-                    width,
-                    height,
-                    uses_agents,
-                ),
-            )
-            .await;
+        // 7. Ranking; drawing the numbered candidates agent 2 sees is part of it.
+        let draw_overlays = {
+            let (decision, final_unsafe, feasible) = (decision.clone(), final_unsafe.clone(), feasible.clone());
+            move || {
+                let final_overlay = render::safety_overlay(&decision, &final_unsafe);
+                let candidates_overlay = render::candidates_overlay(&final_overlay, &feasible);
+                (final_overlay, candidates_overlay)
+            }
+        };
+        let (zones, final_overlay, candidates_overlay) = run
+            .timed(Stage::Rank, async {
+                let (final_overlay, candidates_overlay) = self.cpu(draw_overlays).await?;
+                let zones = self
+                    .rank(
+                        &batch,
+                        &feasible,
+                        &candidates_overlay,
+                        options,
+                        width,
+                        height,
+                        uses_agents,
+                    )
+                    .await;
+                Ok::<_, RunError>((zones, final_overlay, candidates_overlay))
+            })
+            .await?;
         let zones = match zones {
             Ok(zones) => zones,
             Err((warning, zones)) => {
