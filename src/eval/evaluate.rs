@@ -34,6 +34,7 @@ use crate::pipeline::candidates::score_lattice;
 use crate::pipeline::decode::{decode_batch, DecodeLimits};
 use crate::pipeline::options::{Method, RunOptions};
 use crate::pipeline::Mask;
+use crate::runner::offline::load_options;
 use crate::runner::{NoEvents, Runner};
 
 /// Whether a method's output can change between runs of one batch.
@@ -58,18 +59,6 @@ pub fn parse_methods(names: &[String]) -> anyhow::Result<Vec<Method>> {
         anyhow::bail!("--method needs at least one method");
     }
     Ok(methods)
-}
-
-/// Reads `--options`: JSON text, or `@file.json`.
-pub fn parse_options(text: Option<&str>) -> anyhow::Result<RunOptions> {
-    let Some(text) = text else {
-        return Ok(RunOptions::default());
-    };
-    let json = match text.strip_prefix('@') {
-        Some(path) => std::fs::read_to_string(path).with_context(|| format!("cannot read --options file {path}"))?,
-        None => text.to_string(),
-    };
-    RunOptions::from_json(&json).context("--options")
 }
 
 /// What to evaluate and where to write it.
@@ -330,7 +319,7 @@ pub fn write_outputs(out: &Path, outcomes: &[MethodOutcome], ctx: &ReportContext
 /// `seesay eval` from its parsed flags.
 pub async fn run(args: crate::config::EvalArgs) -> anyhow::Result<()> {
     let methods = parse_methods(&args.method)?;
-    let options = parse_options(args.options.as_deref())?;
+    let options = load_options(args.options.as_deref()).context("--options")?;
     if args.runs == 0 {
         anyhow::bail!("--runs must be at least 1");
     }
@@ -422,8 +411,8 @@ mod tests {
 
     #[test]
     fn options_are_validated() {
-        assert_eq!(parse_options(None).unwrap(), RunOptions::default());
-        assert_eq!(parse_options(Some(r#"{"radius_px": 20}"#)).unwrap().radius_px, 20.0);
-        assert!(parse_options(Some(r#"{"radiuss": 20}"#)).is_err());
+        assert_eq!(load_options(None).unwrap(), RunOptions::default());
+        assert_eq!(load_options(Some(r#"{"radius_px": 20}"#)).unwrap().radius_px, 20.0);
+        assert!(load_options(Some(r#"{"radiuss": 20}"#)).is_err());
     }
 }

@@ -43,16 +43,19 @@ impl CpuPool {
             .map_err(|_| "the CPU pool is closed".to_string())?;
         tokio::task::spawn_blocking(work).await.map_err(|e| {
             if e.is_panic() {
-                let panic = e.into_panic();
-                let message = panic
-                    .downcast_ref::<String>()
-                    .cloned()
-                    .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
-                    .unwrap_or_else(|| "unknown panic".into());
-                format!("a CPU stage panicked: {message}")
+                format!("a CPU stage panicked: {}", panic_message(e.into_panic()))
             } else {
                 "a CPU stage was cancelled".to_string()
             }
         })
     }
+}
+
+/// The text a panic carried (`panic!` with a message gives a `String` or a `&str`).
+pub(crate) fn panic_message(panic: Box<dyn std::any::Any + Send>) -> String {
+    panic
+        .downcast_ref::<String>()
+        .cloned()
+        .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
+        .unwrap_or_else(|| "unknown panic".into())
 }

@@ -621,12 +621,7 @@ async fn execute(context: &Context, job: Job) -> RunOutcome {
         Ok(Err(RunError::Internal(message))) => RunOutcome::Failed(RunFailure::new("internal", message)),
         Err(error) => {
             let message = if error.is_panic() {
-                let panic = error.into_panic();
-                let text = panic
-                    .downcast_ref::<String>()
-                    .cloned()
-                    .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
-                    .unwrap_or_else(|| "unknown panic".into());
+                let text = super::cpu::panic_message(error.into_panic());
                 format!("the run stopped on an internal error: {text}")
             } else {
                 "the run was stopped".to_string()
