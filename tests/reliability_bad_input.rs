@@ -1066,6 +1066,12 @@ async fn every_bad_request_gets_a_named_4xx_and_the_service_stays_whole() {
     let runs = list["runs"].as_array().unwrap();
     assert_eq!(runs.len(), 1, "no bad request made a run: {list}");
     assert_eq!(runs[0]["id"], good["id"]);
+    // Refused batches were written while they decoded; none may stay on disk.
+    let folders: Vec<String> = std::fs::read_dir(server.data_dir.join("runs"))
+        .unwrap()
+        .map(|entry| entry.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(folders, vec![id.clone()], "only the good run has a folder");
     let (_, ready) = get_json(&server, "/readyz").await;
     assert_eq!(ready["queue"]["in_flight"], 0, "{ready}");
     wait_until_final(&server, &id, Duration::from_secs(5)).await;

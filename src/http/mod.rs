@@ -90,6 +90,12 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     for id in &recovery.failed {
         tracing::warn!(run_id = %id, "failed: interrupted too often");
     }
+    if recovery.orphans_removed > 0 {
+        tracing::info!(
+            folders = recovery.orphans_removed,
+            "removed the batches of runs the last service stopped before storing"
+        );
+    }
     for (id, _) in &recovery.queued {
         hub.reserve_recovered(*id);
     }

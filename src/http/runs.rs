@@ -15,7 +15,7 @@ use utoipa::{IntoParams, ToSchema};
 use uuid::Uuid;
 
 use super::{ApiError, AppState, Problem};
-use crate::pipeline::decode::{decode_batch, Batch, EncodedBatch};
+use crate::pipeline::decode::{check_counts, decode_batch, Batch, EncodedBatch};
 use crate::pipeline::options::RunOptions;
 use crate::runner::pool::{Job, RunStatus};
 use crate::store::{artifact_name, FrameInfo, NewRun, Run, RunFilter, ARTIFACT_NAMES};
@@ -167,35 +167,62 @@ pub async fn create_run(
 
 /// Decodes and checks the batch, stores it and queues it. The place in the queue is reserved.
 async fn admit(state: &AppState, id: Uuid, batch: EncodedBatch, options: RunOptions) -> Result<Run, ApiError> {
+    // A batch of the wrong shape is refused before anything is written.
+    check_counts(&batch)?;
     let limits = state.limits;
-    // Decoding is CPU work: off the async threads. The admission bounds how many run at once.
-    let (batch, decoded, decode_ms) = tokio::task::spawn_blocking(move || {
-        let started = Instant::now();
-        let decoded = decode_batch(&batch, limits);
-        (batch, decoded, started.elapsed().as_secs_f64() * 1000.0)
-    })
-    .await
-    .map_err(|e| ApiError::Internal(format!("decoding stopped: {e}")))?;
-    let decoded: Batch = decoded?;
-    options.validate_for_frame(decoded.width(), decoded.height())?;
-    let frames = FrameInfo {
-        count: decoded.frames.len() as u32,
-        width: decoded.width() as u32,
-        height: decoded.height() as u32,
+    let written = Instant::now();
+    let writing = async {
+        let outcome = state.store.write_inputs(id, &batch).await;
+        (outcome, written.elapsed().as_secs_f64() * 1000.0)
     };
-    let storing = Instant::now();
-    let run = state
-        .store
-        .insert_run(NewRun {
-            id,
-            options: &options,
-            frames,
-            batch: &batch,
-        })
-        .await?;
-    let store_ms = storing.elapsed().as_secs_f64() * 1000.0;
-    tracing::info!(run_id = %id, frames = frames.count, width = frames.width, height = frames.height,
-        decode_ms, store_ms, "run accepted");
+    // Decoding is CPU work: off the async threads. It runs while the batch is written;
+    // both end before the 202, which so means "stored, and known to decode".
+    let encoded = batch.clone();
+    let decoding = tokio::task::spawn_blocking(move || {
+        let started = Instant::now();
+        let decoded = decode_batch(&encoded, limits);
+        (decoded, started.elapsed().as_secs_f64() * 1000.0)
+    });
+    let ((stored, write_ms), decoded) = tokio::join!(writing, decoding);
+    let accepted = stored.map_err(ApiError::from).and_then(|()| {
+        let (decoded, decode_ms) = decoded.map_err(|e| ApiError::Internal(format!("decoding stopped: {e}")))?;
+        let decoded: Batch = decoded?;
+        options.validate_for_frame(decoded.width(), decoded.height())?;
+        Ok((decoded, decode_ms))
+    });
+    let inserted = match accepted {
+        Ok((decoded, decode_ms)) => {
+            let frames = FrameInfo {
+                count: decoded.frames.len() as u32,
+                width: decoded.width() as u32,
+                height: decoded.height() as u32,
+            };
+            let new = NewRun {
+                id,
+                options: &options,
+                frames,
+            };
+            state
+                .store
+                .insert_run(new)
+                .await
+                .map(|run| (run, decoded, decode_ms))
+                .map_err(ApiError::from)
+        }
+        Err(error) => Err(error),
+    };
+    let (run, decoded, decode_ms) = match inserted {
+        Ok(inserted) => inserted,
+        Err(error) => {
+            if let Err(cleanup) = state.store.discard_inputs(id).await {
+                // Removed at the next start instead.
+                tracing::warn!(run_id = %id, error = %cleanup, "could not remove a refused batch");
+            }
+            return Err(error);
+        }
+    };
+    tracing::info!(run_id = %id, frames = run.frames.count, width = run.frames.width, height = run.frames.height,
+        decode_ms, write_ms, "run accepted");
     state.pool.enqueue(Job {
         id,
         options,

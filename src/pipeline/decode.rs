@@ -179,12 +179,9 @@ fn size_mismatch(what: String, size: (usize, usize), expected_what: String, expe
     }
 }
 
-/// Decodes and checks a whole batch: 1 to 16 frames of one size, depth maps
-/// (none or one per frame) and the hazard mask of that same size.
-///
-/// Images are named from 1 in errors: "frame 3" is the third frame,
-/// "depth 2" the depth map of the second.
-pub fn decode_batch(input: &EncodedBatch, limits: DecodeLimits) -> Result<Batch, PipelineError> {
+/// Checks a batch's image counts, before anything is decoded: 1 to 16 frames,
+/// and none or one depth map per frame.
+pub fn check_counts(input: &EncodedBatch) -> Result<(), PipelineError> {
     let count = input.frames.len();
     if !(1..=MAX_FRAMES).contains(&count) {
         return Err(PipelineError::Count(format!(
@@ -197,6 +194,17 @@ pub fn decode_batch(input: &EncodedBatch, limits: DecodeLimits) -> Result<Batch,
             input.depth.len()
         )));
     }
+    Ok(())
+}
+
+/// Decodes and checks a whole batch: 1 to 16 frames of one size, depth maps
+/// (none or one per frame) and the hazard mask of that same size.
+///
+/// Images are named from 1 in errors: "frame 3" is the third frame,
+/// "depth 2" the depth map of the second.
+pub fn decode_batch(input: &EncodedBatch, limits: DecodeLimits) -> Result<Batch, PipelineError> {
+    check_counts(input)?;
+    let count = input.frames.len();
     // Every image decodes on its own core; the checks below then run in
     // batch order, so the first problem reported is the same as in a
     // one-by-one decode.

@@ -2,16 +2,22 @@
 //!
 //! Layout of `--data-dir`:
 //! - `seesay.db` (WAL mode, `synchronous = FULL`: a run answered 202 survives
-//!   a power cut, not only a crash of the process; measured with `seesay-load`,
-//!   NORMAL saved nothing: the time goes into writing the BLOBs, which 64 KiB pages
-//!   halve), holding the runs, their labels, their events and the encoded input images
-//!   as BLOBs, committed in the same transaction as the run itself.
+//!   a power cut, not only a crash of the process), holding the runs, their
+//!   labels and their events.
+//! - `runs/<id>/inputs/{frame,depth}-<position>`: the posted images, byte for
+//!   byte, written and synced before the run's row is inserted, so a stored run
+//!   always has its batch. Files, not BLOBs: a 10 MiB batch through SQLite was
+//!   copied four times and written twice (WAL, then checkpoint), and the
+//!   checkpoint landed on an unlucky request's commit (`seesay-load`: 202 p99
+//!   112 ms before, see README).
 //! - `runs/<id>/<artifact>.png`: the pictures of a finished run, each written
 //!   to a temporary file, synced and renamed into place before the run's row
 //!   says it succeeded.
 //!
 //! After a run ends its context frames are dropped; the decision frame (and
-//! its depth map) and every picture stay until the run is deleted.
+//! its depth map) and every picture stay until the run is deleted. A folder
+//! left without a row (the service stopped between writing a batch and
+//! storing its run) is removed at the next start.
 
 use std::collections::BTreeMap;
 use std::io::Write;
@@ -113,13 +119,12 @@ pub struct Run {
     pub error: Option<RunFailure>,
 }
 
-/// A run about to be stored.
+/// A run about to be stored, its batch already written by [`Store::write_inputs`].
 pub struct NewRun<'a> {
     pub id: Uuid,
     /// Effective options (method filled in).
     pub options: &'a RunOptions,
     pub frames: FrameInfo,
-    pub batch: &'a EncodedBatch,
 }
 
 /// Which runs to list.
@@ -147,6 +152,8 @@ pub struct Recovery {
     pub queued: Vec<(Uuid, RunOptions)>,
     /// Runs failed because they were interrupted too often.
     pub failed: Vec<Uuid>,
+    /// Folders of batches whose run was never stored, removed.
+    pub orphans_removed: usize,
 }
 
 /// The database and the picture folder.
@@ -185,7 +192,37 @@ impl Store {
             .connect_with(options)
             .await?;
         sqlx::migrate!().run(&pool).await?;
-        Ok(Store { pool, runs_dir })
+        let store = Store { pool, runs_dir };
+        store.move_inputs_out_of_the_database().await?;
+        Ok(store)
+    }
+
+    /// Data folders written before the inputs became files hold them in `run_inputs`:
+    /// moves them out, a run at a time, so an upgrade loses no batch.
+    async fn move_inputs_out_of_the_database(&self) -> Result<(), StoreError> {
+        let ids: Vec<String> = sqlx::query_scalar("SELECT DISTINCT run_id FROM run_inputs")
+            .fetch_all(&self.pool)
+            .await?;
+        for id in ids {
+            let uuid = Uuid::parse_str(&id).map_err(|e| StoreError::Corrupt(format!("run id {id:?}: {e}")))?;
+            let rows = sqlx::query("SELECT kind, position, bytes FROM run_inputs WHERE run_id = ?")
+                .bind(&id)
+                .fetch_all(&self.pool)
+                .await?;
+            let mut files = Vec::with_capacity(rows.len());
+            for row in rows {
+                let kind: String = row.try_get("kind")?;
+                let position: i64 = row.try_get("position")?;
+                let bytes: Vec<u8> = row.try_get("bytes")?;
+                files.push((input_file_name(&kind, position as usize), Bytes::from(bytes)));
+            }
+            self.write_files(self.inputs_dir(uuid), files).await?;
+            sqlx::query("DELETE FROM run_inputs WHERE run_id = ?")
+                .bind(&id)
+                .execute(&self.pool)
+                .await?;
+        }
+        Ok(())
     }
 
     /// Checks the database answers.
@@ -194,7 +231,27 @@ impl Store {
         Ok(())
     }
 
-    /// Stores a new queued run with its whole encoded batch, in one commit.
+    /// Writes a batch's images exactly as posted, each synced, into the folder of run `id`.
+    /// Its run is stored after this ([`Store::insert_run`]); until then nothing lists it.
+    pub async fn write_inputs(&self, id: Uuid, batch: &EncodedBatch) -> Result<(), StoreError> {
+        let files = [("frame", &batch.frames), ("depth", &batch.depth)]
+            .into_iter()
+            .flat_map(|(kind, images)| {
+                images
+                    .iter()
+                    .enumerate()
+                    .map(move |(position, bytes)| (input_file_name(kind, position), bytes.clone()))
+            })
+            .collect();
+        self.write_files(self.inputs_dir(id), files).await
+    }
+
+    /// Removes what [`Store::write_inputs`] wrote for a batch that was then refused.
+    pub async fn discard_inputs(&self, id: Uuid) -> Result<(), StoreError> {
+        self.remove_pictures(id).await
+    }
+
+    /// Stores a new queued run whose batch [`Store::write_inputs`] wrote.
     pub async fn insert_run(&self, new: NewRun<'_>) -> Result<Run, StoreError> {
         let options = serde_json::to_string(new.options).map_err(|e| StoreError::Corrupt(e.to_string()))?;
         let id = new.id.to_string();
@@ -219,17 +276,6 @@ impl Store {
                 .bind(value)
                 .execute(&mut *tx)
                 .await?;
-        }
-        for (kind, images) in [("frame", &new.batch.frames), ("depth", &new.batch.depth)] {
-            for (position, bytes) in images.iter().enumerate() {
-                sqlx::query("INSERT INTO run_inputs (run_id, kind, position, bytes) VALUES (?, ?, ?, ?)")
-                    .bind(&id)
-                    .bind(kind)
-                    .bind(position as i64)
-                    .bind(bytes.as_ref())
-                    .execute(&mut *tx)
-                    .await?;
-            }
         }
         tx.commit().await?;
         Ok(Run {
@@ -389,7 +435,29 @@ impl Store {
             recovery.queued.push((uuid, options));
         }
         tx.commit().await?;
+        recovery.orphans_removed = self.remove_orphan_folders().await?;
         Ok(recovery)
+    }
+
+    /// Removes the folders of runs that have no row: batches written by a service that
+    /// stopped before it stored their run (or refused and not yet cleaned).
+    async fn remove_orphan_folders(&self) -> Result<usize, StoreError> {
+        let stored: std::collections::HashSet<String> = sqlx::query_scalar("SELECT id FROM runs")
+            .fetch_all(&self.pool)
+            .await?
+            .into_iter()
+            .collect();
+        let mut removed = 0;
+        let mut entries = tokio::fs::read_dir(&self.runs_dir).await?;
+        while let Some(entry) = entries.next_entry().await? {
+            let name = entry.file_name().to_string_lossy().into_owned();
+            // Only folders named by a run id are ours to judge.
+            if Uuid::parse_str(&name).is_ok() && !stored.contains(&name) {
+                tokio::fs::remove_dir_all(entry.path()).await?;
+                removed += 1;
+            }
+        }
+        Ok(removed)
     }
 
     /// Deletes finished runs created before `age` ago; answers how many.
@@ -418,24 +486,60 @@ impl Store {
         self.runs_dir.join(id.to_string())
     }
 
-    async fn write_pictures(&self, id: Uuid, pictures: Vec<(&'static str, Vec<u8>)>) -> Result<(), StoreError> {
-        let dir = self.run_dir(id);
-        tokio::task::spawn_blocking(move || write_files_atomically(&dir, &pictures))
+    fn inputs_dir(&self, id: Uuid) -> PathBuf {
+        self.run_dir(id).join("inputs")
+    }
+
+    async fn write_files(&self, dir: PathBuf, files: Vec<(String, Bytes)>) -> Result<(), StoreError> {
+        tokio::task::spawn_blocking(move || write_files_atomically(&dir, &files))
             .await
             .map_err(|e| StoreError::Io(std::io::Error::other(e.to_string())))??;
         Ok(())
     }
+
+    /// The context frames (and their depth maps) of a run with `count` frames: all but the last.
+    async fn drop_context_frames(&self, id: Uuid, count: usize) -> std::io::Result<()> {
+        let dir = self.inputs_dir(id);
+        for position in 0..count.saturating_sub(1) {
+            for kind in ["frame", "depth"] {
+                match tokio::fs::remove_file(dir.join(input_file_name(kind, position))).await {
+                    Err(e) if e.kind() != std::io::ErrorKind::NotFound => return Err(e),
+                    _ => {}
+                }
+            }
+        }
+        Ok(())
+    }
 }
 
-/// Writes each file as `.name.tmp`, syncs it and renames it into place, then syncs the folder.
-fn write_files_atomically(dir: &Path, files: &[(&'static str, Vec<u8>)]) -> std::io::Result<()> {
+/// The file of the input image of `kind` ("frame" or "depth") at `position` (from 0).
+fn input_file_name(kind: &str, position: usize) -> String {
+    format!("{kind}-{position}")
+}
+
+/// Reads back a name of [`input_file_name`].
+fn parse_input_file_name(name: &str) -> Option<(&str, usize)> {
+    let (kind, position) = name.split_once('-')?;
+    matches!(kind, "frame" | "depth").then_some(())?;
+    Some((kind, position.parse().ok()?))
+}
+
+/// Writes each file as `.name.tmp`, syncs them and renames them into place, then syncs the folder.
+fn write_files_atomically(dir: &Path, files: &[(String, Bytes)]) -> std::io::Result<()> {
     std::fs::create_dir_all(dir)?;
+    let temporary = |name: &str| dir.join(format!(".{name}.tmp"));
+    // All written before any is synced: the disk gets the batch in one go, not file by file.
+    let mut written = Vec::with_capacity(files.len());
     for (name, bytes) in files {
-        let tmp = dir.join(format!(".{name}.png.tmp"));
-        let mut file = std::fs::File::create(&tmp)?;
+        let mut file = std::fs::File::create(temporary(name))?;
         file.write_all(bytes)?;
-        file.sync_all()?;
-        std::fs::rename(&tmp, dir.join(format!("{name}.png")))?;
+        written.push(file);
+    }
+    for file in written {
+        file.sync_data()?;
+    }
+    for (name, _) in files {
+        std::fs::rename(temporary(name), dir.join(name))?;
     }
     std::fs::File::open(dir)?.sync_all()?;
     Ok(())
@@ -457,18 +561,23 @@ impl RunJournal for Store {
     }
 
     async fn load_batch(&self, id: Uuid) -> Result<EncodedBatch, String> {
-        let rows = sqlx::query("SELECT kind, bytes FROM run_inputs WHERE run_id = ? ORDER BY kind, position")
-            .bind(id.to_string())
-            .fetch_all(&self.pool)
-            .await
-            .map_err(|e| e.to_string())?;
+        let dir = self.inputs_dir(id);
+        let unreadable = |e: std::io::Error| format!("the stored batch of run {id} cannot be read: {e}");
+        let mut found: Vec<(String, usize, std::path::PathBuf)> = Vec::new();
+        let mut entries = tokio::fs::read_dir(&dir).await.map_err(unreadable)?;
+        while let Some(entry) = entries.next_entry().await.map_err(unreadable)? {
+            let name = entry.file_name().to_string_lossy().into_owned();
+            if let Some((kind, position)) = parse_input_file_name(&name) {
+                found.push((kind.to_string(), position, entry.path()));
+            }
+        }
+        found.sort();
         let mut batch = EncodedBatch::default();
-        for row in rows {
-            let kind: String = row.try_get("kind").map_err(|e| e.to_string())?;
-            let bytes: Vec<u8> = row.try_get("bytes").map_err(|e| e.to_string())?;
+        for (kind, _, path) in found {
+            let bytes = Bytes::from(tokio::fs::read(&path).await.map_err(unreadable)?);
             match kind.as_str() {
-                "frame" => batch.frames.push(Bytes::from(bytes)),
-                _ => batch.depth.push(Bytes::from(bytes)),
+                "frame" => batch.frames.push(bytes),
+                _ => batch.depth.push(bytes),
             }
         }
         if batch.frames.is_empty() {
@@ -486,13 +595,19 @@ impl RunJournal for Store {
         let key = id.to_string();
         let (status, result, failure, names) = match outcome {
             RunOutcome::Succeeded(output) => {
-                let pictures: Vec<(&'static str, Vec<u8>)> = output
+                let pictures: Vec<(&'static str, Bytes)> = output
                     .artifacts
                     .iter()
-                    .filter_map(|a| artifact_name(a.name).map(|name| (name, a.png.clone())))
+                    .filter_map(|a| artifact_name(a.name).map(|name| (name, Bytes::from(a.png.clone()))))
                     .collect();
                 let names: Vec<&'static str> = pictures.iter().map(|(n, _)| *n).collect();
-                self.write_pictures(id, pictures).await.map_err(|e| e.to_string())?;
+                let files = pictures
+                    .into_iter()
+                    .map(|(name, png)| (format!("{name}.png"), png))
+                    .collect();
+                self.write_files(self.run_dir(id), files)
+                    .await
+                    .map_err(|e| e.to_string())?;
                 let mut result = output.result.clone();
                 result.artifacts = names
                     .iter()
@@ -542,15 +657,6 @@ impl RunJournal for Store {
                 .await
                 .map_err(|e| e.to_string())?;
         }
-        // Context frames are no longer needed; the decision frame and its depth stay.
-        sqlx::query(
-            "DELETE FROM run_inputs WHERE run_id = ? AND position < (SELECT frame_count - 1 FROM runs WHERE id = ?)",
-        )
-        .bind(&key)
-        .bind(&key)
-        .execute(&mut *tx)
-        .await
-        .map_err(|e| e.to_string())?;
         let row = sqlx::query(SELECT_RUN)
             .bind(&key)
             .fetch_one(&mut *tx)
@@ -558,6 +664,11 @@ impl RunJournal for Store {
             .map_err(|e| e.to_string())?;
         tx.commit().await.map_err(|e| e.to_string())?;
         let run = run_from_row(&row).map_err(|e| e.to_string())?;
+        // Context frames are no longer needed; the decision frame and its depth stay.
+        // After the commit: a run that could still be retried keeps its whole batch.
+        if let Err(error) = self.drop_context_frames(id, run.frames.count as usize).await {
+            tracing::warn!(run_id = %id, %error, "could not drop the context frames of a finished run");
+        }
         serde_json::to_value(run).map(Some).map_err(|e| e.to_string())
     }
 
@@ -653,7 +764,11 @@ mod tests {
     use super::*;
 
     fn png(width: u32, height: u32) -> Bytes {
-        let image = image::RgbImage::from_pixel(width, height, image::Rgb([10, 20, 30]));
+        shaded_png(width, height, 10)
+    }
+
+    fn shaded_png(width: u32, height: u32, shade: u8) -> Bytes {
+        let image = image::RgbImage::from_pixel(width, height, image::Rgb([shade, 20, 30]));
         let mut out = std::io::Cursor::new(Vec::new());
         image.write_to(&mut out, image::ImageFormat::Png).unwrap();
         Bytes::from(out.into_inner())
@@ -663,13 +778,14 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let store = Store::open(dir.path()).await.unwrap();
         let batch = EncodedBatch {
-            frames: (0..frames).map(|_| png(8, 6)).collect(),
+            frames: (0..frames).map(|i| shaded_png(8, 6, i as u8)).collect(),
             depth: Vec::new(),
             hazard_mask: None,
         };
         let mut options = RunOptions::default();
         options.labels.insert("drone_id".into(), "d1".into());
         let id = Uuid::now_v7();
+        store.write_inputs(id, &batch).await.unwrap();
         store
             .insert_run(NewRun {
                 id,
@@ -679,7 +795,6 @@ mod tests {
                     width: 8,
                     height: 6,
                 },
-                batch: &batch,
             })
             .await
             .unwrap();
@@ -687,12 +802,58 @@ mod tests {
     }
 
     #[tokio::test]
-    async fn a_stored_batch_reads_back_byte_for_byte() {
-        let (_dir, store, id) = store_with_run(3).await;
+    async fn a_stored_batch_reads_back_byte_for_byte_in_order() {
+        // 12 frames: position 10 must come after 9, not after 1.
+        let (_dir, store, id) = store_with_run(12).await;
         let batch = store.load_batch(id).await.unwrap();
-        assert_eq!(batch.frames.len(), 3);
-        assert_eq!(batch.frames[0], png(8, 6));
+        let expected: Vec<Bytes> = (0..12).map(|i| shaded_png(8, 6, i)).collect();
+        assert_eq!(batch.frames, expected);
         assert!(batch.depth.is_empty());
+    }
+
+    #[tokio::test]
+    async fn a_batch_whose_run_was_never_stored_is_removed_at_start() {
+        let (dir, store, kept) = store_with_run(2).await;
+        let orphan = Uuid::now_v7();
+        store
+            .write_inputs(orphan, &store.load_batch(kept).await.unwrap())
+            .await
+            .unwrap();
+        std::fs::create_dir(dir.path().join("runs/not-a-run")).unwrap();
+        let recovery = store.recover().await.unwrap();
+        assert_eq!(recovery.orphans_removed, 1);
+        assert!(!dir.path().join(format!("runs/{orphan}")).exists());
+        assert!(
+            dir.path().join("runs/not-a-run").exists(),
+            "only folders named by a run id are judged"
+        );
+        assert_eq!(store.load_batch(kept).await.unwrap().frames.len(), 2);
+    }
+
+    #[tokio::test]
+    async fn batches_of_an_older_data_folder_move_out_of_the_database() {
+        let (dir, store, id) = store_with_run(1).await;
+        let frames = store.load_batch(id).await.unwrap().frames;
+        std::fs::remove_dir_all(dir.path().join(format!("runs/{id}"))).unwrap();
+        for (kind, position, bytes) in [("frame", 0, &frames[0]), ("depth", 0, &png(8, 6))] {
+            sqlx::query("INSERT INTO run_inputs (run_id, kind, position, bytes) VALUES (?, ?, ?, ?)")
+                .bind(id.to_string())
+                .bind(kind)
+                .bind(position)
+                .bind(bytes.as_ref())
+                .execute(&store.pool)
+                .await
+                .unwrap();
+        }
+        drop(store);
+        let store = Store::open(dir.path()).await.unwrap();
+        let batch = store.load_batch(id).await.unwrap();
+        assert_eq!((batch.frames, batch.depth), (frames, vec![png(8, 6)]));
+        let left: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM run_inputs")
+            .fetch_one(&store.pool)
+            .await
+            .unwrap();
+        assert_eq!(left, 0);
     }
 
     #[tokio::test]
@@ -715,7 +876,6 @@ mod tests {
     #[tokio::test]
     async fn listing_filters_by_label_and_pages_newest_first() {
         let (_dir, store, first) = store_with_run(1).await;
-        let batch = store.load_batch(first).await.unwrap();
         let mut ids = vec![first];
         for _ in 0..2 {
             let id = Uuid::now_v7();
@@ -728,7 +888,6 @@ mod tests {
                         width: 8,
                         height: 6,
                     },
-                    batch: &batch,
                 })
                 .await
                 .unwrap();
@@ -771,7 +930,8 @@ mod tests {
         let run = store.finish(id, &outcome, &[]).await.unwrap().unwrap();
         assert_eq!(run["status"], "failed");
         assert_eq!(run["error"]["message"], "boom");
-        assert_eq!(store.load_batch(id).await.unwrap().frames.len(), 1);
+        let kept = store.load_batch(id).await.unwrap().frames;
+        assert_eq!(kept, vec![shaded_png(8, 6, 2)], "the decision frame is the last");
     }
 
     #[test]
