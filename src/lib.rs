@@ -7,7 +7,10 @@
 //! - [`store`]: SQLite and the stored pictures.
 //! - [`http`]: the REST and WebSocket API.
 //! - [`eval`]: metrics, the dataset evaluator and the synthetic scene generator.
+//!
+//! Beside them, [`allocator`]: mimalloc, tuned for runs that free megabytes at a time.
 
+pub mod allocator;
 pub mod backends;
 pub mod config;
 pub mod eval;

@@ -4,6 +4,7 @@ use clap::Parser;
 use seesay::config::{Cli, Command, LogFormat};
 
 fn main() -> ExitCode {
+    seesay::allocator::tune();
     let cli = Cli::parse();
     init_logging(cli.log_format);
     let outcome = match cli.command {

@@ -42,6 +42,10 @@ struct Args {
     /// How long each level posts batches.
     #[arg(long, value_parser = humantime::parse_duration, default_value = "15s")]
     duration: Duration,
+    /// How long one client posts, unmeasured, before the first level: a fresh server
+    /// first grows its heap and database, which is not its steady state.
+    #[arg(long, value_parser = humantime::parse_duration, default_value = "2s")]
+    warm_up: Duration,
     /// CPU workers of the in-process measure (use the server's --workers).
     #[arg(long)]
     workers: Option<usize>,
@@ -51,10 +55,22 @@ struct Args {
     /// The server's process id, to report its peak memory (Linux).
     #[arg(long)]
     server_pid: Option<u32>,
+    /// How a client learns that its run ended: the run's WebSocket, as a dashboard
+    /// follows it, or `GET /v1/runs/{id}` every 20 ms.
+    #[arg(long, value_enum, default_value_t = Follow::Ws)]
+    follow: Follow,
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+enum Follow {
+    Ws,
+    Poll,
 }
 
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
+    // The in-process measure runs with the allocator as the service has it.
+    seesay::allocator::tune();
     let args = Args::parse();
     let (width, height) = args.size;
     let batch = make_batch(args.frames, width, height);
@@ -72,6 +88,9 @@ async fn main() -> anyhow::Result<()> {
     };
     let (content_type, body) = multipart(&batch);
     let client = reqwest::Client::new();
+    if !args.warm_up.is_zero() {
+        run_level(&client, &args, 1, args.warm_up, &content_type, body.clone()).await?;
+    }
     println!();
     println!(
         "| clients | accepted/s | finished/s | 429s | 202 p50 ms | 202 p99 ms | finished p50 ms | finished p99 ms |"
@@ -79,7 +98,7 @@ async fn main() -> anyhow::Result<()> {
     println!("|---|---|---|---|---|---|---|---|");
     let mut best = 0.0f64;
     for &clients in &args.concurrency {
-        let level = run_level(&client, &args, clients, &content_type, body.clone()).await?;
+        let level = run_level(&client, &args, clients, args.duration, &content_type, body.clone()).await?;
         best = best.max(level.finished_per_s);
         println!(
             "| {clients} | {:.2} | {:.2} | {} | {:.1} | {:.1} | {:.0} | {:.0} |",
@@ -167,11 +186,12 @@ async fn run_level(
     client: &reqwest::Client,
     args: &Args,
     clients: usize,
+    duration: Duration,
     content_type: &str,
     body: Bytes,
 ) -> anyhow::Result<Level> {
     let started = Instant::now();
-    let deadline = started + args.duration;
+    let deadline = started + duration;
     let mut tasks = tokio::task::JoinSet::new();
     for _ in 0..clients {
         let client = client.clone();
@@ -179,6 +199,7 @@ async fn run_level(
         let key = args.key.clone();
         let content_type = content_type.to_string();
         let body = body.clone();
+        let follow = args.follow;
         tasks.spawn(async move {
             let mut accept_ms = Vec::new();
             let mut finish_ms = Vec::new();
@@ -209,18 +230,10 @@ async fn run_level(
                 }
                 accept_ms.push(posted.elapsed().as_secs_f64() * 1000.0);
                 let run: serde_json::Value = response.json().await?;
-                let id = run["id"].as_str().context("the run has an id")?.to_string();
-                loop {
-                    let mut request = client.get(format!("{url}/v1/runs/{id}"));
-                    if let Some(key) = &key {
-                        request = request.bearer_auth(key);
-                    }
-                    let run: serde_json::Value = request.send().await?.json().await?;
-                    match run["status"].as_str() {
-                        Some("succeeded") => break,
-                        Some("failed" | "canceled") => bail!("run {id} ended {}", run["error"]),
-                        _ => tokio::time::sleep(Duration::from_millis(20)).await,
-                    }
+                let id = run["id"].as_str().context("the run has an id")?;
+                match follow {
+                    Follow::Ws => follow_events(&url, key.as_deref(), id).await?,
+                    Follow::Poll => poll(&client, &url, key.as_deref(), id).await?,
                 }
                 finish_ms.push(posted.elapsed().as_secs_f64() * 1000.0);
             }
@@ -244,6 +257,49 @@ async fn run_level(
     level.accepted_per_s = level.accept_ms.len() as f64 / seconds;
     level.finished_per_s = level.finish_ms.len() as f64 / seconds;
     Ok(level)
+}
+
+/// Waits on the run's WebSocket for its last event.
+async fn follow_events(url: &str, key: Option<&str>, id: &str) -> anyhow::Result<()> {
+    use futures_util::StreamExt;
+    use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+    let ws_url = format!("{}/v1/runs/{id}/events", url.replacen("http", "ws", 1));
+    let mut request = ws_url.into_client_request()?;
+    if let Some(key) = key {
+        request
+            .headers_mut()
+            .insert("authorization", format!("Bearer {key}").parse()?);
+    }
+    let (mut socket, _) = tokio_tungstenite::connect_async(request).await?;
+    while let Some(message) = socket.next().await {
+        let message = message?;
+        let Ok(text) = message.to_text() else { continue };
+        let Ok(event) = serde_json::from_str::<serde_json::Value>(text) else {
+            continue;
+        };
+        match event["type"].as_str() {
+            Some("result") => return Ok(()),
+            Some("error") => bail!("run {id} ended: {event}"),
+            _ => {}
+        }
+    }
+    bail!("the events of run {id} closed before its last one")
+}
+
+/// Reads the run every 20 ms until it has ended.
+async fn poll(client: &reqwest::Client, url: &str, key: Option<&str>, id: &str) -> anyhow::Result<()> {
+    loop {
+        let mut request = client.get(format!("{url}/v1/runs/{id}"));
+        if let Some(key) = key {
+            request = request.bearer_auth(key);
+        }
+        let run: serde_json::Value = request.send().await?.json().await?;
+        match run["status"].as_str() {
+            Some("succeeded") => return Ok(()),
+            Some("failed" | "canceled") => bail!("run {id} ended {}", run["error"]),
+            _ => tokio::time::sleep(Duration::from_millis(20)).await,
+        }
+    }
 }
 
 fn percentile(values: &[f64], q: f64) -> f64 {

@@ -41,6 +41,9 @@ struct Shared {
     pool: Arc<Pool>,
     runner: Arc<Runner>,
     limits: DecodeLimits,
+    /// One posted batch decodes at a time: each already spreads over every core, and
+    /// more at once only crowd out the runs (`seesay-load`, README).
+    decoding: tokio::sync::Semaphore,
     keys: auth::ApiKeys,
     metrics: PrometheusHandle,
     /// Turns true when the service begins to shut down.
@@ -131,6 +134,7 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         pool,
         runner,
         limits,
+        decoding: tokio::sync::Semaphore::new(1),
         keys: auth::ApiKeys::parse(args.api_keys.as_deref()),
         metrics,
         shutdown: shutdown.clone(),

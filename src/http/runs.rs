@@ -178,11 +178,15 @@ async fn admit(state: &AppState, id: Uuid, batch: EncodedBatch, options: RunOpti
     // Decoding is CPU work: off the async threads. It runs while the batch is written;
     // both end before the 202, which so means "stored, and known to decode".
     let encoded = batch.clone();
-    let decoding = tokio::task::spawn_blocking(move || {
-        let started = Instant::now();
-        let decoded = decode_batch(&encoded, limits);
-        (decoded, started.elapsed().as_secs_f64() * 1000.0)
-    });
+    let decoding = async {
+        let _turn = state.decoding.acquire().await;
+        tokio::task::spawn_blocking(move || {
+            let started = Instant::now();
+            let decoded = decode_batch(&encoded, limits);
+            (decoded, started.elapsed().as_secs_f64() * 1000.0)
+        })
+        .await
+    };
     let ((stored, write_ms), decoded) = tokio::join!(writing, decoding);
     let accepted = stored.map_err(ApiError::from).and_then(|()| {
         let (decoded, decode_ms) = decoded.map_err(|e| ApiError::Internal(format!("decoding stopped: {e}")))?;
