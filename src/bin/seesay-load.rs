@@ -49,9 +49,9 @@ struct Args {
     /// CPU workers of the in-process measure (use the server's --workers).
     #[arg(long)]
     workers: Option<usize>,
-    /// Batches run in-process (0: skip).
-    #[arg(long, default_value_t = 8)]
-    in_process_runs: usize,
+    /// Skip the in-process measure.
+    #[arg(long)]
+    no_in_process: bool,
     /// The server's process id, to report its peak memory (Linux).
     #[arg(long)]
     server_pid: Option<u32>,
@@ -81,10 +81,12 @@ async fn main() -> anyhow::Result<()> {
         bytes as f64 / (1 << 20) as f64
     );
     let workers = args.workers.unwrap_or_else(|| CpuPool::per_core().workers());
-    let in_process = if args.in_process_runs > 0 {
-        Some(in_process(&batch, workers, args.in_process_runs).await?)
-    } else {
+    // In-process before and after the levels: on a shared machine the speed drifts,
+    // and the ratio is taken against their mean.
+    let before = if args.no_in_process {
         None
+    } else {
+        Some(in_process(&batch, workers, args.duration).await?)
     };
     let (content_type, body) = multipart(&batch);
     let client = reqwest::Client::new();
@@ -93,15 +95,23 @@ async fn main() -> anyhow::Result<()> {
     }
     println!();
     println!(
-        "| clients | accepted/s | finished/s | 429s | 202 p50 ms | 202 p99 ms | finished p50 ms | finished p99 ms |"
+        "| clients | accepted/s | finished/s | 429s | 202 p50 ms | 202 p99 ms | finished p50 ms | finished p99 ms \
+         | server CPU ms/batch |"
     );
-    println!("|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|");
     let mut best = 0.0f64;
     for &clients in &args.concurrency {
+        let cpu_before = args.server_pid.and_then(cpu_seconds);
         let level = run_level(&client, &args, clients, args.duration, &content_type, body.clone()).await?;
+        let cpu = match (cpu_before, args.server_pid.and_then(cpu_seconds)) {
+            (Some(before), Some(after)) if !level.finish_ms.is_empty() => {
+                format!("{:.0}", 1000.0 * (after - before) / level.finish_ms.len() as f64)
+            }
+            _ => "-".into(),
+        };
         best = best.max(level.finished_per_s);
         println!(
-            "| {clients} | {:.2} | {:.2} | {} | {:.1} | {:.1} | {:.0} | {:.0} |",
+            "| {clients} | {:.2} | {:.2} | {} | {:.1} | {:.1} | {:.0} | {:.0} | {cpu} |",
             level.accepted_per_s,
             level.finished_per_s,
             level.rejected,
@@ -116,14 +126,17 @@ async fn main() -> anyhow::Result<()> {
             println!("\nserver peak memory (VmHWM): {:.0} MiB", peak as f64 / 1024.0);
         }
     }
-    if let Some(in_process) = in_process {
+    if let Some(before) = before {
+        let after = in_process(&batch, workers, args.duration).await?;
+        let per_s = (before.per_s + after.per_s) / 2.0;
         println!(
-            "\nin-process ({workers} workers): {:.2} batches/s, {:.0} ms per batch alone",
-            in_process.per_s, in_process.single_ms
+            "\nin-process ({workers} workers): {:.2} batches/s before the levels, {:.2} after \
+             ({:.0} and {:.0} ms per batch alone; CPU {:.0} and {:.0} ms per batch)",
+            before.per_s, after.per_s, before.single_ms, after.single_ms, before.cpu_ms, after.cpu_ms
         );
         println!(
-            "service at its best level: {best:.2} finished/s = {:.0}% of in-process",
-            100.0 * best / in_process.per_s
+            "service at its best level: {best:.2} finished/s = {:.0}% of in-process ({per_s:.2}/s)",
+            100.0 * best / per_s
         );
     }
     Ok(())
@@ -132,10 +145,13 @@ async fn main() -> anyhow::Result<()> {
 struct InProcess {
     per_s: f64,
     single_ms: f64,
+    /// CPU time of this process per batch, all threads.
+    cpu_ms: f64,
 }
 
-/// The batch through decode and `Runner::execute`, first alone, then `workers` at a time.
-async fn in_process(batch: &EncodedBatch, workers: usize, runs: usize) -> anyhow::Result<InProcess> {
+/// The batch through decode and `Runner::execute`, first alone, then `workers` at a time
+/// for `duration`.
+async fn in_process(batch: &EncodedBatch, workers: usize, duration: Duration) -> anyhow::Result<InProcess> {
     let runner = Arc::new(Runner {
         backends: Backends::default(),
         cpu: CpuPool::new(workers),
@@ -156,20 +172,30 @@ async fn in_process(batch: &EncodedBatch, workers: usize, runs: usize) -> anyhow
         anyhow::Ok(started.elapsed().as_secs_f64() * 1000.0)
     };
     let single_ms = once(runner.clone(), batch.clone(), options.clone()).await?;
+    let cpu_before = cpu_seconds(std::process::id());
     let started = Instant::now();
+    let deadline = started + duration;
     let mut tasks = tokio::task::JoinSet::new();
-    for _ in 0..runs {
+    let mut done = 0usize;
+    while Instant::now() < deadline {
         tasks.spawn(once(runner.clone(), batch.clone(), options.clone()));
         while tasks.len() >= workers {
             tasks.join_next().await.context("a run task")???;
+            done += 1;
         }
     }
-    while let Some(done) = tasks.join_next().await {
-        done??;
+    while let Some(finished) = tasks.join_next().await {
+        finished??;
+        done += 1;
     }
+    let cpu_ms = match (cpu_before, cpu_seconds(std::process::id())) {
+        (Some(before), Some(after)) => 1000.0 * (after - before) / done as f64,
+        _ => f64::NAN,
+    };
     Ok(InProcess {
-        per_s: runs as f64 / started.elapsed().as_secs_f64(),
+        per_s: done as f64 / started.elapsed().as_secs_f64(),
         single_ms,
+        cpu_ms,
     })
 }
 
@@ -310,6 +336,15 @@ fn percentile(values: &[f64], q: f64) -> f64 {
     sorted.sort_by(|a, b| a.total_cmp(b));
     let rank = ((sorted.len() - 1) as f64 * q).round() as usize;
     sorted[rank]
+}
+
+/// User and system CPU time of a process, all its threads (Linux, 100 ticks a second).
+fn cpu_seconds(pid: u32) -> Option<f64> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // Fields after the command name, which is in parentheses and may hold spaces.
+    let fields: Vec<&str> = stat.rsplit_once(')')?.1.split_whitespace().collect();
+    let ticks: u64 = fields.get(11)?.parse::<u64>().ok()? + fields.get(12)?.parse::<u64>().ok()?;
+    Some(ticks as f64 / 100.0)
 }
 
 fn peak_memory_kib(pid: u32) -> Option<u64> {

@@ -4,6 +4,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use axum::body::Bytes;
+use axum::extract::multipart::{Field, MultipartError};
 use axum::extract::rejection::{PathRejection, QueryRejection};
 use axum::extract::{FromRequest, Multipart, Path, Query, Request, State};
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
@@ -287,8 +288,8 @@ async fn read_multipart(mut multipart: Multipart) -> Result<(EncodedBatch, Optio
     while let Some(field) = multipart.next_field().await? {
         let name = field.name().unwrap_or("").to_string();
         match name.as_str() {
-            "frame" => batch.frames.push(field.bytes().await?),
-            "depth" => batch.depth.push(field.bytes().await?),
+            "frame" => batch.frames.push(read_part(field).await?),
+            "depth" => batch.depth.push(read_part(field).await?),
             "options" => {
                 if options.is_some() {
                     return Err(ApiError::BadRequest("the options part may appear only once".into()));
@@ -305,6 +306,25 @@ async fn read_multipart(mut multipart: Multipart) -> Result<(EncodedBatch, Optio
         }
     }
     Ok((batch, options))
+}
+
+/// A part's bytes, joined once at their final size (`Field::bytes` grows its buffer
+/// chunk by chunk, copying a 2 MB image about twice; `seesay-load` profile, README).
+async fn read_part(mut field: Field<'_>) -> Result<Bytes, MultipartError> {
+    let mut chunks = Vec::new();
+    while let Some(chunk) = field.chunk().await? {
+        chunks.push(chunk);
+    }
+    Ok(match chunks.len() {
+        1 => chunks.swap_remove(0),
+        _ => {
+            let mut joined = Vec::with_capacity(chunks.iter().map(Bytes::len).sum());
+            for chunk in &chunks {
+                joined.extend_from_slice(chunk);
+            }
+            Bytes::from(joined)
+        }
+    })
 }
 
 fn read_json(body: &[u8]) -> Result<(EncodedBatch, Option<RunOptions>), ApiError> {

@@ -422,7 +422,8 @@ impl Runner {
 
     /// Normalised depth of the frames asked for: given maps win over the model.
     /// A frame whose depth failed is left out, with a warning.
-    async fn depth_maps(&self, batch: &Arc<Batch>, frames: &[usize]) -> (BTreeMap<usize, Plane>, Vec<String>) {
+    /// Shared, not copied: the decision frame's map feeds the gradient stage and the pictures.
+    async fn depth_maps(&self, batch: &Arc<Batch>, frames: &[usize]) -> (BTreeMap<usize, Arc<Plane>>, Vec<String>) {
         let mut maps = BTreeMap::new();
         let mut warnings = Vec::new();
         let model = self.backends.depth.clone();
@@ -438,7 +439,7 @@ impl Runner {
             };
             match self.cpu(work).await {
                 Ok(Ok(map)) => {
-                    maps.insert(i, map);
+                    maps.insert(i, Arc::new(map));
                 }
                 Ok(Err(error)) => warnings.push(format!("depth estimation of frame {i} failed ({error})")),
                 Err(error) => warnings.push(format!("depth of frame {i} failed ({error})")),
@@ -679,7 +680,7 @@ fn box_safe_ratio(unsafe_mask: &Mask, [x, y, w, h]: [f64; 4]) -> Option<f64> {
 /// Everything the render stage turns into PNG files.
 struct Pictures {
     decision: Arc<RgbImage>,
-    depth: Option<Plane>,
+    depth: Option<Arc<Plane>>,
     depth_convention: crate::pipeline::options::DepthConvention,
     gradient_unsafe: Option<Mask>,
     detector_unsafe: Option<Mask>,
@@ -716,8 +717,13 @@ impl Pictures {
         if let Some(d) = &self.depth {
             pictures.push(("depth", Picture::Gray(depth::depth_view(d, self.depth_convention))));
         }
-        let initial_overlay = render::safety_overlay(&self.decision, &self.initial_unsafe);
-        pictures.push(("overlay_initial", Picture::Rgb(initial_overlay)));
+        // Without a refinement the first overlay is the final one: drawn and encoded once.
+        let initial_is_final = self.initial_unsafe == self.final_unsafe;
+        let initial_at = pictures.len();
+        if !initial_is_final {
+            let initial_overlay = render::safety_overlay(&self.decision, &self.initial_unsafe);
+            pictures.push(("overlay_initial", Picture::Rgb(initial_overlay)));
+        }
         if self.zones.is_empty() {
             pictures.push(("no_candidate_overlay", Picture::Rgb(self.final_overlay.clone())));
         } else {
@@ -728,13 +734,25 @@ impl Pictures {
         }
         pictures.push(("overlay", Picture::Rgb(self.final_overlay)));
         pictures.push(("candidates_overlay", Picture::Rgb(self.candidates_overlay)));
-        parallel_map(&pictures, |(name, picture)| Artifact {
+        let mut artifacts = parallel_map(&pictures, |(name, picture)| Artifact {
             name,
             png: match picture {
                 Picture::Gray(gray) => render::encode_png(gray),
                 Picture::Rgb(rgb) => render::encode_png(rgb),
             },
-        })
+        });
+        if initial_is_final {
+            let overlay = artifacts.iter().find(|a| a.name == "overlay").map(|a| a.png.clone());
+            let png = overlay.expect("the overlay is always drawn");
+            artifacts.insert(
+                initial_at,
+                Artifact {
+                    name: "overlay_initial",
+                    png,
+                },
+            );
+        }
+        artifacts
     }
 }
 
@@ -796,7 +814,7 @@ mod tests {
         mask.fill_box(0.0, 0.0, 10.0, 10.0);
         let pictures = Pictures {
             decision: Arc::new(RgbImage::new(40, 30)),
-            depth: Some(Plane::filled(40, 30, 0.5)),
+            depth: Some(Arc::new(Plane::filled(40, 30, 0.5))),
             depth_convention: Default::default(),
             gradient_unsafe: Some(mask.clone()),
             detector_unsafe: Some(mask.clone()),
@@ -810,6 +828,48 @@ mod tests {
         for artifact in pictures.render() {
             assert!(ARTIFACT_NAMES.contains(&artifact.name), "{}", artifact.name);
         }
+    }
+
+    #[test]
+    fn the_first_overlay_is_drawn_again_only_when_the_hazards_changed() {
+        let decision = RgbImage::from_pixel(40, 30, image::Rgb([90, 120, 60]));
+        let mut hazards = Mask::empty(40, 30);
+        hazards.fill_box(0.0, 0.0, 10.0, 10.0);
+        let pictures = |initial: Mask| Pictures {
+            decision: Arc::new(decision.clone()),
+            depth: None,
+            depth_convention: Default::default(),
+            gradient_unsafe: Some(hazards.clone()),
+            detector_unsafe: None,
+            refined_unsafe: None,
+            initial_unsafe: initial,
+            final_unsafe: hazards.clone(),
+            final_overlay: render::safety_overlay(&decision, &hazards),
+            candidates_overlay: RgbImage::new(40, 30),
+            zones: Vec::new(),
+        };
+        let png = |artifacts: &[Artifact], name: &str| {
+            artifacts
+                .iter()
+                .find(|a| a.name == name)
+                .map(|a| a.png.clone())
+                .unwrap()
+        };
+        let names = |artifacts: &[Artifact]| artifacts.iter().map(|a| a.name).collect::<Vec<_>>();
+        let unchanged = pictures(hazards.clone()).render();
+        assert_eq!(png(&unchanged, "overlay_initial"), png(&unchanged, "overlay"));
+        let before = Mask::empty(40, 30);
+        let changed = pictures(before.clone()).render();
+        assert_eq!(
+            png(&changed, "overlay_initial"),
+            render::encode_png(&render::safety_overlay(&decision, &before))
+        );
+        assert_ne!(png(&changed, "overlay_initial"), png(&changed, "overlay"));
+        assert_eq!(
+            names(&unchanged),
+            names(&changed),
+            "the same pictures in the same order"
+        );
     }
 
     #[test]

@@ -183,8 +183,10 @@ impl Store {
             .create_if_missing(true)
             .journal_mode(SqliteJournalMode::Wal)
             .synchronous(SqliteSynchronous::Full)
-            // Batches are megabytes of BLOBs: large pages mean few overflow pages to write.
-            .page_size(65536)
+            // Rows are small now that the images are files: 4 KiB pages, not the 64 KiB
+            // that suited BLOBs, so a status update writes 4 KiB to the WAL, not 64.
+            // (A data folder made with 64 KiB pages keeps them; both work.)
+            .page_size(4096)
             .busy_timeout(Duration::from_secs(10))
             .foreign_keys(true);
         let pool = SqlitePoolOptions::new()
