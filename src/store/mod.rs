@@ -531,11 +531,10 @@ fn write_files_atomically(dir: &Path, files: &[(String, Bytes)]) -> std::io::Res
     std::fs::create_dir_all(dir)?;
     let temporary = |name: &str| dir.join(format!(".{name}.tmp"));
     // All written before any is synced: the disk gets the batch in one go, not file by file.
+    let mut scratch = Vec::new();
     let mut written = Vec::with_capacity(files.len());
     for (name, bytes) in files {
-        let mut file = std::fs::File::create(temporary(name))?;
-        file.write_all(bytes)?;
-        written.push(file);
+        written.push(write_uncached(&temporary(name), bytes, &mut scratch)?);
     }
     for file in written {
         file.sync_data()?;
@@ -545,6 +544,54 @@ fn write_files_atomically(dir: &Path, files: &[(String, Bytes)]) -> std::io::Res
     }
     std::fs::File::open(dir)?.sync_all()?;
     Ok(())
+}
+
+/// The alignment O_DIRECT asks of buffers, lengths and offsets (4 KiB covers 512-byte
+/// and 4 KiB sectors).
+const DIRECT_ALIGN: usize = 4096;
+
+/// Writes a new file around the page cache (O_DIRECT) where the file system allows it,
+/// else through it. The bytes are written once to disk and read back rarely, so caching
+/// them only costs: on the development machine a buffered 10 MiB batch took 10.6 ms of
+/// CPU and 46 ms at p90 to write and sync, O_DIRECT 1.2 ms and 9 ms (README).
+fn write_uncached(path: &Path, bytes: &[u8], scratch: &mut Vec<u8>) -> std::io::Result<std::fs::File> {
+    #[cfg(target_os = "linux")]
+    {
+        use std::os::unix::fs::OpenOptionsExt;
+        let direct = std::fs::OpenOptions::new()
+            .write(true)
+            .create(true)
+            .truncate(true)
+            .custom_flags(libc::O_DIRECT)
+            .open(path);
+        match direct {
+            Ok(mut file) => {
+                let padded = bytes.len().div_ceil(DIRECT_ALIGN) * DIRECT_ALIGN;
+                scratch.clear();
+                scratch.resize(padded + DIRECT_ALIGN, 0);
+                let start = scratch.as_ptr().align_offset(DIRECT_ALIGN);
+                let aligned = &mut scratch[start..start + padded];
+                aligned[..bytes.len()].copy_from_slice(bytes);
+                aligned[bytes.len()..].fill(0);
+                match file.write_all(aligned) {
+                    Ok(()) => {
+                        // The padding goes: the file is exactly the bytes.
+                        file.set_len(bytes.len() as u64)?;
+                        return Ok(file);
+                    }
+                    // EINVAL: the device wants another alignment; write it the plain way.
+                    Err(e) if e.raw_os_error() == Some(libc::EINVAL) => {}
+                    Err(e) => return Err(e),
+                }
+            }
+            // EINVAL: the file system has no O_DIRECT (tmpfs before Linux 6.6, ...).
+            Err(e) if e.raw_os_error() == Some(libc::EINVAL) => {}
+            Err(e) => return Err(e),
+        }
+    }
+    let mut file = std::fs::File::create(path)?;
+    file.write_all(bytes)?;
+    Ok(file)
 }
 
 #[async_trait]
@@ -934,6 +981,40 @@ mod tests {
         assert_eq!(run["error"]["message"], "boom");
         let kept = store.load_batch(id).await.unwrap().frames;
         assert_eq!(kept, vec![shaded_png(8, 6, 2)], "the decision frame is the last");
+    }
+
+    #[test]
+    fn files_of_any_length_are_written_exactly() {
+        // Around the O_DIRECT alignment: the padding must never reach the file.
+        let dir = tempfile::tempdir().unwrap();
+        let lengths = [
+            0,
+            1,
+            DIRECT_ALIGN - 1,
+            DIRECT_ALIGN,
+            DIRECT_ALIGN + 1,
+            3 * DIRECT_ALIGN + 17,
+            100_001,
+        ];
+        let files: Vec<(String, Bytes)> = lengths
+            .iter()
+            .map(|&n| {
+                (
+                    format!("f{n}"),
+                    Bytes::from((0..n).map(|i| (i % 251) as u8 + 1).collect::<Vec<u8>>()),
+                )
+            })
+            .collect();
+        write_files_atomically(dir.path(), &files).unwrap();
+        for (name, bytes) in &files {
+            assert_eq!(&std::fs::read(dir.path().join(name)).unwrap(), bytes, "{name}");
+        }
+        let left: Vec<_> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .filter(|n| n.ends_with(".tmp"))
+            .collect();
+        assert!(left.is_empty(), "{left:?}");
     }
 
     #[test]
