@@ -170,15 +170,41 @@ pub async fn create_run(
 async fn admit(state: &AppState, id: Uuid, batch: EncodedBatch, options: RunOptions) -> Result<Run, ApiError> {
     // A batch of the wrong shape is refused before anything is written.
     check_counts(&batch)?;
-    let limits = state.limits;
+    match store_decoded(state, id, &batch, &options).await {
+        Ok((run, decoded, decode_ms)) => {
+            state.pool.enqueue(Job {
+                id,
+                options,
+                decoded: Some((Arc::new(decoded), decode_ms)),
+            });
+            Ok(run)
+        }
+        Err(error) => {
+            if let Err(cleanup) = state.store.discard_inputs(id).await {
+                // Removed at the next start instead.
+                tracing::warn!(run_id = %id, error = %cleanup, "could not remove a refused batch");
+            }
+            Err(error)
+        }
+    }
+}
+
+/// Writes the batch's images while they decode, then stores the run: once this
+/// answers, the run is stored with its batch and known to decode. On an error
+/// the images may be left for the caller to discard.
+async fn store_decoded(
+    state: &AppState,
+    id: Uuid,
+    batch: &EncodedBatch,
+    options: &RunOptions,
+) -> Result<(Run, Batch, f64), ApiError> {
     let written = Instant::now();
     let writing = async {
-        let outcome = state.store.write_inputs(id, &batch).await;
+        let outcome = state.store.write_inputs(id, batch).await;
         (outcome, written.elapsed().as_secs_f64() * 1000.0)
     };
-    // Decoding is CPU work: off the async threads. It runs while the batch is written;
-    // both end before the 202, which so means "stored, and known to decode".
-    let encoded = batch.clone();
+    // Decoding is CPU work: off the async threads.
+    let (encoded, limits) = (batch.clone(), state.limits);
     let decoding = async {
         let _turn = state.decoding.acquire().await;
         tokio::task::spawn_blocking(move || {
@@ -189,51 +215,20 @@ async fn admit(state: &AppState, id: Uuid, batch: EncodedBatch, options: RunOpti
         .await
     };
     let ((stored, write_ms), decoded) = tokio::join!(writing, decoding);
-    let accepted = stored.map_err(ApiError::from).and_then(|()| {
-        let (decoded, decode_ms) = decoded.map_err(|e| ApiError::Internal(format!("decoding stopped: {e}")))?;
-        let decoded: Batch = decoded?;
-        options.validate_for_frame(decoded.width(), decoded.height())?;
-        Ok((decoded, decode_ms))
-    });
-    let inserted = match accepted {
-        Ok((decoded, decode_ms)) => {
-            let frames = FrameInfo {
-                count: decoded.frames.len() as u32,
-                width: decoded.width() as u32,
-                height: decoded.height() as u32,
-            };
-            let new = NewRun {
-                id,
-                options: &options,
-                frames,
-            };
-            state
-                .store
-                .insert_run(new)
-                .await
-                .map(|run| (run, decoded, decode_ms))
-                .map_err(ApiError::from)
-        }
-        Err(error) => Err(error),
+    // The client's mistakes first: a bad batch is a 400 even on a full disk.
+    let (decoded, decode_ms) = decoded.map_err(|e| ApiError::Internal(format!("decoding stopped: {e}")))?;
+    let decoded: Batch = decoded?;
+    options.validate_for_frame(decoded.width(), decoded.height())?;
+    stored?;
+    let frames = FrameInfo {
+        count: decoded.frames.len() as u32,
+        width: decoded.width() as u32,
+        height: decoded.height() as u32,
     };
-    let (run, decoded, decode_ms) = match inserted {
-        Ok(inserted) => inserted,
-        Err(error) => {
-            if let Err(cleanup) = state.store.discard_inputs(id).await {
-                // Removed at the next start instead.
-                tracing::warn!(run_id = %id, error = %cleanup, "could not remove a refused batch");
-            }
-            return Err(error);
-        }
-    };
-    tracing::info!(run_id = %id, frames = run.frames.count, width = run.frames.width, height = run.frames.height,
+    let run = state.store.insert_run(NewRun { id, options, frames }).await?;
+    tracing::info!(run_id = %id, frames = frames.count, width = frames.width, height = frames.height,
         decode_ms, write_ms, "run accepted");
-    state.pool.enqueue(Job {
-        id,
-        options,
-        decoded: Some((Arc::new(decoded), decode_ms)),
-    });
-    Ok(run)
+    Ok((run, decoded, decode_ms))
 }
 
 async fn wait_for(state: &AppState, run: Run, wait: Duration) -> Result<Run, ApiError> {
