@@ -6,93 +6,16 @@
 mod service_support;
 mod support;
 
-use std::io::{BufRead, BufReader, Read};
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 use std::time::Duration;
 
 use serde_json::{json, Value};
 use service_support::*;
 use support::{dinox, openai, Reply};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
-
-/// `seesay serve` with its stdout and stderr both captured.
-struct LoggedServer {
-    child: Child,
-    base: String,
-    log: Arc<Mutex<String>>,
-    data: tempfile::TempDir,
-}
-
-impl LoggedServer {
-    fn start(args: &[&str], env: &[(&str, &str)]) -> LoggedServer {
-        let data = tempfile::tempdir().unwrap();
-        let mut command = Command::new(env!("CARGO_BIN_EXE_seesay"));
-        command
-            .args(["serve", "--bind", "127.0.0.1:0", "--data-dir"])
-            .arg(data.path())
-            .args(args)
-            .env_remove("SEESAY_API_KEYS")
-            // Everything the service may log, the upstream clients' details included.
-            .env("RUST_LOG", "trace")
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped());
-        for (key, value) in env {
-            command.env(key, value);
-        }
-        let mut child = command.spawn().unwrap();
-        let log = Arc::new(Mutex::new(String::new()));
-        let (sender, receiver) = std::sync::mpsc::channel();
-        let stdout = child.stdout.take().unwrap();
-        let out_log = log.clone();
-        std::thread::spawn(move || {
-            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-                if let Some(address) = line.strip_prefix("listening on ") {
-                    let _ = sender.send(address.trim().to_string());
-                }
-                out_log.lock().unwrap().push_str(&(line + "\n"));
-            }
-        });
-        let mut stderr = child.stderr.take().unwrap();
-        let err_log = log.clone();
-        std::thread::spawn(move || {
-            let mut buffer = [0u8; 8192];
-            while let Ok(n) = stderr.read(&mut buffer) {
-                if n == 0 {
-                    break;
-                }
-                err_log.lock().unwrap().push_str(&String::from_utf8_lossy(&buffer[..n]));
-            }
-        });
-        let address = receiver.recv_timeout(Duration::from_secs(30)).expect("listening on");
-        LoggedServer {
-            child,
-            base: format!("http://{address}"),
-            log,
-            data,
-        }
-    }
-
-    fn url(&self, path: &str) -> String {
-        format!("{}{path}", self.base)
-    }
-
-    fn stop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-        // Let the reader threads take the last bytes.
-        std::thread::sleep(Duration::from_millis(100));
-    }
-}
-
-impl Drop for LoggedServer {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
 
 async fn post(base: &str, query: &str, parts: &[Part], key: Option<&str>) -> (u16, Value) {
     let (content_type, body) = multipart(parts);
@@ -254,7 +177,7 @@ async fn upstream_keys_appear_only_in_their_headers(log_format: &str) {
     )
     .await;
     let vlm_url = openai::base_url(&vlm);
-    let mut server = LoggedServer::start(
+    let mut server = Server::start_logged(
         &[
             "--log-format",
             log_format,
@@ -316,15 +239,14 @@ async fn upstream_keys_appear_only_in_their_headers(log_format: &str) {
         .output()
         .unwrap();
     answers.push(String::from_utf8_lossy(&help.stdout).to_string());
-    server.stop();
+    let log = server.stop_and_read_log();
 
     let mut places = 0;
     for marker in [&openai_key, &dinox_token] {
-        let log = server.log.lock().unwrap().clone();
         assert!(!log.is_empty(), "the server logged something");
         assert!(!log.contains(marker.as_str()), "a key in the logs");
         places += 1;
-        for (path, bytes) in files_under(server.data.path()) {
+        for (path, bytes) in files_under(&server.data_dir) {
             assert!(!contains(&bytes, marker), "a key in {path}");
         }
         places += 1;
@@ -363,7 +285,7 @@ async fn upstream_keys_appear_only_in_their_headers(log_format: &str) {
     }
     println!(
         "upstream keys ({log_format} logs): 2 keys searched in logs, {} stored files, {} answers and {} upstream requests; found only in their headers ({places} checks)",
-        files_under(server.data.path()).len(),
+        files_under(&server.data_dir).len(),
         answers.len(),
         vlm_requests.len() + detector_requests.len()
     );

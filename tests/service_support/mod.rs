@@ -2,9 +2,10 @@
 //! its own data folder, make small batches, and speak HTTP and WebSocket to it.
 #![allow(dead_code)] // each test crate uses a different part of this module
 
-use std::io::{BufRead, BufReader};
+use std::io::{BufRead, BufReader, Read};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use image::{ImageBuffer, Luma, Rgb, RgbImage};
@@ -16,6 +17,8 @@ pub struct Server {
     pub base: String,
     pub data_dir: PathBuf,
     _temp: Option<tempfile::TempDir>,
+    /// Everything it wrote to stdout and stderr, when started with [`Server::start_logged`].
+    log: Option<Arc<Mutex<String>>>,
 }
 
 impl Server {
@@ -29,28 +32,57 @@ impl Server {
 
     /// Starts a server on an existing data folder (to test restarts).
     pub fn start_in(data_dir: &Path, args: &[&str], env: &[(&str, &str)]) -> Server {
+        Server::spawn(data_dir, args, env, false)
+    }
+
+    /// Starts a server with a fresh data folder that logs everything (`RUST_LOG=trace`),
+    /// its stdout and stderr kept for [`Server::stop_and_read_log`].
+    pub fn start_logged(args: &[&str], env: &[(&str, &str)]) -> Server {
+        let temp = tempfile::tempdir().unwrap();
+        let mut server = Server::spawn(temp.path(), args, env, true);
+        server._temp = Some(temp);
+        server
+    }
+
+    fn spawn(data_dir: &Path, args: &[&str], env: &[(&str, &str)], logged: bool) -> Server {
         let mut command = Command::new(env!("CARGO_BIN_EXE_seesay"));
         command
             .args(["serve", "--bind", "127.0.0.1:0", "--data-dir"])
             .arg(data_dir)
             .args(args)
             .env_remove("SEESAY_API_KEYS")
-            .env("RUST_LOG", "warn")
+            .env("RUST_LOG", if logged { "trace" } else { "warn" })
             .stdout(Stdio::piped())
-            .stderr(Stdio::inherit());
+            .stderr(if logged { Stdio::piped() } else { Stdio::inherit() });
         for (key, value) in env {
             command.env(key, value);
         }
         let mut child = command.spawn().expect("seesay starts");
+        let log = logged.then(|| Arc::new(Mutex::new(String::new())));
         let stdout = child.stdout.take().unwrap();
         let (sender, receiver) = std::sync::mpsc::channel();
+        let out_log = log.clone();
         std::thread::spawn(move || {
             for line in BufReader::new(stdout).lines().map_while(Result::ok) {
                 if let Some(address) = line.strip_prefix("listening on ") {
                     let _ = sender.send(address.trim().to_string());
                 }
+                if let Some(log) = &out_log {
+                    log.lock().unwrap().push_str(&(line + "\n"));
+                }
             }
         });
+        if let (Some(log), Some(mut stderr)) = (log.clone(), child.stderr.take()) {
+            std::thread::spawn(move || {
+                let mut buffer = [0u8; 8192];
+                while let Ok(n) = stderr.read(&mut buffer) {
+                    if n == 0 {
+                        break;
+                    }
+                    log.lock().unwrap().push_str(&String::from_utf8_lossy(&buffer[..n]));
+                }
+            });
+        }
         let address = receiver
             .recv_timeout(Duration::from_secs(30))
             .expect("the server prints `listening on ADDRESS`");
@@ -59,7 +91,18 @@ impl Server {
             base: format!("http://{address}"),
             data_dir: data_dir.to_path_buf(),
             _temp: None,
+            log,
         }
+    }
+
+    /// Kills the server and answers all it logged (see [`Server::start_logged`]).
+    pub fn stop_and_read_log(&mut self) -> String {
+        self.kill();
+        // Let the reader threads take the last bytes.
+        std::thread::sleep(Duration::from_millis(100));
+        let log = self.log.as_ref().expect("the server was started with start_logged");
+        let text = log.lock().unwrap().clone();
+        text
     }
 
     pub fn url(&self, path: &str) -> String {
