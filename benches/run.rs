@@ -42,11 +42,7 @@ fn whole_run(c: &mut Criterion) {
         .enable_all()
         .build()
         .unwrap();
-    let runner = Runner {
-        backends: Backends::default(),
-        cpu: CpuPool::new(1),
-        pad_prompt: "landing pad with H".into(),
-    };
+    let runner = Runner::new(Backends::default(), CpuPool::new(1), "landing pad with H".into());
     let options = RunOptions::default();
     let mut group = c.benchmark_group("seesay_run_5_frames");
     group.sample_size(10);

@@ -186,6 +186,10 @@ pub struct ServeArgs {
     /// A client that has not sent its request headers within this is disconnected.
     #[arg(long, env = "SEESAY_HEADER_READ_TIMEOUT", value_parser = humantime::parse_duration, default_value = "30s")]
     pub header_read_timeout: Duration,
+    /// A client that has not sent a whole request body within this is answered 408 and its
+    /// body dropped (a trickled upload would hold a connection and its memory for ever).
+    #[arg(long, env = "SEESAY_BODY_READ_TIMEOUT", value_parser = humantime::parse_duration, default_value = "60s")]
+    pub body_read_timeout: Duration,
     /// Comma-separated origins allowed by CORS; none: CORS closed.
     #[arg(long, env = "SEESAY_CORS_ORIGINS")]
     pub cors_origins: Option<String>,

@@ -1,6 +1,7 @@
 //! seesay: safe drop-zone detection for package-delivery drones.
 //!
 //! The layers, each depending only on the ones above it in this list:
+//! - [`domain`]: the run's vocabulary (status, failure, progress, events).
 //! - [`pipeline`]: pure maths on image buffers (METHOD.md, steps 1-7 without models).
 //! - [`backends`]: the models behind small traits (ONNX depth, detectors, VLM).
 //! - [`runner`]: one run from start to end, its events, and the worker pool.
@@ -13,6 +14,7 @@
 pub mod allocator;
 pub mod backends;
 pub mod config;
+pub mod domain;
 pub mod eval;
 pub mod http;
 pub mod pipeline;

@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 use image::{GrayImage, RgbImage};
 use seesay::backends::openai::{OpenAiConfig, OpenAiVlm};
 use seesay::backends::retry::RetryPolicy;
-use seesay::backends::{BackendError, CandidateForRanking, PadAssessmentRequest, RankingRequest, Vlm};
+use seesay::backends::{BackendError, CandidateForRanking, DepthView, PadAssessmentRequest, RankingRequest, Vlm};
 use seesay::config::TokenLimitField;
 use serde_json::{json, Value};
 use support::{openai, Reply};
@@ -40,11 +40,44 @@ fn pad_request(frames: usize) -> PadAssessmentRequest {
     PadAssessmentRequest {
         frames: (0..frames).map(|_| Arc::new(support::frame(160, 90))).collect(),
         depth_views: (0..frames)
-            .map(|_| Arc::new(GrayImage::from_pixel(160, 90, image::Luma([90]))))
+            .map(|frame| DepthView {
+                frame,
+                image: Arc::new(GrayImage::from_pixel(160, 90, image::Luma([90]))),
+            })
             .collect(),
         overlay: Arc::new(RgbImage::from_pixel(160, 90, image::Rgb([0, 200, 0]))),
         prompts: vec!["person".to_string(), "car".to_string()],
     }
+}
+
+/// The text part just before each image.
+fn captions(body: &Value) -> Vec<String> {
+    let parts = user_parts(body);
+    parts
+        .windows(2)
+        .filter(|pair| pair[1]["type"] == "image_url")
+        .map(|pair| pair[0]["text"].as_str().unwrap_or("").to_string())
+        .collect()
+}
+
+#[tokio::test]
+async fn a_frame_without_depth_shifts_no_depth_caption_onto_another_frame() {
+    let server = openai::server(vec![openai::content(good_assessment())]).await;
+    let vlm = OpenAiVlm::new(config(&server, "o3")).unwrap();
+    let mut request = pad_request(3);
+    // The middle frame's depth failed.
+    request.depth_views.remove(1);
+    vlm.assess_pad(&request).await.unwrap();
+    let captions = captions(&server.requests()[0].json);
+    let depth: Vec<&String> = captions.iter().filter(|c| c.starts_with("Depth")).collect();
+    assert_eq!(
+        depth,
+        [
+            "Depth image of RGB frame 1 of 3:",
+            "Depth image of RGB frame 3 of 3 (most recent):"
+        ],
+        "{captions:?}"
+    );
 }
 
 fn good_assessment() -> Value {

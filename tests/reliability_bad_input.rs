@@ -439,6 +439,12 @@ fn cases() -> Vec<Case> {
             detail: "pad_bbox",
         },
         Case {
+            name: "pad box under a pixel (its lattice would have 10^11 circles)",
+            send: with_options(json!({"pad_bbox": [0, 0, 0.001, 0.001]})),
+            status: 422,
+            detail: "pad_bbox must be [x, y, w, h] in pixels with x, y >= 0 and w, h >= 1",
+        },
+        Case {
             name: "pad box of three numbers",
             send: with_options(json!({"pad_bbox": [1, 2, 3]})),
             status: 422,
@@ -1123,4 +1129,22 @@ async fn the_default_pixel_limit_refuses_a_huge_header_before_allocating() {
         "peak RSS went from {before} KiB to {after} KiB"
     );
     println!("huge header: 5 refused at the default limit, peak RSS {before} -> {after} KiB");
+}
+
+#[tokio::test]
+async fn the_smallest_pad_box_runs_in_bounded_time_and_memory() {
+    // A 1×1 pad gives a radius under a pixel: the lattice is taken at 1 px, and only
+    // top_k of its ~800 000 circles are held.
+    let server = Server::start(&["--workers", "1"], &[]);
+    let options = json!({"method": "gradient", "pad_bbox": [0, 0, 1, 1]});
+    let (status, _, run) = post_batch(&server, "?wait=60", &batch_parts(1, 1920, 1080, &options), None).await;
+    assert_eq!((status, run["status"].as_str()), (200, Some("succeeded")), "{run}");
+    assert_eq!(run["result"]["radius_px"], 1.0, "{run}");
+    assert!(
+        run["result"]["warnings"].to_string().contains("candidate radius"),
+        "{run}"
+    );
+    let peak = peak_rss_kib(&server);
+    assert!(peak < 500 * 1024, "peak RSS {peak} KiB");
+    println!("1x1 pad box at 1920x1080: succeeded, peak RSS {peak} KiB");
 }

@@ -282,3 +282,100 @@ async fn a_client_that_never_finishes_its_headers_is_disconnected() {
     let (status, _) = get_json(&server, "/healthz").await;
     assert_eq!(status, 200);
 }
+
+/// Sends a whole multipart batch over a raw socket and answers the socket, unread.
+async fn post_raw(address: &str, parts: &[Part]) -> tokio::net::TcpStream {
+    use tokio::io::AsyncWriteExt;
+    let (content_type, body) = multipart(parts);
+    let mut stream = tokio::net::TcpStream::connect(address).await.unwrap();
+    let head = format!(
+        "POST /v1/runs HTTP/1.1\r\nHost: x\r\nContent-Type: {content_type}\r\nContent-Length: {}\r\n\r\n",
+        body.len()
+    );
+    stream.write_all(head.as_bytes()).await.unwrap();
+    stream.write_all(&body).await.unwrap();
+    stream
+}
+
+#[tokio::test]
+async fn clients_that_hang_up_while_their_batch_decodes_give_their_places_back() {
+    let server = Server::start(&["--workers", "1", "--queue-capacity", "4"], &[]);
+    let address = server.base.trim_start_matches("http://").to_string();
+    let options = json!({"method": "gradient", "radius_px": 40});
+    let parts = batch_parts(8, 1280, 720, &options);
+    let started = Instant::now();
+    let streams = futures_util::future::join_all((0..6).map(|_| post_raw(&address, &parts))).await;
+    // Hang up (a drone's link dropping) once admission is under way: the batches decode
+    // one at a time, so the later ones are still decoding.
+    let deadline = Instant::now() + Duration::from_secs(60);
+    loop {
+        let (_, ready) = get_json(&server, "/readyz").await;
+        if ready["queue"]["in_flight"].as_u64().unwrap_or(0) > 0 {
+            break;
+        }
+        assert!(Instant::now() < deadline, "no batch was admitted: {ready}");
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    tokio::time::sleep(Duration::from_millis(30)).await;
+    drop(streams);
+    // Every place taken is given back once the batches that were admitted have run.
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let ready = loop {
+        let (_, ready) = get_json(&server, "/readyz").await;
+        if ready["queue"]["in_flight"] == 0 {
+            break ready;
+        }
+        assert!(Instant::now() < deadline, "places still taken: {ready}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    let freed = started.elapsed();
+    let (status, _, run) = post_batch(&server, "?wait=60", &batch_parts(1, 64, 48, &options), None).await;
+    assert_eq!(
+        (status, run["status"].as_str()),
+        (200, Some("succeeded")),
+        "{run} after {ready}"
+    );
+    // What was admitted before the clients left was run, not lost.
+    let (_, list) = get_json(&server, "/v1/runs?limit=50").await;
+    let runs = list["runs"].as_array().unwrap();
+    assert!(runs.len() >= 2, "the first clients' batches were stored: {list}");
+    assert!(runs.iter().all(|r| r["status"] == "succeeded"), "{list}");
+    println!(
+        "hang-ups: 6 clients left mid-decode, {} batches run, in_flight 0 after {:.1} s",
+        runs.len() - 1,
+        freed.as_secs_f64()
+    );
+}
+
+#[tokio::test]
+async fn a_client_that_trickles_its_body_is_answered_408_at_the_body_read_timeout() {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let server = Server::start(&["--body-read-timeout", "1s"], &[]);
+    let address = server.base.trim_start_matches("http://").to_string();
+    let mut stream = tokio::net::TcpStream::connect(&address).await.unwrap();
+    stream
+        .write_all(
+            b"POST /v1/runs HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 100000\r\n\r\n{",
+        )
+        .await
+        .unwrap();
+    let (mut reader, mut writer) = stream.into_split();
+    // A byte every 100 ms keeps any idle timer happy; only a deadline stops it.
+    let trickle = tokio::spawn(async move {
+        for _ in 0..300 {
+            tokio::time::sleep(Duration::from_millis(100)).await;
+            if writer.write_all(b" ").await.is_err() {
+                break;
+            }
+        }
+    });
+    let mut answer = vec![0u8; 4096];
+    let read = tokio::time::timeout(Duration::from_secs(20), reader.read(&mut answer)).await;
+    trickle.abort();
+    let n = read.expect("an answer within 20 s").unwrap_or(0);
+    let text = String::from_utf8_lossy(&answer[..n]);
+    assert!(text.starts_with("HTTP/1.1 408"), "{text}");
+    assert!(text.contains("--body-read-timeout"), "{text}");
+    let (status, _) = get_json(&server, "/healthz").await;
+    assert_eq!(status, 200);
+}

@@ -148,11 +148,7 @@ fn vlm_client(server: &FakeServer, timeout: Duration) -> Arc<OpenAiVlm> {
 }
 
 fn runner(backends: Backends) -> Runner {
-    Runner {
-        backends,
-        cpu: CpuPool::new(2),
-        pad_prompt: PAD_PROMPT.into(),
-    }
+    Runner::new(backends, CpuPool::new(2), PAD_PROMPT.into())
 }
 
 const GENEROUS: Duration = Duration::from_secs(10);
@@ -1177,4 +1173,22 @@ async fn a_failing_depth_model_leaves_the_semantic_hazards() {
     assert_warned(&out, "only semantic hazards count");
     assert!(out.safety_map.get(20, 25));
     assert!(!out.safety_map.get(RAISED[0] as usize, 35));
+}
+
+#[tokio::test]
+async fn a_degenerate_detected_pad_box_gives_the_smallest_radius_with_a_warning() {
+    // A pad box a thousandth of a pixel wide: its lattice would have billions of circles.
+    let dot = dinox::object(PAD_PROMPT, 0.8, [70.0, 40.0, 70.001, 40.001], Value::Null);
+    let detector = dinox_server(vec![dinox::success(vec![person(), dot])]).await;
+    let r = runner(Backends {
+        depth: None,
+        detector: Some(dinox_detector(&detector, GENEROUS)),
+        vlm: None,
+    });
+    let started = Instant::now();
+    let out = run(&r, batch(true), &options(Method::DetectorGradient)).await;
+    assert_eq!(out.result.radius_px, seesay::pipeline::candidates::MIN_RADIUS_PX);
+    assert!(out.result.candidates.len() <= RunOptions::default().top_k);
+    assert_warned(&out, "candidate radius");
+    println!("degenerate pad box: {:.0} ms", started.elapsed().as_secs_f64() * 1000.0);
 }

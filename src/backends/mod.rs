@@ -99,12 +99,21 @@ impl DetectionReport {
 pub struct PadAssessmentRequest {
     /// RGB frames, oldest first (only the decision frame in single-frame mode).
     pub frames: Vec<Arc<RgbImage>>,
-    /// Their 8-bit depth views, nearer brighter.
-    pub depth_views: Vec<Arc<GrayImage>>,
+    /// The 8-bit depth views of the frames that have depth (nearer brighter), in frame
+    /// order; a frame whose depth failed has none, so each view names its frame.
+    pub depth_views: Vec<DepthView>,
     /// The fusion overlay of the decision frame (green safe, red unsafe).
     pub overlay: Arc<RgbImage>,
     /// The current prompt list.
     pub prompts: Vec<String>,
+}
+
+/// The depth view of one frame of a [`PadAssessmentRequest`].
+#[derive(Debug, Clone)]
+pub struct DepthView {
+    /// The frame's position in `frames`.
+    pub frame: usize,
+    pub image: Arc<GrayImage>,
 }
 
 impl PadAssessmentRequest {

@@ -481,10 +481,10 @@ impl Vlm for OpenAiVlm {
         for (i, frame) in request.frames.iter().enumerate() {
             pictures.push(Picture::Photo(frame_caption("RGB frame", i, n), frame.clone()));
         }
-        for (i, depth) in request.depth_views.iter().enumerate() {
+        for view in &request.depth_views {
             pictures.push(Picture::Depth(
-                frame_caption("Depth image", i, request.depth_views.len()),
-                depth.clone(),
+                frame_caption("Depth image of RGB frame", view.frame, n),
+                view.image.clone(),
             ));
         }
         pictures.push(Picture::Photo(

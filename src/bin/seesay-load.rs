@@ -152,11 +152,11 @@ struct InProcess {
 /// The batch through decode and `Runner::execute`, first alone, then `workers` at a time
 /// for `duration`.
 async fn in_process(batch: &EncodedBatch, workers: usize, duration: Duration) -> anyhow::Result<InProcess> {
-    let runner = Arc::new(Runner {
-        backends: Backends::default(),
-        cpu: CpuPool::new(workers),
-        pad_prompt: "landing pad with H".into(),
-    });
+    let runner = Arc::new(Runner::new(
+        Backends::default(),
+        CpuPool::new(workers),
+        "landing pad with H".into(),
+    ));
     let options: RunOptions = RunOptions::from_json(r#"{"method": "gradient"}"#)?;
     let once = |runner: Arc<Runner>, batch: EncodedBatch, options: RunOptions| async move {
         let started = Instant::now();

@@ -43,11 +43,7 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     let batch = decode_batch(&files.encoded()?, DecodeLimits::default()).context("the demo batch cannot be decoded")?;
     let decode_ms = started.elapsed().as_secs_f64() * 1000.0;
     let backends = crate::backends::build(&args.backends).context("cannot set up the backends")?;
-    let runner = Runner {
-        backends,
-        cpu: CpuPool::per_core(),
-        pad_prompt: args.backends.pad_prompt.clone(),
-    };
+    let runner = Runner::new(backends, CpuPool::per_core(), args.backends.pad_prompt.clone());
     let options = RunOptions {
         pad_bbox: files.scene.pad_bbox,
         ..RunOptions::default()

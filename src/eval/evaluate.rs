@@ -345,11 +345,11 @@ pub async fn run(args: crate::config::EvalArgs) -> anyhow::Result<()> {
     } else {
         described.join(", ")
     };
-    let runner = Runner {
+    let runner = Runner::new(
         backends,
-        cpu: crate::runner::CpuPool::new(jobs),
-        pad_prompt: args.backends.pad_prompt.clone(),
-    };
+        crate::runner::CpuPool::new(jobs),
+        args.backends.pad_prompt.clone(),
+    );
     let plan = EvalPlan {
         methods,
         runs: args.runs,

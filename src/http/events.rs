@@ -10,7 +10,7 @@ use uuid::Uuid;
 
 use super::runs::{no_run, run_id};
 use super::{ApiError, AppState, Problem};
-use crate::runner::pool::{RunEvent, RunStatus, SentEvent};
+use crate::domain::{RunEvent, RunStatus, SentEvent};
 
 /// A run's events over WebSocket: what happened, then live, closing after `result` or `error`.
 #[utoipa::path(
@@ -19,7 +19,7 @@ use crate::runner::pool::{RunEvent, RunStatus, SentEvent};
     tag = "events",
     params(("id" = Uuid, Path, description = "The run's id"), ("access_token" = Option<String>, Query, description = "An API key, for WebSocket clients that cannot set the Authorization header")),
     responses(
-        (status = 101, description = "WebSocket; one JSON EventMessage per text message", body = crate::runner::pool::EventMessage),
+        (status = 101, description = "WebSocket; one JSON EventMessage per text message", body = crate::domain::EventMessage),
         (status = 400, description = "Not a WebSocket upgrade", body = Problem, content_type = "application/problem+json"),
         (status = 401, description = "Missing or wrong key", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such run", body = Problem, content_type = "application/problem+json"),
@@ -46,7 +46,7 @@ pub async fn run_events(
     tag = "events",
     params(("access_token" = Option<String>, Query, description = "An API key, for WebSocket clients that cannot set the Authorization header")),
     responses(
-        (status = 101, description = "WebSocket; one JSON EventMessage per text message", body = crate::runner::pool::EventMessage),
+        (status = 101, description = "WebSocket; one JSON EventMessage per text message", body = crate::domain::EventMessage),
         (status = 400, description = "Not a WebSocket upgrade", body = Problem, content_type = "application/problem+json"),
         (status = 401, description = "Missing or wrong key", body = Problem, content_type = "application/problem+json"),
     ),
@@ -81,7 +81,7 @@ async fn history(
         RunStatus::Failed => {
             let error = run
                 .error
-                .unwrap_or_else(|| crate::runner::pool::RunFailure::new("internal", "failed"));
+                .unwrap_or_else(|| crate::domain::RunFailure::new("internal", "failed"));
             Some(RunEvent::Error {
                 code: error.code,
                 message: error.message,

@@ -28,7 +28,8 @@ pub use openapi::ApiDoc;
 
 use crate::config::ServeArgs;
 use crate::pipeline::decode::DecodeLimits;
-use crate::runner::pool::{EventHub, Job, Pool, PoolConfig};
+use crate::runner::hub::EventHub;
+use crate::runner::pool::{Job, Pool, PoolConfig};
 use crate::runner::{CpuPool, Runner};
 use crate::store::Store;
 
@@ -41,6 +42,8 @@ struct Shared {
     pool: Arc<Pool>,
     runner: Arc<Runner>,
     limits: DecodeLimits,
+    /// The longest a request body may take to arrive.
+    body_read_timeout: Duration,
     /// One posted batch decodes at a time: each already spreads over every core, and
     /// more at once only crowd out the runs (`seesay-load`, README).
     decoding: tokio::sync::Semaphore,
@@ -79,16 +82,11 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         None => CpuPool::per_core(),
     };
     let workers = cpu.workers();
-    let runner = Arc::new(Runner {
-        backends,
-        cpu,
-        pad_prompt: args.backends.pad_prompt.clone(),
-    });
+    let runner = Arc::new(Runner::new(backends, cpu, args.backends.pad_prompt.clone()));
     let limits = DecodeLimits {
         max_pixels: args.max_frame_pixels,
     };
     let (stop, shutdown) = watch::channel(false);
-    let hub = Arc::new(EventHub::new(args.queue_capacity));
     let recovery = store.recover().await.context("recovering runs from the database")?;
     for id in &recovery.failed {
         tracing::warn!(run_id = %id, "failed: interrupted too often");
@@ -99,17 +97,14 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
             "removed the batches of runs the last service stopped before storing"
         );
     }
-    for (id, _) in &recovery.queued {
-        hub.reserve_recovered(*id);
-    }
     // Runs wait for upstreams without holding a CPU worker, so more runs than workers
     // may be under way; the queue capacity bounds them all.
     let run_slots = (workers * 4).max(4).min(args.queue_capacity.max(1));
     let (pool, dispatcher) = Pool::start(
-        hub,
         runner.clone(),
         Arc::new(store.clone()),
         PoolConfig {
+            queue_capacity: args.queue_capacity,
             run_slots,
             limits,
             shutdown_grace: args.shutdown_grace,
@@ -120,11 +115,15 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         tracing::info!(runs = recovery.queued.len(), "queued again after restart");
     }
     for (id, options) in recovery.queued {
-        pool.enqueue(Job {
-            id,
-            options,
-            decoded: None,
-        });
+        let permit = pool.admission().reserve_recovered();
+        pool.enqueue(
+            permit,
+            Job {
+                id,
+                options,
+                decoded: None,
+            },
+        );
     }
     if let Some(age) = args.retention {
         tokio::spawn(retention(store.clone(), age, shutdown.clone()));
@@ -134,6 +133,7 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         pool,
         runner,
         limits,
+        body_read_timeout: args.body_read_timeout,
         decoding: tokio::sync::Semaphore::new(1),
         keys: auth::ApiKeys::parse(args.api_keys.as_deref()),
         metrics,

@@ -5,8 +5,8 @@ use utoipa::{Modify, OpenApi};
 
 use super::{error, events, runs, service};
 use crate::pipeline;
-use crate::runner;
 use crate::store;
+use crate::{domain, runner};
 
 /// The API of `seesay serve` (API.md in machine-readable form).
 #[derive(OpenApi)]
@@ -34,11 +34,11 @@ use crate::store;
         runs::RunList,
         runs::CreateRunJson,
         runs::CreateRunMultipart,
-        runner::pool::RunStatus,
-        runner::pool::RunFailure,
-        runner::pool::Progress,
-        runner::pool::RunEvent,
-        runner::pool::EventMessage,
+        domain::RunStatus,
+        domain::RunFailure,
+        domain::Progress,
+        domain::RunEvent,
+        domain::EventMessage,
         runner::Stage,
         runner::StageState,
         pipeline::options::RunOptions,

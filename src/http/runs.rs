@@ -16,9 +16,11 @@ use utoipa::{IntoParams, ToSchema};
 use uuid::Uuid;
 
 use super::{ApiError, AppState, Problem};
+use crate::domain::RunStatus;
 use crate::pipeline::decode::{check_counts, decode_batch, Batch, EncodedBatch};
 use crate::pipeline::options::RunOptions;
-use crate::runner::pool::{Job, RunStatus};
+use crate::runner::admission::Permit;
+use crate::runner::pool::Job;
 use crate::store::{artifact_name, FrameInfo, NewRun, Run, RunFilter, ARTIFACT_NAMES};
 
 /// The longest `?wait=`, in seconds.
@@ -106,6 +108,7 @@ pub struct RunList {
         (status = 200, description = "Finished within `?wait=`", body = Run),
         (status = 400, description = "Malformed batch", body = Problem, content_type = "application/problem+json"),
         (status = 401, description = "Missing or wrong key", body = Problem, content_type = "application/problem+json"),
+        (status = 408, description = "Body not sent within --body-read-timeout", body = Problem, content_type = "application/problem+json"),
         (status = 413, description = "Body larger than --max-body", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "Neither multipart nor JSON", body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "Invalid options", body = Problem, content_type = "application/problem+json"),
@@ -130,23 +133,36 @@ pub async fn create_run(
             "the service is shutting down; retry on another instance".into(),
         ));
     }
-    let (batch, options) = read_batch(&state, request).await?;
+    let timeout = state.body_read_timeout;
+    let (batch, options) = tokio::time::timeout(timeout, read_batch(&state, request))
+        .await
+        .map_err(|_| {
+            ApiError::RequestTimeout(format!(
+                "the request body did not arrive within {} (--body-read-timeout)",
+                humantime::format_duration(timeout)
+            ))
+        })??;
     let mut options = options.unwrap_or_default();
     options.method = Some(options.method.unwrap_or_else(|| state.runner.default_method()));
 
     let id = Uuid::now_v7();
-    state.hub().try_reserve(id).map_err(|full| ApiError::QueueFull {
-        capacity: full.capacity,
-        retry_after_s: RETRY_AFTER_S,
-    })?;
-    let admitted = admit(&state, id, batch, options).await;
-    let run = match admitted {
-        Ok(run) => run,
-        Err(error) => {
-            state.hub().abandon(id);
-            return Err(error);
-        }
-    };
+    let permit = state
+        .pool
+        .admission()
+        .try_reserve()
+        .map_err(|full| ApiError::QueueFull {
+            capacity: full.capacity,
+            retry_after_s: RETRY_AFTER_S,
+        })?;
+    // Admission runs to its end in a task of its own: a client that hangs up while its
+    // batch decodes leaves neither its place taken nor half-stored files behind.
+    let admitting = tokio::spawn({
+        let state = state.clone();
+        async move { admit(&state, id, permit, batch, options).await }
+    });
+    let run = admitting
+        .await
+        .map_err(|e| ApiError::Internal(format!("admitting the batch stopped: {e}")))??;
     let location = format!("/v1/runs/{id}");
     let run = if wait > 0 {
         wait_for(&state, run, Duration::from_secs(wait)).await?
@@ -166,17 +182,27 @@ pub async fn create_run(
     Ok((status, headers, Json(run)).into_response())
 }
 
-/// Decodes and checks the batch, stores it and queues it. The place in the queue is reserved.
-async fn admit(state: &AppState, id: Uuid, batch: EncodedBatch, options: RunOptions) -> Result<Run, ApiError> {
+/// Decodes and checks the batch, stores it and queues it with its place in the queue,
+/// `permit`; when the batch is refused, its files are removed and the place given back.
+async fn admit(
+    state: &AppState,
+    id: Uuid,
+    permit: Permit,
+    batch: EncodedBatch,
+    options: RunOptions,
+) -> Result<Run, ApiError> {
     // A batch of the wrong shape is refused before anything is written.
     check_counts(&batch)?;
     match store_decoded(state, id, &batch, &options).await {
         Ok((run, decoded, decode_ms)) => {
-            state.pool.enqueue(Job {
-                id,
-                options,
-                decoded: Some((Arc::new(decoded), decode_ms)),
-            });
+            state.pool.enqueue(
+                permit,
+                Job {
+                    id,
+                    options,
+                    decoded: Some((Arc::new(decoded), decode_ms)),
+                },
+            );
             Ok(run)
         }
         Err(error) => {
@@ -474,13 +500,15 @@ pub async fn delete_run(
     path: Result<Path<String>, PathRejection>,
 ) -> Result<StatusCode, ApiError> {
     let id = run_id(&path?.0)?;
+    // The stored run goes first: if that fails, nothing changed and the client may retry;
+    // a run canceled first and then not deleted would be run again at the next start.
+    let deleted = state.store.delete_run(id).await?;
     let done = state.hub().done(id);
     let was_active = state.hub().cancel(id);
     if let Some(mut done) = done {
         // A running run stops at its next await; answer once its place in the queue is free.
         let _ = tokio::time::timeout(Duration::from_secs(5), done.wait_for(|d| *d)).await;
     }
-    let deleted = state.store.delete_run(id).await?;
     if !(was_active || deleted) {
         return Err(no_run(id));
     }

@@ -83,8 +83,8 @@ pub async fn readyz(State(state): State<AppState>) -> Result<Json<Readiness>, Ap
         workers: state.runner.cpu.workers(),
         run_slots: state.pool.run_slots(),
         queue: QueueState {
-            in_flight: state.hub().in_flight(),
-            capacity: state.hub().capacity(),
+            in_flight: state.pool.admission().in_flight(),
+            capacity: state.pool.admission().capacity(),
         },
         backends: ConfiguredBackends {
             depth: backends.depth.as_ref().map(|b| b.describe()),

@@ -26,9 +26,27 @@ pub struct Candidate {
     pub area_px: usize,
 }
 
+/// The smallest and largest candidate radius, whatever sets it (`radius_px`,
+/// a client's pad box or a detected one): below 1 px a circle holds a pixel
+/// or none, and the lattice of a large frame would count in the billions.
+pub const MIN_RADIUS_PX: f64 = 1.0;
+pub const MAX_RADIUS_PX: f64 = 10_000.0;
+
 /// `r = ½·sqrt(w² + h²)` of the pad box `[x, y, w, h]`.
 pub fn radius_from_pad(pad_bbox: [f64; 4]) -> f64 {
     0.5 * (pad_bbox[2] * pad_bbox[2] + pad_bbox[3] * pad_bbox[3]).sqrt()
+}
+
+/// The candidate radius of a run: from the pad box when there is one, else
+/// `default_px`, brought into [`MIN_RADIUS_PX`, `MAX_RADIUS_PX`]. The second
+/// value is the unbounded radius when it had to be brought in.
+pub fn candidate_radius(pad_bbox: Option<[f64; 4]>, default_px: f64) -> (f64, Option<f64>) {
+    let wanted = pad_bbox.map(radius_from_pad).unwrap_or(default_px);
+    if !wanted.is_finite() {
+        return (default_px.clamp(MIN_RADIUS_PX, MAX_RADIUS_PX), Some(wanted));
+    }
+    let bounded = wanted.clamp(MIN_RADIUS_PX, MAX_RADIUS_PX);
+    (bounded, (bounded != wanted).then_some(wanted))
 }
 
 /// The centres of the lattice circles of radius `r` wholly inside a
@@ -36,29 +54,26 @@ pub fn radius_from_pad(pad_bbox: [f64; 4]) -> f64 {
 /// `cx = r + 2r·i (+ r on odd rows j)`, `cy = r + √3·r·j`, kept iff
 /// `cx - r >= 0`, `cx + r <= W - 1`, `cy - r >= 0`, `cy + r <= H - 1`.
 pub fn lattice_centres(width: usize, height: usize, r: f64) -> Vec<(f64, f64)> {
-    let mut centres = Vec::new();
-    if !(r.is_finite() && r > 0.0) || width == 0 || height == 0 {
-        return centres;
-    }
-    let (right, bottom) = ((width - 1) as f64, (height - 1) as f64);
+    lattice(width, height, r).collect()
+}
+
+/// [`lattice_centres`] one at a time, so that a small radius on a large frame
+/// costs time in proportion to the circles but no memory.
+pub fn lattice(width: usize, height: usize, r: f64) -> impl Iterator<Item = (f64, f64)> {
+    let usable = r.is_finite() && r > 0.0 && width > 0 && height > 0;
+    let (right, bottom) = (width.saturating_sub(1) as f64, height.saturating_sub(1) as f64);
     let row_step = 3f64.sqrt() * r;
-    for j in 0usize.. {
-        let cy = r + row_step * j as f64;
-        if cy + r > bottom {
-            break;
-        }
-        let shift = if j % 2 == 1 { r } else { 0.0 };
-        for i in 0usize.. {
-            let cx = r + 2.0 * r * i as f64 + shift;
-            if cx + r > right {
-                break;
-            }
-            if cx - r >= 0.0 && cy - r >= 0.0 {
-                centres.push((cx, cy));
-            }
-        }
-    }
-    centres
+    (0usize..)
+        .map(move |j| (j, r + row_step * j as f64))
+        .take_while(move |&(_, cy)| usable && cy + r <= bottom)
+        .flat_map(move |(j, cy)| {
+            let shift = if j % 2 == 1 { r } else { 0.0 };
+            (0usize..)
+                .map(move |i| r + 2.0 * r * i as f64 + shift)
+                .take_while(move |&cx| cx + r <= right)
+                .filter(move |&cx| cx - r >= 0.0 && cy - r >= 0.0)
+                .map(move |cx| (cx, cy))
+        })
 }
 
 /// The disk's pixels on row `y`: the integer `x` in `[0, width)` with
@@ -121,10 +136,14 @@ fn disk_counts(unsafe_mask: &Mask, cx: f64, cy: f64, r: f64) -> (usize, usize) {
 
 /// Every lattice circle wholly inside a `width × height` frame, scored against `unsafe_mask`.
 pub fn score_lattice(unsafe_mask: &Mask, r: f64) -> Vec<Candidate> {
-    lattice_centres(unsafe_mask.width, unsafe_mask.height, r)
-        .into_iter()
+    scored_lattice(unsafe_mask, r).collect()
+}
+
+/// [`score_lattice`] one circle at a time.
+fn scored_lattice(unsafe_mask: &Mask, r: f64) -> impl Iterator<Item = Candidate> + '_ {
+    lattice(unsafe_mask.width, unsafe_mask.height, r)
         .enumerate()
-        .map(|(index, (cx, cy))| {
+        .map(move |(index, (cx, cy))| {
             let (area_px, unsafe_px) = disk_counts(unsafe_mask, cx, cy, r);
             let safe_ratio = if area_px == 0 {
                 0.0
@@ -140,7 +159,6 @@ pub fn score_lattice(unsafe_mask: &Mask, r: f64) -> Vec<Candidate> {
                 area_px,
             }
         })
-        .collect()
 }
 
 /// Distance of a candidate's centre from the frame centre `((W-1)/2, (H-1)/2)`.
@@ -162,14 +180,39 @@ pub fn heuristic_order(a: &Candidate, b: &Candidate, width: usize, height: usize
 
 /// The feasible candidates (`safe_ratio >= eta`) in the heuristic order, at most `top_k`.
 pub fn feasible_in_order(scored: &[Candidate], eta: f64, top_k: usize, width: usize, height: usize) -> Vec<Candidate> {
-    let mut feasible: Vec<Candidate> = scored
-        .iter()
-        .filter(|c| c.area_px > 0 && c.safe_ratio.is_finite() && c.safe_ratio >= eta)
-        .cloned()
-        .collect();
-    feasible.sort_by(|a, b| heuristic_order(a, b, width, height));
-    feasible.truncate(top_k);
-    feasible
+    best_feasible(scored.iter().cloned(), eta, top_k, width, height)
+}
+
+/// The first `top_k` feasible circles of the lattice of radius `r` over
+/// `unsafe_mask`, in the heuristic order: [`feasible_in_order`] of
+/// [`score_lattice`] without holding the whole lattice (a small radius on a
+/// large frame has millions of circles; this holds `top_k` of them).
+pub fn feasible_candidates(unsafe_mask: &Mask, r: f64, eta: f64, top_k: usize) -> Vec<Candidate> {
+    let (width, height) = (unsafe_mask.width, unsafe_mask.height);
+    best_feasible(scored_lattice(unsafe_mask, r), eta, top_k, width, height)
+}
+
+/// The `top_k` first feasible candidates in the heuristic order, kept in a
+/// buffer of at most `2·top_k` that is cut back whenever it fills.
+fn best_feasible(
+    scored: impl Iterator<Item = Candidate>,
+    eta: f64,
+    top_k: usize,
+    width: usize,
+    height: usize,
+) -> Vec<Candidate> {
+    let order = |a: &Candidate, b: &Candidate| heuristic_order(a, b, width, height);
+    let mut kept: Vec<Candidate> = Vec::new();
+    for candidate in scored.filter(|c| c.area_px > 0 && c.safe_ratio.is_finite() && c.safe_ratio >= eta) {
+        kept.push(candidate);
+        if kept.len() >= 2 * top_k.max(1) {
+            kept.sort_by(order);
+            kept.truncate(top_k);
+        }
+    }
+    kept.sort_by(order);
+    kept.truncate(top_k);
+    kept
 }
 
 #[cfg(test)]
@@ -307,7 +350,42 @@ mod tests {
         assert_eq!(radius_from_pad([10.0, 20.0, 60.0, 80.0]), 50.0);
     }
 
+    #[test]
+    fn a_sub_pixel_pad_box_gives_the_smallest_radius_and_says_what_it_asked() {
+        let (r, asked) = candidate_radius(Some([0.0, 0.0, 0.001, 0.001]), 100.0);
+        assert_eq!(r, MIN_RADIUS_PX);
+        assert!(asked.unwrap() < 0.001);
+        assert_eq!(candidate_radius(Some([0.0, 0.0, 60.0, 80.0]), 100.0), (50.0, None));
+        assert_eq!(candidate_radius(None, 100.0), (100.0, None));
+        assert_eq!(candidate_radius(Some([0.0, 0.0, 1e9, 1e9]), 100.0).0, MAX_RADIUS_PX);
+        assert_eq!(candidate_radius(Some([0.0, 0.0, f64::INFINITY, 1.0]), 100.0).0, 100.0);
+    }
+
+    #[test]
+    fn the_smallest_radius_on_a_large_frame_keeps_only_top_k() {
+        let mut mask = Mask::empty(1000, 600);
+        mask.fill_box(0.0, 0.0, 400.0, 600.0);
+        let feasible = feasible_candidates(&mask, MIN_RADIUS_PX, 0.95, 30);
+        assert_eq!(feasible.len(), 30);
+        assert!(feasible.iter().all(|c| c.safe_ratio == 1.0 && c.cx > 400.0));
+    }
+
     proptest! {
+        #[test]
+        fn streaming_the_lattice_keeps_the_same_zones_as_scoring_it_whole(
+            w in 1usize..120, h in 1usize..120, r in 1.0f64..20.0, percent in 0u64..100, seed in any::<u64>(),
+            top_k in 1usize..40,
+        ) {
+            let mut state = seed | 1;
+            let data = (0..w * h).map(|_| {
+                state ^= state << 13; state ^= state >> 7; state ^= state << 17;
+                (state % 100 < percent) as u8
+            }).collect();
+            let mask = Mask::from_vec(w, h, data);
+            let whole = feasible_in_order(&score_lattice(&mask, r), 0.5, top_k, w, h);
+            prop_assert_eq!(feasible_candidates(&mask, r, 0.5, top_k), whole);
+        }
+
         #[test]
         fn safe_ratio_is_in_0_1_and_feasible_zones_reach_eta(
             w in 1usize..90, h in 1usize..90, r in 1.0f64..30.0, percent in 0u64..100, seed in any::<u64>(), eta in 0.01f64..1.0,

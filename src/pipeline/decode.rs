@@ -2,6 +2,7 @@
 //! checked before any pixel buffer is allocated.
 
 use std::io::Cursor;
+use std::sync::Arc;
 
 use bytes::Bytes;
 use image::{DynamicImage, ExtendedColorType, ImageDecoder, ImageFormat, ImageReader, RgbImage};
@@ -38,8 +39,9 @@ pub struct EncodedBatch {
 /// A decoded, checked batch: all images share one size.
 #[derive(Debug, Clone)]
 pub struct Batch {
-    /// RGB frames, oldest first; the last is the decision frame.
-    pub frames: Vec<RgbImage>,
+    /// RGB frames, oldest first; the last is the decision frame. Shared: stages and
+    /// upstream requests take a frame without copying it.
+    pub frames: Vec<Arc<RgbImage>>,
     /// Raw (not normalised) depth per frame, when the client gave it.
     pub depth: Option<Vec<Plane>>,
     /// Semantic hazards of the decision frame given by the client (1 = unsafe).
@@ -53,7 +55,7 @@ impl Batch {
     pub fn height(&self) -> usize {
         self.frames[0].height() as usize
     }
-    pub fn decision_frame(&self) -> &RgbImage {
+    pub fn decision_frame(&self) -> &Arc<RgbImage> {
         self.frames.last().expect("a batch has at least one frame")
     }
 }
@@ -278,7 +280,7 @@ pub fn decode_batch(input: &EncodedBatch, limits: DecodeLimits) -> Result<Batch,
     }
     let depth = (!maps.is_empty()).then_some(maps);
     Ok(Batch {
-        frames,
+        frames: frames.into_iter().map(Arc::new).collect(),
         depth,
         hazard_mask,
     })

@@ -5,6 +5,7 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
+use super::candidates::{MAX_RADIUS_PX, MIN_RADIUS_PX};
 use super::PipelineError;
 
 /// The initial hazard vocabulary of METHOD.md: the VisDrone-10 classes.
@@ -285,8 +286,11 @@ impl RunOptions {
         if !(self.eta.is_finite() && self.eta > 0.0 && self.eta <= 1.0) {
             return Err(format!("eta must be in (0, 1], got {}", self.eta));
         }
-        if !(self.radius_px.is_finite() && self.radius_px >= 1.0 && self.radius_px <= 10_000.0) {
-            return Err(format!("radius_px must be in [1, 10000], got {}", self.radius_px));
+        if !(self.radius_px.is_finite() && (MIN_RADIUS_PX..=MAX_RADIUS_PX).contains(&self.radius_px)) {
+            return Err(format!(
+                "radius_px must be in [{MIN_RADIUS_PX}, {MAX_RADIUS_PX}], got {}",
+                self.radius_px
+            ));
         }
         if self.top_k == 0 || self.top_k > 1000 {
             return Err(format!("top_k must be from 1 to 1000, got {}", self.top_k));
@@ -301,9 +305,11 @@ impl RunOptions {
             return Err(format!("refine_rounds must be from 0 to 5, got {}", self.refine_rounds));
         }
         if let Some([x, y, w, h]) = self.pad_bbox {
-            if ![x, y, w, h].iter().all(|v| v.is_finite()) || x < 0.0 || y < 0.0 || w <= 0.0 || h <= 0.0 {
+            // A pad under a pixel is no pad a camera saw, and its radius would ask for
+            // billions of candidate circles.
+            if ![x, y, w, h].iter().all(|v| v.is_finite()) || x < 0.0 || y < 0.0 || w < 1.0 || h < 1.0 {
                 return Err(format!(
-                    "pad_bbox must be [x, y, w, h] with x, y >= 0 and w, h > 0, got {:?}",
+                    "pad_bbox must be [x, y, w, h] in pixels with x, y >= 0 and w, h >= 1, got {:?}",
                     [x, y, w, h]
                 ));
             }
@@ -423,6 +429,8 @@ mod tests {
             (r#"{"gradient": {"window": 4}}"#, "gradient.window"),
             (r#"{"vlm_samples": 9}"#, "vlm_samples"),
             (r#"{"pad_bbox": [1, 2, -3, 4]}"#, "pad_bbox"),
+            (r#"{"pad_bbox": [0, 0, 0.001, 0.001]}"#, "pad_bbox"),
+            (r#"{"radius_px": 0.5}"#, "radius_px"),
         ] {
             let err = RunOptions::from_json(json).unwrap_err().to_string();
             assert!(err.contains(key), "{json}: {err}");

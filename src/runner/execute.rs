@@ -6,8 +6,8 @@ use std::time::Instant;
 use image::{GrayImage, RgbImage};
 use thiserror::Error;
 
-use super::{CpuPool, EventSink, Stage, StageState};
-use crate::backends::{Backends, CandidateForRanking, PadAssessment, PadAssessmentRequest, RankingRequest};
+use super::{CpuError, CpuPool, EventSink, Stage, StageState};
+use crate::backends::{Backends, CandidateForRanking, DepthView, PadAssessment, PadAssessmentRequest, RankingRequest};
 use crate::pipeline::candidates::{self, Candidate};
 use crate::pipeline::decode::Batch;
 use crate::pipeline::hazards::{self, Detection};
@@ -57,9 +57,9 @@ pub enum RunError {
     /// The batch or options cannot be run (a client error).
     #[error(transparent)]
     Invalid(#[from] PipelineError),
-    /// Something broke inside (a bug, not the client's fault).
-    #[error("{0}")]
-    Internal(String),
+    /// A CPU stage broke (a bug, not the client's fault).
+    #[error(transparent)]
+    Cpu(#[from] CpuError),
 }
 
 /// How runs are executed in this process: its backends and CPU workers.
@@ -71,6 +71,14 @@ pub struct Runner {
 }
 
 impl Runner {
+    pub fn new(backends: Backends, cpu: CpuPool, pad_prompt: String) -> Self {
+        Self {
+            backends,
+            cpu,
+            pad_prompt,
+        }
+    }
+
     /// The best method the configured backends allow.
     pub fn default_method(&self) -> Method {
         match (&self.backends.detector, &self.backends.vlm) {
@@ -126,7 +134,7 @@ impl Runner {
         run.warnings.extend(fallback);
         let uses_gradient = matches!(method, Method::Gradient | Method::DetectorGradient | Method::Seesay);
         let uses_agents = method == Method::Seesay;
-        let decision = Arc::new(batch.decision_frame().clone());
+        let decision = batch.decision_frame().clone();
         let initial_prompts = options.initial_prompts();
         let mut pad_bbox = options.pad_bbox;
 
@@ -229,11 +237,14 @@ impl Runner {
         let mut refined_prompts: Option<Vec<String>> = None;
         let mut assessment: Option<(PadAssessment, f64)> = None;
         if uses_agents && options.refine_rounds > 0 {
-            let depth_views: Vec<Arc<GrayImage>> = normalized_depth
-                .values()
-                .map(|d| Arc::new(depth::depth_view(d, options.depth_convention)))
+            let depth_views: Vec<DepthView> = normalized_depth
+                .iter()
+                .map(|(&frame, d)| DepthView {
+                    frame,
+                    image: Arc::new(depth::depth_view(d, options.depth_convention)),
+                })
                 .collect();
-            let frames: Vec<Arc<RgbImage>> = batch.frames.iter().map(|f| Arc::new(f.clone())).collect();
+            let frames = batch.frames.clone();
             let mut prompts = initial_prompts.clone();
             for round in 1..=options.refine_rounds {
                 let answer = run
@@ -305,16 +316,21 @@ impl Runner {
                 }
             })
             .await;
-        let radius = pad_bbox.map(candidates::radius_from_pad).unwrap_or(options.radius_px);
+        let (radius, unbounded) = candidates::candidate_radius(pad_bbox, options.radius_px);
+        if let Some(asked) = unbounded {
+            run.warnings.push(format!(
+                "the pad box {pad_bbox:?} gives a candidate radius of {asked} px; used {radius} px, the nearest \
+                 of [{}, {}]",
+                candidates::MIN_RADIUS_PX,
+                candidates::MAX_RADIUS_PX
+            ));
+        }
         let (eta, top_k) = (options.eta, options.top_k);
         let scored_mask = Arc::new(final_unsafe.clone());
         let feasible = run
             .timed(
                 Stage::Zones,
-                self.cpu(move || {
-                    let scored = candidates::score_lattice(&scored_mask, radius);
-                    candidates::feasible_in_order(&scored, eta, top_k, width, height)
-                }),
+                self.cpu(move || candidates::feasible_candidates(&scored_mask, radius, eta, top_k)),
             )
             .await?;
 
@@ -417,7 +433,7 @@ impl Runner {
         F: FnOnce() -> R + Send + 'static,
         R: Send + 'static,
     {
-        self.cpu.run(work).await.map_err(RunError::Internal)
+        Ok(self.cpu.run(work).await?)
     }
 
     /// Normalised depth of the frames asked for: given maps win over the model.
@@ -565,7 +581,7 @@ impl Runner {
             _ => return Ok(heuristic()),
         };
         let request = RankingRequest {
-            frames: batch.frames.iter().map(|f| Arc::new(f.clone())).collect(),
+            frames: batch.frames.clone(),
             candidates_overlay: Arc::new(candidates_overlay.clone()),
             candidates: feasible
                 .iter()

@@ -28,11 +28,11 @@ pub async fn run_command(args: RunArgs) -> anyhow::Result<()> {
     let limits = DecodeLimits {
         max_pixels: args.max_frame_pixels,
     };
-    let runner = Runner {
-        backends: crate::backends::build(&args.backends)?,
-        cpu: CpuPool::per_core(),
-        pad_prompt: args.backends.pad_prompt.clone(),
-    };
+    let runner = Runner::new(
+        crate::backends::build(&args.backends)?,
+        CpuPool::per_core(),
+        args.backends.pad_prompt.clone(),
+    );
 
     let started = Instant::now();
     let batch = runner

@@ -35,11 +35,11 @@ use thiserror::Error;
 use utoipa::ToSchema;
 use uuid::Uuid;
 
+use crate::domain::{Progress, RunFailure, RunStatus, SentEvent, Stage, MAX_ATTEMPTS};
 use crate::pipeline::decode::EncodedBatch;
 use crate::pipeline::options::RunOptions;
 use crate::pipeline::result::{ArtifactRef, RunResult};
-use crate::runner::pool::{Progress, RunFailure, RunJournal, RunOutcome, RunStatus, SentEvent, MAX_ATTEMPTS};
-use crate::runner::Stage;
+use crate::runner::pool::{JournalError, RunJournal, RunOutcome};
 
 pub use crate::runner::ARTIFACT_NAMES;
 
@@ -83,6 +83,41 @@ impl StoreError {
             _ => false,
         }
     }
+
+    /// True when trying again later may succeed: storage unavailable, or the database
+    /// busy or its pool timed out.
+    pub fn is_transient(&self) -> bool {
+        let busy = match self {
+            StoreError::Database(sqlx::Error::PoolTimedOut) => true,
+            StoreError::Database(sqlx::Error::Database(e)) => {
+                // SQLITE_BUSY 5, SQLITE_LOCKED 6.
+                let code = e.code().and_then(|c| c.parse::<i32>().ok()).unwrap_or(0);
+                matches!(code & 0xff, 5 | 6)
+            }
+            _ => false,
+        };
+        busy || self.is_storage_unavailable()
+    }
+}
+
+impl From<StoreError> for JournalError {
+    fn from(error: StoreError) -> Self {
+        if error.is_transient() {
+            JournalError::Unavailable(error.to_string())
+        } else {
+            JournalError::Permanent(error.to_string())
+        }
+    }
+}
+
+/// A store error as the journal reports it.
+fn journal(error: impl Into<StoreError>) -> JournalError {
+    error.into().into()
+}
+
+/// JSON that cannot be written or read back is a bug or damage, not a passing fault.
+fn journal_json(error: serde_json::Error) -> JournalError {
+    JournalError::Permanent(format!("JSON: {error}"))
 }
 
 /// The size of a run's frames.
@@ -346,14 +381,17 @@ impl Store {
 
     /// Deletes a run and everything stored for it; false when there was none.
     pub async fn delete_run(&self, id: Uuid) -> Result<bool, StoreError> {
-        // Pictures first: once the run answers 404, nothing of it is left.
-        self.remove_pictures(id).await?;
+        // The row first: once it is gone the run can neither be read nor recovered, and
+        // files left by a failure below are removed as an orphan folder at the next start.
         let deleted = sqlx::query("DELETE FROM runs WHERE id = ?")
             .bind(id.to_string())
             .execute(&self.pool)
             .await?
             .rows_affected()
             > 0;
+        if let Err(error) = self.remove_pictures(id).await {
+            tracing::warn!(run_id = %id, %error, "could not remove a deleted run's files; removed at the next start");
+        }
         Ok(deleted)
     }
 
@@ -597,7 +635,7 @@ fn write_uncached(path: &Path, bytes: &[u8], scratch: &mut Vec<u8>) -> std::io::
 
 #[async_trait]
 impl RunJournal for Store {
-    async fn mark_running(&self, id: Uuid) -> Result<bool, String> {
+    async fn mark_running(&self, id: Uuid) -> Result<bool, JournalError> {
         let updated = sqlx::query(
             "UPDATE runs SET status = 'running', started_at_ms = ?, attempts = attempts + 1 \
              WHERE id = ? AND status = 'queued'",
@@ -606,13 +644,20 @@ impl RunJournal for Store {
         .bind(id.to_string())
         .execute(&self.pool)
         .await
-        .map_err(|e| e.to_string())?;
+        .map_err(journal)?;
         Ok(updated.rows_affected() > 0)
     }
 
-    async fn load_batch(&self, id: Uuid) -> Result<EncodedBatch, String> {
+    async fn load_batch(&self, id: Uuid) -> Result<EncodedBatch, JournalError> {
         let dir = self.inputs_dir(id);
-        let unreadable = |e: std::io::Error| format!("the stored batch of run {id} cannot be read: {e}");
+        let unreadable = |e: std::io::Error| {
+            let message = format!("the stored batch of run {id} cannot be read: {e}");
+            if StoreError::Io(e).is_transient() {
+                JournalError::Unavailable(message)
+            } else {
+                JournalError::Permanent(message)
+            }
+        };
         let mut found: Vec<(String, usize, std::path::PathBuf)> = Vec::new();
         let mut entries = tokio::fs::read_dir(&dir).await.map_err(unreadable)?;
         while let Some(entry) = entries.next_entry().await.map_err(unreadable)? {
@@ -631,7 +676,9 @@ impl RunJournal for Store {
             }
         }
         if batch.frames.is_empty() {
-            return Err(format!("the stored batch of run {id} has no frames"));
+            return Err(JournalError::Permanent(format!(
+                "the stored batch of run {id} has no frames"
+            )));
         }
         Ok(batch)
     }
@@ -641,7 +688,7 @@ impl RunJournal for Store {
         id: Uuid,
         outcome: &RunOutcome,
         events: &[SentEvent],
-    ) -> Result<Option<serde_json::Value>, String> {
+    ) -> Result<Option<serde_json::Value>, JournalError> {
         let key = id.to_string();
         let (status, result, failure, names) = match outcome {
             RunOutcome::Succeeded(output) => {
@@ -655,9 +702,7 @@ impl RunJournal for Store {
                     .into_iter()
                     .map(|(name, png)| (format!("{name}.png"), png))
                     .collect();
-                self.write_files(self.run_dir(id), files)
-                    .await
-                    .map_err(|e| e.to_string())?;
+                self.write_files(self.run_dir(id), files).await.map_err(journal)?;
                 let mut result = output.result.clone();
                 result.artifacts = names
                     .iter()
@@ -666,13 +711,13 @@ impl RunJournal for Store {
                         url: artifact_url(id, name),
                     })
                     .collect();
-                let json = serde_json::to_string(&result).map_err(|e| e.to_string())?;
+                let json = serde_json::to_string(&result).map_err(journal_json)?;
                 (RunStatus::Succeeded, Some(json), None, names)
             }
             RunOutcome::Failed(failure) => (RunStatus::Failed, None, Some(failure.clone()), Vec::new()),
         };
-        let names = serde_json::to_string(&names).map_err(|e| e.to_string())?;
-        let mut tx = self.pool.begin().await.map_err(|e| e.to_string())?;
+        let names = serde_json::to_string(&names).map_err(journal_json)?;
+        let mut tx = self.pool.begin().await.map_err(journal)?;
         let updated = sqlx::query(
             "UPDATE runs SET status = ?, finished_at_ms = ?, result = ?, error_code = ?, error_message = ?, \
              artifacts = ? WHERE id = ? AND status = 'running'",
@@ -686,18 +731,18 @@ impl RunJournal for Store {
         .bind(&key)
         .execute(&mut *tx)
         .await
-        .map_err(|e| e.to_string())?;
+        .map_err(journal)?;
         if updated.rows_affected() == 0 {
             // Deleted while it ran: drop what was just written.
             drop(tx);
-            self.remove_pictures(id).await.map_err(|e| e.to_string())?;
+            self.remove_pictures(id).await.map_err(journal)?;
             return Ok(None);
         }
         sqlx::query("DELETE FROM events WHERE run_id = ?")
             .bind(&key)
             .execute(&mut *tx)
             .await
-            .map_err(|e| e.to_string())?;
+            .map_err(journal)?;
         for event in events.iter().filter(|e| !e.terminal) {
             sqlx::query("INSERT INTO events (run_id, seq, body) VALUES (?, ?, ?)")
                 .bind(&key)
@@ -705,24 +750,24 @@ impl RunJournal for Store {
                 .bind(event.json.as_ref())
                 .execute(&mut *tx)
                 .await
-                .map_err(|e| e.to_string())?;
+                .map_err(journal)?;
         }
         let row = sqlx::query(SELECT_RUN)
             .bind(&key)
             .fetch_one(&mut *tx)
             .await
-            .map_err(|e| e.to_string())?;
-        tx.commit().await.map_err(|e| e.to_string())?;
-        let run = run_from_row(&row).map_err(|e| e.to_string())?;
+            .map_err(journal)?;
+        tx.commit().await.map_err(journal)?;
+        let run = run_from_row(&row).map_err(journal)?;
         // Context frames are no longer needed; the decision frame and its depth stay.
         // After the commit: a run that could still be retried keeps its whole batch.
         if let Err(error) = self.drop_context_frames(id, run.frames.count as usize).await {
             tracing::warn!(run_id = %id, %error, "could not drop the context frames of a finished run");
         }
-        serde_json::to_value(run).map(Some).map_err(|e| e.to_string())
+        serde_json::to_value(run).map(Some).map_err(journal_json)
     }
 
-    async fn requeue(&self, id: Uuid) -> Result<(), String> {
+    async fn requeue(&self, id: Uuid) -> Result<(), JournalError> {
         sqlx::query(
             "UPDATE runs SET status = 'queued', started_at_ms = NULL, attempts = MAX(attempts - 1, 0) \
              WHERE id = ? AND status = 'running'",
@@ -730,7 +775,7 @@ impl RunJournal for Store {
         .bind(id.to_string())
         .execute(&self.pool)
         .await
-        .map_err(|e| e.to_string())?;
+        .map_err(journal)?;
         Ok(())
     }
 }

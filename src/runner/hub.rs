@@ -1,0 +1,293 @@
+//! The event fan-out of the runs under way: each run's history, kept for
+//! late subscribers, and its live events, broadcast to the current ones;
+//! cancellation and the "done" signal that `?wait=` and `DELETE` wait on.
+//!
+//! An entry opens when a stored run is queued and closes when it has ended;
+//! it holds the run's [`Permit`], so closing gives its queue place back.
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex, MutexGuard};
+
+use tokio::sync::{broadcast, watch, Notify};
+use uuid::Uuid;
+
+use super::admission::Permit;
+use crate::domain::{Progress, RunEvent, SentEvent};
+
+struct ActiveRun {
+    /// Every event so far, in order (the replay of a late subscriber).
+    log: Vec<SentEvent>,
+    live: broadcast::Sender<SentEvent>,
+    progress: Progress,
+    started: bool,
+    canceled: bool,
+    cancel: Arc<Notify>,
+    done: watch::Sender<bool>,
+    /// Its place in the queue, given back when the entry closes.
+    _permit: Permit,
+}
+
+/// A late subscriber's view: what happened, then what happens.
+pub struct Subscription {
+    pub replay: Vec<SentEvent>,
+    pub live: broadcast::Receiver<SentEvent>,
+}
+
+/// The runs queued or running, with their events.
+pub struct EventHub {
+    runs: Mutex<HashMap<Uuid, ActiveRun>>,
+    global: broadcast::Sender<SentEvent>,
+}
+
+impl Default for EventHub {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl EventHub {
+    pub fn new() -> Self {
+        let hub = Self {
+            runs: Mutex::new(HashMap::new()),
+            global: broadcast::channel(4096).0,
+        };
+        hub.update_gauges();
+        hub
+    }
+
+    fn lock(&self) -> MutexGuard<'_, HashMap<Uuid, ActiveRun>> {
+        // A panic while holding the lock leaves plain data behind: keep going.
+        self.runs.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Opens the entry of a stored run, which holds its place until it closes.
+    pub fn open(&self, id: Uuid, permit: Permit) {
+        self.lock().insert(id, ActiveRun::new(permit));
+        self.update_gauges();
+    }
+
+    /// True while the run is queued or running here.
+    pub fn is_active(&self, id: Uuid) -> bool {
+        self.lock().contains_key(&id)
+    }
+
+    /// Appends an event to a run's history and sends it to live subscribers.
+    pub fn publish(&self, id: Uuid, event: RunEvent) -> Option<SentEvent> {
+        let mut runs = self.lock();
+        let run = runs.get_mut(&id)?;
+        if let RunEvent::Stage { stage, progress, .. } = &event {
+            run.progress = Progress {
+                stage: Some(*stage),
+                fraction: *progress,
+            };
+        }
+        let sent = SentEvent::new(id, run.log.len() as u64 + 1, event);
+        run.log.push(sent.clone());
+        // No receivers is fine: nobody is watching.
+        let _ = run.live.send(sent.clone());
+        let _ = self.global.send(sent.clone());
+        Some(sent)
+    }
+
+    /// The history and a live receiver, taken together so that nothing falls between them.
+    pub fn subscribe(&self, id: Uuid) -> Option<Subscription> {
+        let runs = self.lock();
+        let run = runs.get(&id)?;
+        Some(Subscription {
+            replay: run.log.clone(),
+            live: run.live.subscribe(),
+        })
+    }
+
+    /// Live events of every run.
+    pub fn subscribe_all(&self) -> broadcast::Receiver<SentEvent> {
+        self.global.subscribe()
+    }
+
+    /// The events so far (what the journal stores at the end).
+    pub fn history(&self, id: Uuid) -> Vec<SentEvent> {
+        self.lock().get(&id).map(|r| r.log.clone()).unwrap_or_default()
+    }
+
+    /// Progress of an active run.
+    pub fn progress(&self, id: Uuid) -> Option<Progress> {
+        self.lock().get(&id).map(|r| r.progress)
+    }
+
+    /// Resolves to true when the run has ended; None when it is not active.
+    pub fn done(&self, id: Uuid) -> Option<watch::Receiver<bool>> {
+        self.lock().get(&id).map(|r| r.done.subscribe())
+    }
+
+    /// Marks a run started; None when it was canceled or removed before.
+    pub(super) fn start(&self, id: Uuid) -> Option<Arc<Notify>> {
+        let mut runs = self.lock();
+        let run = runs.get_mut(&id)?;
+        if run.canceled {
+            return None;
+        }
+        run.started = true;
+        let cancel = run.cancel.clone();
+        drop(runs);
+        self.update_gauges();
+        Some(cancel)
+    }
+
+    /// Cancels an active run. A queued one ends here; a running one is told to stop.
+    /// False when the run is not active.
+    pub fn cancel(&self, id: Uuid) -> bool {
+        let mut runs = self.lock();
+        let Some(run) = runs.get_mut(&id) else {
+            return false;
+        };
+        if run.canceled {
+            return true;
+        }
+        run.canceled = true;
+        if run.started {
+            run.cancel.notify_one();
+            return true;
+        }
+        drop(runs);
+        self.publish(id, RunEvent::canceled());
+        self.close(id);
+        true
+    }
+
+    /// Removes a finished run; its waiters wake up and its place is given back.
+    pub(super) fn close(&self, id: Uuid) {
+        let closed = self.lock().remove(&id);
+        if let Some(run) = closed {
+            let _ = run.done.send(true);
+        }
+        self.update_gauges();
+    }
+
+    /// Active runs that have been started.
+    pub(super) fn running(&self) -> Vec<Uuid> {
+        self.lock()
+            .iter()
+            .filter(|(_, r)| r.started && !r.canceled)
+            .map(|(id, _)| *id)
+            .collect()
+    }
+
+    fn update_gauges(&self) {
+        let runs = self.lock();
+        let running = runs.values().filter(|r| r.started).count();
+        metrics::gauge!("seesay_queue_depth").set((runs.len() - running) as f64);
+        metrics::gauge!("seesay_runs_running").set(running as f64);
+    }
+}
+
+impl ActiveRun {
+    fn new(permit: Permit) -> Self {
+        Self {
+            log: Vec::new(),
+            live: broadcast::channel(256).0,
+            progress: Progress {
+                stage: None,
+                fraction: 0.0,
+            },
+            started: false,
+            canceled: false,
+            cancel: Arc::new(Notify::new()),
+            done: watch::channel(false).0,
+            _permit: permit,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::domain::{RunStatus, Stage, StageState};
+    use crate::runner::admission::Admission;
+
+    fn stage_event(stage: Stage) -> RunEvent {
+        RunEvent::Stage {
+            stage,
+            state: StageState::Started,
+            elapsed_ms: 0.0,
+            progress: 0.0,
+        }
+    }
+
+    fn opened(hub: &EventHub, admission: &Admission) -> Uuid {
+        let id = Uuid::new_v4();
+        hub.open(id, admission.try_reserve().unwrap());
+        id
+    }
+
+    #[test]
+    fn closing_a_run_gives_its_place_back() {
+        let (hub, admission) = (EventHub::new(), Admission::new(1));
+        let id = opened(&hub, &admission);
+        assert!(admission.try_reserve().is_err());
+        hub.close(id);
+        assert!(admission.try_reserve().is_ok());
+    }
+
+    #[test]
+    fn a_late_subscriber_gets_the_history_then_only_newer_events() {
+        let (hub, admission) = (EventHub::new(), Admission::new(4));
+        let id = opened(&hub, &admission);
+        hub.publish(id, stage_event(Stage::Decode));
+        hub.publish(id, stage_event(Stage::Depth));
+        let mut sub = hub.subscribe(id).unwrap();
+        hub.publish(id, stage_event(Stage::Gradient));
+        let replayed: Vec<u64> = sub.replay.iter().map(|e| e.seq).collect();
+        assert_eq!(replayed, vec![1, 2]);
+        assert_eq!(sub.live.try_recv().unwrap().seq, 3);
+        assert!(sub.live.try_recv().is_err());
+    }
+
+    #[test]
+    fn events_carry_type_run_and_sequence_in_their_json() {
+        let id = Uuid::nil();
+        let sent = SentEvent::new(
+            id,
+            7,
+            RunEvent::Status {
+                status: RunStatus::Running,
+            },
+        );
+        let json: serde_json::Value = serde_json::from_str(&sent.json).unwrap();
+        assert_eq!(json["type"], "status");
+        assert_eq!(json["status"], "running");
+        assert_eq!(json["seq"], 7);
+        assert_eq!(json["run_id"], id.to_string());
+        assert!(!sent.terminal);
+        assert!(SentEvent::new(id, 8, RunEvent::canceled()).terminal);
+    }
+
+    #[test]
+    fn canceling_a_queued_run_ends_it_with_a_canceled_error() {
+        let (hub, admission) = (EventHub::new(), Admission::new(2));
+        let id = opened(&hub, &admission);
+        let mut sub = hub.subscribe(id).unwrap();
+        assert!(hub.cancel(id));
+        let last = sub.live.try_recv().unwrap();
+        assert!(last.terminal && last.json.contains("canceled"));
+        assert_eq!(admission.in_flight(), 0);
+        assert!(hub.start(id).is_none());
+    }
+
+    #[test]
+    fn stage_events_move_the_progress() {
+        let (hub, admission) = (EventHub::new(), Admission::new(1));
+        let id = opened(&hub, &admission);
+        hub.publish(
+            id,
+            RunEvent::Stage {
+                stage: Stage::Fuse,
+                state: StageState::Finished,
+                elapsed_ms: 3.0,
+                progress: 0.7,
+            },
+        );
+        let progress = hub.progress(id).unwrap();
+        assert_eq!(progress.stage, Some(Stage::Fuse));
+        assert_eq!(progress.fraction, 0.7);
+    }
+}
