@@ -7,6 +7,8 @@ use std::time::Duration;
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
+use crate::secret::Secret;
+
 /// seesay: where a delivery drone can safely drop its parcel (See&Say method).
 #[derive(Debug, Parser)]
 #[command(name = "seesay", version, about, propagate_version = true)]
@@ -111,7 +113,7 @@ pub struct BackendArgs {
         hide_env_values = true,
         hide = true
     )]
-    pub dinox_api_token: Option<String>,
+    pub dinox_api_token: Option<Secret>,
     /// Roboflow API key (sent as api_key).
     #[arg(
         long = "roboflow-api-key",
@@ -119,7 +121,7 @@ pub struct BackendArgs {
         hide_env_values = true,
         hide = true
     )]
-    pub roboflow_api_key: Option<String>,
+    pub roboflow_api_key: Option<Secret>,
 
     /// Vision-language model for the two agents.
     #[arg(long, env = "SEESAY_VLM", value_enum, default_value_t = VlmKind::None)]
@@ -150,7 +152,7 @@ pub struct BackendArgs {
     pub vlm_image_size: u32,
     /// OpenAI API key.
     #[arg(long = "openai-api-key", env = "OPENAI_API_KEY", hide_env_values = true, hide = true)]
-    pub openai_api_key: Option<String>,
+    pub openai_api_key: Option<Secret>,
 }
 
 /// `seesay serve`.
@@ -176,7 +178,7 @@ pub struct ServeArgs {
     pub max_frame_pixels: u64,
     /// Comma-separated API keys; none: the API is open.
     #[arg(long, env = "SEESAY_API_KEYS", hide_env_values = true)]
-    pub api_keys: Option<String>,
+    pub api_keys: Option<Secret>,
     /// Delete runs older than this (e.g. 7d); none: keep all.
     #[arg(long, env = "SEESAY_RETENTION", value_parser = humantime::parse_duration)]
     pub retention: Option<Duration>,
@@ -335,5 +337,26 @@ mod tests {
     fn the_command_line_is_consistent() {
         use clap::CommandFactory;
         Cli::command().debug_assert();
+    }
+
+    #[test]
+    fn the_parsed_configuration_prints_without_its_secrets() {
+        let cli = Cli::try_parse_from([
+            "seesay",
+            "serve",
+            "--api-keys",
+            "key-one,key-two",
+            "--dinox-api-token",
+            "dinox-secret",
+            "--openai-api-key",
+            "sk-secret",
+            "--roboflow-api-key",
+            "rf-secret",
+        ])
+        .unwrap();
+        let shown = format!("{cli:?}");
+        for secret in ["key-one", "dinox-secret", "sk-secret", "rf-secret"] {
+            assert!(!shown.contains(secret), "{secret} in {shown}");
+        }
     }
 }

@@ -9,7 +9,8 @@
 //! - [`http`]: the REST and WebSocket API.
 //! - [`eval`]: metrics, the dataset evaluator and the synthetic scene generator.
 //!
-//! Beside them, [`allocator`]: mimalloc, tuned for runs that free megabytes at a time.
+//! Beside them, [`allocator`]: mimalloc, tuned for runs that free megabytes at a time;
+//! [`secret`]: tokens and keys that never show in logs.
 
 pub mod allocator;
 pub mod backends;
@@ -19,4 +20,5 @@ pub mod eval;
 pub mod http;
 pub mod pipeline;
 pub mod runner;
+pub mod secret;
 pub mod store;

@@ -346,7 +346,7 @@ async fn no_prompts_means_no_request() {
 async fn a_missing_token_is_refused_at_construction() {
     let server = dinox::server(vec![], vec![]).await;
     let mut cfg = config(&server);
-    cfg.token = String::new();
+    cfg.token = "".into();
     let err = DinoxDetector::new(cfg).err().unwrap();
     assert!(
         matches!(err, BackendError::Unavailable(ref m) if m.contains("DINOX_API_TOKEN")),

@@ -17,10 +17,14 @@ use support::{openai, Reply};
 const KEY: &str = "sk-test-secret-key-0123";
 
 fn config(server: &support::FakeServer, model: &str) -> OpenAiConfig {
+    config_at(openai::base_url(server), model)
+}
+
+fn config_at(base_url: String, model: &str) -> OpenAiConfig {
     OpenAiConfig {
-        base_url: openai::base_url(server),
+        base_url,
         model: model.to_string(),
-        api_key: Some(KEY.to_string()),
+        api_key: Some(KEY.into()),
         timeout: Duration::from_secs(5),
         token_field: TokenLimitField::MaxCompletionTokens,
         max_tokens: 4096,
@@ -409,4 +413,35 @@ async fn an_unreachable_server_is_an_upstream_error() {
         .await
         .unwrap_err();
     assert!(matches!(err, BackendError::Upstream { .. }), "{err}");
+}
+
+#[tokio::test]
+async fn an_upstream_answer_without_end_is_cut_at_the_limit() {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    // A server that answers 200 and streams a body that never ends (bounded here at 200 MiB).
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let address = listener.local_addr().unwrap();
+    tokio::spawn(async move {
+        while let Ok((mut socket, _)) = listener.accept().await {
+            tokio::spawn(async move {
+                let mut request = vec![0u8; 1 << 20];
+                let _ = socket.read(&mut request).await;
+                let head = "HTTP/1.1 200 OK\r\nContent-Type: application/json\r\nTransfer-Encoding: chunked\r\n\r\n";
+                if socket.write_all(head.as_bytes()).await.is_err() {
+                    return;
+                }
+                let chunk = format!("{:x}\r\n{}\r\n", 1 << 20, " ".repeat(1 << 20));
+                for _ in 0..200 {
+                    if socket.write_all(chunk.as_bytes()).await.is_err() {
+                        return;
+                    }
+                }
+            });
+        }
+    });
+    let mut cfg = config_at(format!("http://{address}/v1"), "gpt-4o");
+    cfg.timeout = Duration::from_secs(30);
+    let vlm = OpenAiVlm::new(cfg).unwrap();
+    let error = vlm.assess_pad(&pad_request(1)).await.unwrap_err().to_string();
+    assert!(error.contains("larger than 64 MiB"), "{error}");
 }

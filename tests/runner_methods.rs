@@ -195,7 +195,7 @@ fn ranking(entries: &[(i64, &str)]) -> Reply {
 }
 
 fn warned(out: &RunOutput, needle: &str) -> bool {
-    out.result.warnings.iter().any(|w| w.contains(needle))
+    out.result.warnings.iter().any(|w| w.message.contains(needle))
 }
 
 fn assert_warned(out: &RunOutput, needle: &str) {

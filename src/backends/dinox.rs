@@ -16,6 +16,7 @@ use super::detections::{self, SentImage};
 use super::retry::{self, Attempt, RetryPolicy};
 use super::{images, rle, BackendError, DetectionReport, Detector};
 use crate::pipeline::hazards::Detection;
+use crate::secret::Secret;
 
 /// The DINO-X cloud.
 pub const DEFAULT_BASE_URL: &str = "https://api.deepdataspace.com";
@@ -54,7 +55,7 @@ impl DinoxModel {
 pub struct DinoxConfig {
     pub base_url: String,
     /// Sent as the `Token` header.
-    pub token: String,
+    pub token: Secret,
     pub model: DinoxModel,
     /// `bbox_threshold` sent; objects scoring below it are dropped here too.
     pub bbox_threshold: f32,
@@ -74,7 +75,7 @@ impl DinoxConfig {
     pub fn new(base_url: Option<&str>, token: &str, bbox_threshold: f32, timeout: Duration) -> Self {
         Self {
             base_url: base_url.unwrap_or(DEFAULT_BASE_URL).trim_end_matches('/').to_string(),
-            token: token.to_string(),
+            token: Secret::new(token),
             model: DinoxModel::DinoX,
             bbox_threshold,
             iou_threshold: 0.8,
@@ -96,7 +97,7 @@ const SERVICE: &str = "DINO-X";
 
 impl DinoxDetector {
     pub fn new(config: DinoxConfig) -> Result<Self, BackendError> {
-        if config.token.trim().is_empty() {
+        if config.token.expose().trim().is_empty() {
             return Err(BackendError::Unavailable(
                 "the DINO-X detector needs an API token: set DINOX_API_TOKEN".into(),
             ));
@@ -132,7 +133,7 @@ impl DinoxDetector {
             .client
             .post(url)
             .timeout(left)
-            .header("Token", &self.config.token)
+            .header("Token", self.config.token.expose())
             .header("Idempotency-Key", idempotency_key)
             .json(body)
             .send()
@@ -183,7 +184,7 @@ impl DinoxDetector {
                 .client
                 .get(&url)
                 .timeout(left)
-                .header("Token", &self.config.token)
+                .header("Token", self.config.token.expose())
                 .send()
                 .await;
             let (status, answer) = match read(sent, left).await {

@@ -19,6 +19,7 @@ use thiserror::Error;
 
 use crate::pipeline::hazards::Detection;
 use crate::pipeline::Plane;
+use crate::secret::Secret;
 
 /// What went wrong with a backend, without secrets.
 #[derive(Debug, Error, Clone, PartialEq)]
@@ -210,10 +211,15 @@ pub fn build(args: &crate::config::BackendArgs) -> Result<Backends, BackendError
     let detector: Option<Arc<dyn Detector>> = match args.detector {
         DetectorKind::None => None,
         DetectorKind::Dinox => {
-            let token = secret(&args.dinox_api_token).ok_or_else(|| {
+            let token = Secret::non_empty(args.dinox_api_token.as_ref()).ok_or_else(|| {
                 BackendError::Unavailable("--detector dinox needs an API token: set DINOX_API_TOKEN".into())
             })?;
-            let config = dinox::DinoxConfig::new(detector_url, token, args.detector_threshold, args.detector_timeout);
+            let config = dinox::DinoxConfig::new(
+                detector_url,
+                token.expose(),
+                args.detector_threshold,
+                args.detector_timeout,
+            );
             Some(Arc::new(dinox::DinoxDetector::new(config)?))
         }
         DetectorKind::RoboflowSam3 | DetectorKind::RoboflowGdino => {
@@ -224,7 +230,7 @@ pub fn build(args: &crate::config::BackendArgs) -> Result<Backends, BackendError
             };
             let mut config =
                 roboflow::RoboflowConfig::new(model, detector_url, args.detector_threshold, args.detector_timeout);
-            config.api_key = secret(&args.roboflow_api_key).map(str::to_string);
+            config.api_key = Secret::non_empty(args.roboflow_api_key.as_ref());
             Some(Arc::new(roboflow::RoboflowDetector::new(config)?))
         }
     };
@@ -254,11 +260,6 @@ pub fn build(args: &crate::config::BackendArgs) -> Result<Backends, BackendError
     };
 
     Ok(Backends { depth, detector, vlm })
-}
-
-/// A secret that is set and not blank.
-fn secret(value: &Option<String>) -> Option<&str> {
-    value.as_deref().map(str::trim).filter(|v| !v.is_empty())
 }
 
 /// An http(s) URL, or an error naming the flag.

@@ -16,7 +16,9 @@ use super::images;
 use super::retry::{self, Attempt, RetryPolicy};
 use super::{BackendError, PadAssessment, PadAssessmentRequest, RankingRequest, UnsafeBox, Vlm};
 use crate::config::{BackendArgs, TokenLimitField};
+use crate::pipeline::options::{MAX_PROMPTS, MAX_PROMPT_LEN};
 use crate::pipeline::render;
+use crate::secret::Secret;
 
 /// How to reach and drive the chat-completions server.
 #[derive(Debug, Clone)]
@@ -25,7 +27,7 @@ pub struct OpenAiConfig {
     pub base_url: String,
     pub model: String,
     /// Sent as `Authorization: Bearer`; local servers may need none.
-    pub api_key: Option<String>,
+    pub api_key: Option<Secret>,
     /// Longest wait for one try.
     pub timeout: Duration,
     pub token_field: TokenLimitField,
@@ -47,7 +49,7 @@ impl OpenAiConfig {
         Self {
             base_url: args.vlm_url.clone(),
             model: args.vlm_model.clone(),
-            api_key: args.openai_api_key.clone().filter(|k| !k.trim().is_empty()),
+            api_key: Secret::non_empty(args.openai_api_key.as_ref()),
             timeout: args.vlm_timeout,
             token_field: args.vlm_token_field,
             max_tokens: args.vlm_max_tokens,
@@ -177,7 +179,7 @@ impl OpenAiVlm {
     async fn try_once(&self, body: &Value) -> Attempt<Value> {
         let mut request = self.client.post(&self.endpoint).timeout(self.config.timeout).json(body);
         if let Some(key) = &self.config.api_key {
-            request = request.bearer_auth(key);
+            request = request.bearer_auth(key.expose());
         }
         let text = match retry::send_for_text(request, &self.service, self.config.timeout, error_message).await {
             Ok(text) => text,
@@ -455,11 +457,17 @@ pub fn unsafe_boxes_instructions() -> &'static str {
 }
 
 /// Trimmed, without empties and case-insensitive repeats, in the model's order.
+///
+/// Held to the bounds a client's `prompts` have (at most `MAX_PROMPTS` of at most
+/// `MAX_PROMPT_LEN` bytes): the list goes to the detector as it is.
 pub fn normalise_prompts(prompts: &[String]) -> Vec<String> {
     let mut out: Vec<String> = Vec::new();
     for p in prompts {
         let p = p.trim();
-        if !p.is_empty() && !out.iter().any(|o| o.to_lowercase() == p.to_lowercase()) {
+        if out.len() == MAX_PROMPTS {
+            break;
+        }
+        if !p.is_empty() && p.len() <= MAX_PROMPT_LEN && !out.iter().any(|o| o.to_lowercase() == p.to_lowercase()) {
             out.push(p.to_string());
         }
     }

@@ -106,6 +106,9 @@ where
     }
 }
 
+/// The largest upstream answer read: a detector's masks of a large frame fit many times over.
+pub const MAX_UPSTREAM_BODY: usize = 64 << 20;
+
 /// Sends one request and reads its body. A success gives the body's text; a
 /// transport error or a transient status (429, 5xx) gives the attempt to
 /// retry, any other status a failure whose message `error_message` takes
@@ -120,10 +123,25 @@ pub async fn send_for_text<T>(
         error: transport_error(service, timeout, e),
         retry_after: None,
     };
-    let response = request.send().await.map_err(transport)?;
+    let mut response = request.send().await.map_err(transport)?;
     let status = response.status();
     let retry_after = retry_after(response.headers());
-    let text = response.text().await.map_err(transport)?;
+    // Read in chunks against a limit: an upstream that streams without end (broken, or
+    // not the server it claims to be) must not grow the service's memory with it.
+    let mut body = Vec::new();
+    while let Some(chunk) = response.chunk().await.map_err(transport)? {
+        if body.len() + chunk.len() > MAX_UPSTREAM_BODY {
+            return Err(Attempt::Fail(BackendError::InvalidAnswer {
+                service: service.to_string(),
+                message: format!(
+                    "the answer is larger than {} MiB; it was not read",
+                    MAX_UPSTREAM_BODY >> 20
+                ),
+            }));
+        }
+        body.extend_from_slice(&chunk);
+    }
+    let text = String::from_utf8_lossy(&body).into_owned();
     if status.is_success() {
         return Ok(text);
     }

@@ -14,6 +14,7 @@ use super::detections::{self, SentImage};
 use super::retry::{self, Attempt, RetryPolicy};
 use super::{images, rle, BackendError, DetectionReport, Detector};
 use crate::pipeline::hazards::Detection;
+use crate::secret::Secret;
 
 /// Where a Roboflow Inference server listens by default.
 pub const DEFAULT_BASE_URL: &str = "http://127.0.0.1:9001";
@@ -48,7 +49,7 @@ impl RoboflowModel {
 pub struct RoboflowConfig {
     pub base_url: String,
     /// Sent as the `api_key` query parameter when set.
-    pub api_key: Option<String>,
+    pub api_key: Option<Secret>,
     pub model: RoboflowModel,
     /// Score threshold sent (`output_prob_thresh`, `box_threshold`, `text_threshold`) and applied here.
     pub threshold: f32,
@@ -92,7 +93,7 @@ impl RoboflowDetector {
                 BackendError::Unavailable(format!("the Roboflow URL {:?} is not a URL: {e}", config.base_url))
             })?;
         if let Some(key) = &config.api_key {
-            endpoint.query_pairs_mut().append_pair("api_key", key);
+            endpoint.query_pairs_mut().append_pair("api_key", key.expose());
         }
         Ok(Self {
             config,

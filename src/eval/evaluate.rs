@@ -142,8 +142,8 @@ async fn evaluate_batch(
         // A degraded method is named in the runner's warnings ("method X needs ...; ran Y instead").
         let ran = output.result.method;
         for w in &output.result.warnings {
-            if !warnings.contains(w) {
-                warnings.push(w.clone());
+            if !warnings.contains(&w.message) {
+                warnings.push(w.message.clone());
             }
         }
         if let Some(truth_label) = files.scene.pad_safe {

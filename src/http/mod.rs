@@ -31,6 +31,7 @@ use crate::pipeline::decode::DecodeLimits;
 use crate::runner::hub::EventHub;
 use crate::runner::pool::{Job, Pool, PoolConfig};
 use crate::runner::{CpuPool, Runner};
+use crate::secret::Secret;
 use crate::store::Store;
 
 /// What every handler shares.
@@ -135,7 +136,7 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         limits,
         body_read_timeout: args.body_read_timeout,
         decoding: tokio::sync::Semaphore::new(1),
-        keys: auth::ApiKeys::parse(args.api_keys.as_deref()),
+        keys: auth::ApiKeys::parse(args.api_keys.as_ref().map(Secret::expose)),
         metrics,
         shutdown: shutdown.clone(),
     }));

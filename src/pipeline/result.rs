@@ -72,5 +72,55 @@ pub struct RunResult {
     /// Wall time of each stage that ran, and `total`, in milliseconds.
     pub timings_ms: BTreeMap<String, f64>,
     /// Backends that failed or were absent, and what was used instead.
-    pub warnings: Vec<String>,
+    pub warnings: Vec<Warning>,
+}
+
+/// Something a run could not do as asked, and what it did instead.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Warning {
+    /// Stable: clients may branch on it.
+    pub code: WarningCode,
+    /// What happened, in words (may change between versions).
+    pub message: String,
+}
+
+impl std::fmt::Display for Warning {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.message)
+    }
+}
+
+impl Warning {
+    pub fn new(code: WarningCode, message: impl Into<String>) -> Self {
+        Self {
+            code,
+            message: message.into(),
+        }
+    }
+}
+
+/// The kinds of [`Warning`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum WarningCode {
+    /// The method asked for needs a backend that is not configured; another method ran.
+    MethodFallback,
+    /// No depth for the decision frame: geometric hazards were not looked for.
+    NoDepth,
+    /// The depth of one frame failed; that frame has none.
+    DepthFailed,
+    /// A detection pass failed; its hazards are missing.
+    DetectorFailed,
+    /// A detection pass gave only part of its answer (objects or masks skipped).
+    DetectorPartial,
+    /// The VLM's unsafe boxes (`vlm-boxes` method) failed.
+    VlmBoxesFailed,
+    /// Agent 1's pad assessment failed; the earlier hazard map and prompts were kept.
+    RefineFailed,
+    /// Some of agent 1's samples failed; the others decided.
+    VlmSamplesFailed,
+    /// Agent 2's ranking failed or was short; the heuristic order filled in.
+    RankingFallback,
+    /// The candidate radius from the pad box was out of bounds and was brought in.
+    RadiusBounded,
 }

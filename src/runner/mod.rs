@@ -1,5 +1,5 @@
-//! One run from start to end: the stages of METHOD.md in order, their
-//! events and timings, and the fallbacks when a backend is absent or fails;
+//! One run from start to end: a method resolved into a [`plan`], then the
+//! [`stages`] of METHOD.md in order, their events, timings and warnings;
 //! admission, the event fan-out and the dispatch of queued runs.
 
 pub mod admission;
@@ -8,8 +8,11 @@ pub mod events;
 mod execute;
 pub mod hub;
 pub mod offline;
+pub mod plan;
 pub mod pool;
+pub mod stages;
+mod state;
 
 pub use cpu::{CpuError, CpuPool};
 pub use events::{EventSink, NoEvents, Stage, StageState};
-pub use execute::{Artifact, RunError, RunOutput, Runner, ARTIFACT_NAMES};
+pub use execute::{Artifact, RunError, RunOutput, Runner, ARTIFACT_NAMES, FLAT_GROUND_PROMPT};

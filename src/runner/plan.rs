@@ -1,0 +1,135 @@
+//! A method resolved once into what its run does: which depth it needs,
+//! which hazard sources run, whether agent 1 refines and how zones are
+//! ranked. The stages follow the plan; none of them asks "which method?".
+
+use crate::backends::Backends;
+use crate::pipeline::options::{Method, RunOptions};
+use crate::pipeline::result::{Warning, WarningCode};
+
+/// Where the semantic hazards come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Semantic {
+    /// None: only geometry (and a client's hazard mask) count.
+    None,
+    /// The detector with the run's prompts and the pad prompt.
+    Detector,
+    /// The detector finds flat ground; everything else is unsafe.
+    FlatGround,
+    /// The VLM draws unsafe boxes itself.
+    VlmBoxes,
+}
+
+/// What one run does, stage by stage.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Plan {
+    /// The method that runs (the one asked for, or what the backends allow).
+    pub method: Method,
+    /// The frames whose depth is needed (agent 1 sees every frame's).
+    pub depth_frames: Vec<usize>,
+    /// Whether the gradient step looks for geometric hazards.
+    pub geometry: bool,
+    pub semantic: Semantic,
+    /// Rounds of agent 1 and refined detection; 0 without the agents.
+    pub refine_rounds: u32,
+    /// Whether agent 2 ranks the zones (else the heuristic order).
+    pub agent_ranking: bool,
+}
+
+impl Plan {
+    /// The best method the configured backends allow.
+    pub fn default_method(backends: &Backends) -> Method {
+        match (&backends.detector, &backends.vlm) {
+            (Some(_), Some(_)) => Method::Seesay,
+            (Some(_), None) => Method::DetectorGradient,
+            _ => Method::Gradient,
+        }
+    }
+
+    /// The plan of a run of `frame_count` frames with these options, and a warning when
+    /// the method asked for needs a backend that is not configured.
+    pub fn resolve(options: &RunOptions, backends: &Backends, frame_count: usize) -> (Plan, Option<Warning>) {
+        let asked = options.method.unwrap_or_else(|| Plan::default_method(backends));
+        let (method, fallback) = runnable(asked, backends);
+        let agents = method == Method::Seesay;
+        let geometry = matches!(method, Method::Gradient | Method::DetectorGradient | Method::Seesay);
+        let depth_frames = match (geometry || agents, agents) {
+            (false, _) => Vec::new(),
+            (true, true) => (0..frame_count).collect(),
+            (true, false) => vec![frame_count - 1],
+        };
+        let semantic = match method {
+            Method::Detector | Method::DetectorGradient | Method::Seesay => Semantic::Detector,
+            Method::FlatGround => Semantic::FlatGround,
+            Method::VlmBoxes => Semantic::VlmBoxes,
+            Method::Gradient => Semantic::None,
+        };
+        let plan = Plan {
+            method,
+            depth_frames,
+            geometry,
+            semantic,
+            refine_rounds: if agents { options.refine_rounds } else { 0 },
+            agent_ranking: agents,
+        };
+        (plan, fallback)
+    }
+}
+
+/// The method that can run for `asked` with these backends, and a warning when it fell back.
+fn runnable(asked: Method, backends: &Backends) -> (Method, Option<Warning>) {
+    let detector = backends.detector.is_some();
+    let vlm = backends.vlm.is_some();
+    let fallback = |to: Method, missing: &str| {
+        let message = format!("method {asked} needs {missing}, which is not configured; ran {to} instead");
+        (to, Some(Warning::new(WarningCode::MethodFallback, message)))
+    };
+    match asked {
+        Method::Seesay if !detector => fallback(Method::Gradient, "a detector"),
+        Method::Seesay if !vlm => fallback(Method::DetectorGradient, "a VLM"),
+        Method::Detector | Method::DetectorGradient | Method::FlatGround if !detector => {
+            fallback(Method::Gradient, "a detector")
+        }
+        Method::VlmBoxes if !vlm => fallback(Method::Gradient, "a VLM"),
+        _ => (asked, None),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn plan(method: Method, frames: usize) -> (Plan, Option<Warning>) {
+        let options = RunOptions {
+            method: Some(method),
+            ..RunOptions::default()
+        };
+        Plan::resolve(&options, &Backends::default(), frames)
+    }
+
+    #[test]
+    fn the_gradient_method_needs_the_decision_frames_depth_only() {
+        let (plan, fallback) = plan(Method::Gradient, 5);
+        assert_eq!(fallback, None);
+        assert_eq!(plan.depth_frames, vec![4]);
+        assert!(plan.geometry);
+        assert_eq!(
+            (plan.semantic, plan.refine_rounds, plan.agent_ranking),
+            (Semantic::None, 0, false)
+        );
+    }
+
+    #[test]
+    fn seesay_without_backends_runs_gradient_and_says_why() {
+        let (plan, fallback) = plan(Method::Seesay, 5);
+        assert_eq!(plan.method, Method::Gradient);
+        assert_eq!(plan.depth_frames, vec![4], "no agent sees the other frames");
+        let fallback = fallback.unwrap();
+        assert_eq!(fallback.code, WarningCode::MethodFallback);
+        assert!(fallback.message.contains("needs a detector"), "{}", fallback.message);
+    }
+
+    #[test]
+    fn without_backends_the_default_is_the_gradient_method() {
+        assert_eq!(Plan::default_method(&Backends::default()), Method::Gradient);
+    }
+}

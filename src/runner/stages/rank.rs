@@ -1,0 +1,117 @@
+//! Step 7: the zones, ranked by agent 2 by the user's preference when the
+//! plan says so, else in the heuristic order; the overlays agent 2 sees are
+//! drawn here, timed with the stage that needs them.
+
+use std::sync::Arc;
+
+use image::RgbImage;
+
+use crate::backends::{CandidateForRanking, RankingRequest};
+use crate::pipeline::candidates::Candidate;
+use crate::pipeline::decode::Batch;
+use crate::pipeline::options::RunOptions;
+use crate::pipeline::ranking::{self, RankedZone};
+use crate::pipeline::result::WarningCode;
+use crate::pipeline::{render, Mask};
+use crate::runner::state::RunState;
+use crate::runner::{RunError, Runner, Stage};
+
+/// The ranked zones and the overlays drawn for them.
+pub struct Ranked {
+    pub zones: Vec<RankedZone>,
+    /// The final safety overlay of the decision frame.
+    pub final_overlay: Arc<RgbImage>,
+    /// The final overlay with every feasible circle numbered.
+    pub candidates_overlay: Arc<RgbImage>,
+}
+
+/// Ranks `feasible` (agent 2 when `by_agent`, else the heuristic order).
+pub async fn rank(
+    runner: &Runner,
+    batch: &Arc<Batch>,
+    final_unsafe: &Arc<Mask>,
+    feasible: &[Candidate],
+    by_agent: bool,
+    options: &RunOptions,
+    run: &mut RunState<'_>,
+) -> Result<Ranked, RunError> {
+    let draw = {
+        let (decision, final_unsafe, feasible) =
+            (batch.decision_frame().clone(), final_unsafe.clone(), feasible.to_vec());
+        move || {
+            let final_overlay = render::safety_overlay(&decision, &final_unsafe);
+            let candidates_overlay = render::candidates_overlay(&final_overlay, &feasible);
+            (Arc::new(final_overlay), Arc::new(candidates_overlay))
+        }
+    };
+    let (ranked, warning) = run
+        .timed(Stage::Rank, async {
+            let (final_overlay, candidates_overlay) = runner.cpu(draw).await?;
+            let (zones, warning) = order(runner, batch, feasible, &candidates_overlay, by_agent, options).await;
+            let ranked = Ranked {
+                zones,
+                final_overlay,
+                candidates_overlay,
+            };
+            Ok::<_, RunError>((ranked, warning))
+        })
+        .await?;
+    if let Some(warning) = warning {
+        run.warn(WarningCode::RankingFallback, warning);
+    }
+    Ok(ranked)
+}
+
+/// Agent 2's order when it may rank and answers; the heuristic order fills in with a
+/// warning when it fails or gives fewer valid zones than asked.
+async fn order(
+    runner: &Runner,
+    batch: &Arc<Batch>,
+    feasible: &[Candidate],
+    candidates_overlay: &Arc<RgbImage>,
+    by_agent: bool,
+    options: &RunOptions,
+) -> (Vec<RankedZone>, Option<String>) {
+    let (width, height) = (batch.width(), batch.height());
+    let heuristic = || ranking::heuristic_zones(feasible, options.top_n, width, height);
+    let vlm = match &runner.backends.vlm {
+        Some(vlm) if by_agent && !feasible.is_empty() => vlm,
+        _ => return (heuristic(), None),
+    };
+    let request = RankingRequest {
+        frames: batch.frames.clone(),
+        candidates_overlay: candidates_overlay.clone(),
+        candidates: feasible
+            .iter()
+            .map(|c| CandidateForRanking {
+                index: c.index,
+                cx_norm: c.cx / width as f64,
+                cy_norm: c.cy / height as f64,
+                r_norm_w: c.r / width as f64,
+                r_norm_h: c.r / height as f64,
+                safe_ratio: c.safe_ratio,
+            })
+            .collect(),
+        preference: options.preference.clone(),
+        top_n: options.top_n,
+    };
+    match vlm.rank_zones(&request).await {
+        Ok(chosen) => {
+            let zones = ranking::merge_ranking(&chosen, feasible, options.top_n, width, height);
+            let from_vlm = zones.iter().filter(|z| z.source == ranking::ZoneSource::Vlm).count();
+            let warning = (from_vlm < zones.len()).then(|| {
+                format!(
+                    "the VLM ranked {from_vlm} valid zones of {}; the rest come from the heuristic order",
+                    zones.len()
+                )
+            });
+            (zones, warning)
+        }
+        Err(error) => (
+            heuristic(),
+            Some(format!(
+                "the VLM's ranking failed ({error}); zones are in the heuristic order"
+            )),
+        ),
+    }
+}

@@ -1,0 +1,136 @@
+//! Step 6: candidate circles on the final safety map, the feasible ones in
+//! the heuristic order, and the pad verdict where no VLM gave one.
+
+use std::sync::Arc;
+
+use crate::backends::PadAssessment;
+use crate::pipeline::candidates::{self, Candidate};
+use crate::pipeline::result::{PadSource, PadVerdict, WarningCode};
+use crate::pipeline::Mask;
+use crate::runner::state::RunState;
+use crate::runner::{RunError, Runner, Stage};
+
+/// The candidate radius and the first `top_k` feasible circles.
+pub struct Zones {
+    pub radius: f64,
+    pub feasible: Vec<Candidate>,
+}
+
+/// The feasible candidates of `final_unsafe`, at the radius of the pad box (else
+/// `radius_px`), brought into bounds with a warning when the box gives an absurd one.
+pub async fn feasible(
+    runner: &Runner,
+    final_unsafe: &Arc<Mask>,
+    pad_bbox: Option<[f64; 4]>,
+    radius_px: f64,
+    eta: f64,
+    top_k: usize,
+    run: &mut RunState<'_>,
+) -> Result<Zones, RunError> {
+    let (radius, unbounded) = candidates::candidate_radius(pad_bbox, radius_px);
+    if let Some(asked) = unbounded {
+        run.warn(
+            WarningCode::RadiusBounded,
+            format!(
+                "the pad box {pad_bbox:?} gives a candidate radius of {asked} px; used {radius} px, the nearest \
+                 of [{}, {}]",
+                candidates::MIN_RADIUS_PX,
+                candidates::MAX_RADIUS_PX
+            ),
+        );
+    }
+    let mask = final_unsafe.clone();
+    let feasible = run
+        .timed(
+            Stage::Zones,
+            runner.cpu(move || candidates::feasible_candidates(&mask, radius, eta, top_k)),
+        )
+        .await?;
+    Ok(Zones { radius, feasible })
+}
+
+/// The pad verdict: the VLM's when it answered; else geometry (the pad box is
+/// safe when at least `eta` of its pixels are safe); else unknown.
+pub fn pad_verdict(
+    pad_bbox: Option<[f64; 4]>,
+    assessment: Option<&(PadAssessment, f64)>,
+    final_unsafe: &Mask,
+    eta: f64,
+) -> PadVerdict {
+    if let Some((answer, agreement)) = assessment {
+        return PadVerdict {
+            safe: answer.landing_pad_safe,
+            source: PadSource::Vlm,
+            bbox: pad_bbox,
+            confidence: Some(*agreement),
+        };
+    }
+    match pad_bbox {
+        Some(bbox) => {
+            let safe = box_safe_ratio(final_unsafe, bbox).map(|ratio| ratio >= eta);
+            PadVerdict {
+                safe,
+                source: PadSource::Geometry,
+                bbox: Some(bbox),
+                confidence: None,
+            }
+        }
+        None => PadVerdict {
+            safe: None,
+            source: PadSource::Unknown,
+            bbox: None,
+            confidence: None,
+        },
+    }
+}
+
+/// Share of safe pixels inside `[x, y, w, h]` (pixel centres inside the box), if any.
+fn box_safe_ratio(unsafe_mask: &Mask, [x, y, w, h]: [f64; 4]) -> Option<f64> {
+    let x0 = x.ceil().max(0.0) as usize;
+    let y0 = y.ceil().max(0.0) as usize;
+    let x1 = ((x + w).floor() as usize).min(unsafe_mask.width.saturating_sub(1));
+    let y1 = ((y + h).floor() as usize).min(unsafe_mask.height.saturating_sub(1));
+    if x0 > x1 || y0 > y1 {
+        return None;
+    }
+    let mut unsafe_count = 0usize;
+    for row in y0..=y1 {
+        let start = row * unsafe_mask.width;
+        unsafe_count += unsafe_mask.data[start + x0..=start + x1]
+            .iter()
+            .map(|&v| v as usize)
+            .sum::<usize>();
+    }
+    let total = (x1 - x0 + 1) * (y1 - y0 + 1);
+    Some(1.0 - unsafe_count as f64 / total as f64)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_pad_box_with_hazards_inside_is_unsafe_by_geometry() {
+        let mut mask = Mask::empty(100, 100);
+        mask.fill_box(10.0, 10.0, 20.0, 20.0);
+        let verdict = pad_verdict(Some([5.0, 5.0, 20.0, 20.0]), None, &mask, 0.95);
+        assert_eq!(verdict.safe, Some(false));
+        assert_eq!(verdict.source, PadSource::Geometry);
+        let verdict = pad_verdict(Some([50.0, 50.0, 20.0, 20.0]), None, &mask, 0.95);
+        assert_eq!(verdict.safe, Some(true));
+    }
+
+    #[test]
+    fn without_a_pad_box_or_vlm_the_pad_is_unknown() {
+        let verdict = pad_verdict(None, None, &Mask::empty(10, 10), 0.95);
+        assert_eq!((verdict.safe, verdict.source), (None, PadSource::Unknown));
+    }
+
+    #[test]
+    fn box_safe_ratio_counts_pixel_centres_inside_the_box() {
+        let mut mask = Mask::empty(10, 10);
+        mask.set(2, 2, true);
+        // Pixels 0..=3 × 0..=3: 16 pixels, one unsafe.
+        assert_eq!(box_safe_ratio(&mask, [0.0, 0.0, 3.0, 3.0]), Some(15.0 / 16.0));
+    }
+}
