@@ -138,7 +138,7 @@ async fn a_shrunk_image_gets_its_boxes_and_masks_scaled_back() {
     assert_eq!((image.width(), image.height()), (50, 40));
     assert_eq!(found[0].bbox, [4.0, 6.0, 12.0, 18.0]);
     let mask = found[0].mask.as_ref().unwrap();
-    assert_eq!((mask.width, mask.height), (100, 80));
+    assert_eq!((mask.width(), mask.height()), (100, 80));
     let mut expected = Mask::empty(100, 80);
     expected.fill_box(4.0, 6.0, 12.0, 18.0);
     assert_eq!(mask, &expected);

@@ -68,21 +68,21 @@ pub fn frame_box(bbox: [f64; 4], scale_x: f64, scale_y: f64, width: u32, height:
 
 /// `mask` resized (nearest neighbour, pixel centres) to `width × height`.
 pub fn resize_mask(mask: &Mask, width: usize, height: usize) -> Mask {
-    if (mask.width, mask.height) == (width, height) {
+    if (mask.width(), mask.height()) == (width, height) {
         return mask.clone();
     }
     let mut out = Mask::empty(width, height);
-    if mask.width == 0 || mask.height == 0 {
+    if mask.width() == 0 || mask.height() == 0 {
         return out;
     }
     let source_x: Vec<usize> = (0..width)
-        .map(|x| (((x as f64 + 0.5) * mask.width as f64 / width as f64) as usize).min(mask.width - 1))
+        .map(|x| (((x as f64 + 0.5) * mask.width() as f64 / width as f64) as usize).min(mask.width() - 1))
         .collect();
     for y in 0..height {
-        let sy = (((y as f64 + 0.5) * mask.height as f64 / height as f64) as usize).min(mask.height - 1);
-        let row = &mask.data[sy * mask.width..(sy + 1) * mask.width];
+        let sy = (((y as f64 + 0.5) * mask.height() as f64 / height as f64) as usize).min(mask.height() - 1);
+        let row = &mask.data()[sy * mask.width()..(sy + 1) * mask.width()];
         for (x, &sx) in source_x.iter().enumerate() {
-            out.data[y * width + x] = row[sx];
+            out.data_mut()[y * width + x] = row[sx];
         }
     }
     out
@@ -91,9 +91,9 @@ pub fn resize_mask(mask: &Mask, width: usize, height: usize) -> Mask {
 /// The bounding box `[xmin, ymin, xmax, ymax]` of the set pixels (pixel edges), if any.
 pub fn mask_box(mask: &Mask) -> Option<[f64; 4]> {
     let (mut x0, mut y0, mut x1, mut y1) = (usize::MAX, usize::MAX, 0, 0);
-    for y in 0..mask.height {
-        for x in 0..mask.width {
-            if mask.data[y * mask.width + x] != 0 {
+    for y in 0..mask.height() {
+        for x in 0..mask.width() {
+            if mask.data()[y * mask.width() + x] != 0 {
                 x0 = x0.min(x);
                 y0 = y0.min(y);
                 x1 = x1.max(x + 1);

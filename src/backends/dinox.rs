@@ -454,7 +454,7 @@ mod tests {
         assert_eq!(d.label, "person");
         assert_eq!(d.bbox, [0.0, 0.0, 10.0, 10.0]);
         let m = d.mask.as_ref().unwrap();
-        assert_eq!((m.width, m.height, m.count()), (20, 20, 100));
+        assert_eq!((m.width(), m.height(), m.count()), (20, 20, 100));
     }
 
     #[test]

@@ -82,7 +82,7 @@ pub fn mask_from_counts(height: u64, width: u64, counts: &[i64]) -> Result<Mask,
             for p in position..position + run {
                 // Column-major position back to the row-major mask.
                 let (x, y) = (p / h, p % h);
-                mask.data[y * w + x] = 1;
+                mask.data_mut()[y * w + x] = 1;
             }
         }
         position += run;
@@ -127,13 +127,13 @@ pub fn decode_counts_string(text: &str) -> Result<Vec<i64>, RleError> {
 
 /// Run lengths of a mask, column-major, starting with the 0-run.
 pub fn encode_counts(mask: &Mask) -> Vec<u64> {
-    let (w, h) = (mask.width, mask.height);
+    let (w, h) = (mask.width(), mask.height());
     let mut counts = Vec::new();
     let mut current = 0u8;
     let mut run = 0u64;
     for x in 0..w {
         for y in 0..h {
-            let v = mask.data[y * w + x];
+            let v = mask.data()[y * w + x];
             if v != current {
                 counts.push(run);
                 run = 0;
@@ -173,7 +173,7 @@ pub fn encode_counts_string(counts: &[u64]) -> String {
 /// The COCO RLE object of a mask, counts as a compressed string.
 pub fn encode(mask: &Mask) -> Value {
     json!({
-        "size": [mask.height, mask.width],
+        "size": [mask.height(), mask.width()],
         "counts": encode_counts_string(&encode_counts(mask)),
     })
 }

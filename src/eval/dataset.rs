@@ -340,6 +340,6 @@ mod tests {
     #[test]
     fn masks_are_set_from_gray_128() {
         let img = image::GrayImage::from_raw(3, 1, vec![0, 127, 128]).unwrap();
-        assert_eq!(mask_of(&DynamicImage::ImageLuma8(img)).data, vec![0, 0, 1]);
+        assert_eq!(mask_of(&DynamicImage::ImageLuma8(img)).data(), vec![0, 0, 1]);
     }
 }

@@ -174,13 +174,13 @@ async fn evaluate_batch(
         let name = batch_name.clone();
         let predicted: Mask = output.safety_map;
         let (safety, predicted_ratios) = blocking(move || -> anyhow::Result<(SafetyMapMetrics, Vec<f64>)> {
-            if (predicted.width, predicted.height) != (truth.width, truth.height) {
+            if (predicted.width(), predicted.height()) != (truth.width(), truth.height()) {
                 anyhow::bail!(
                     "batch {name}: the safety map is {}x{}, the ground truth {}x{}",
-                    predicted.width,
-                    predicted.height,
-                    truth.width,
-                    truth.height
+                    predicted.width(),
+                    predicted.height(),
+                    truth.width(),
+                    truth.height()
                 );
             }
             let ratios: Vec<f64> = score_lattice(&predicted, zone_radius)

@@ -38,11 +38,11 @@ impl Confusion {
     /// Counts pixels; both masks must have one size (1 = unsafe).
     pub fn of_masks(predicted_unsafe: &Mask, true_unsafe: &Mask) -> Confusion {
         debug_assert_eq!(
-            (predicted_unsafe.width, predicted_unsafe.height),
-            (true_unsafe.width, true_unsafe.height)
+            (predicted_unsafe.width(), predicted_unsafe.height()),
+            (true_unsafe.width(), true_unsafe.height())
         );
         let mut c = Confusion::default();
-        for (&p, &t) in predicted_unsafe.data.iter().zip(&true_unsafe.data) {
+        for (&p, &t) in predicted_unsafe.data().iter().zip(true_unsafe.data()) {
             match (p != 0, t != 0) {
                 (true, true) => c.tp += 1,
                 (true, false) => c.fp += 1,

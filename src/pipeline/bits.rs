@@ -115,13 +115,13 @@ impl BitMask {
     }
 
     pub fn from_mask(mask: &Mask) -> Self {
-        let mut bits = Self::empty(mask.width, mask.height);
+        let mut bits = Self::empty(mask.width(), mask.height());
         if bits.stride == 0 {
             return bits;
         }
         for (src, dst) in mask
-            .data
-            .chunks_exact(mask.width)
+            .data()
+            .chunks_exact(mask.width())
             .zip(bits.words.chunks_exact_mut(bits.stride))
         {
             Self::pack_row(src, dst);
@@ -138,7 +138,7 @@ impl BitMask {
         for (src, dst) in self
             .words
             .chunks_exact(self.stride)
-            .zip(mask.data.chunks_exact_mut(self.width))
+            .zip(mask.data_mut().chunks_exact_mut(self.width))
         {
             Self::unpack_row(src, dst, invert);
         }

@@ -35,9 +35,9 @@ impl Plane {
 /// `flat_mask`); masks are stored as PNG with 255 = set.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Mask {
-    pub width: usize,
-    pub height: usize,
-    pub data: Vec<u8>,
+    width: usize,
+    height: usize,
+    data: Vec<u8>,
 }
 
 impl Mask {
@@ -59,10 +59,32 @@ impl Mask {
         }
     }
 
-    /// Wraps row-major 0/1 data; `data.len()` must be `width * height`.
-    pub fn from_vec(width: usize, height: usize, data: Vec<u8>) -> Self {
+    /// Wraps row-major data, any nonzero byte set; `data.len()` must be `width * height`.
+    pub fn from_vec(width: usize, height: usize, mut data: Vec<u8>) -> Self {
         assert_eq!(data.len(), width * height, "mask data does not match its size");
+        for v in &mut data {
+            *v = (*v != 0) as u8;
+        }
         Self { width, height, data }
+    }
+
+    pub fn width(&self) -> usize {
+        self.width
+    }
+
+    pub fn height(&self) -> usize {
+        self.height
+    }
+
+    /// The row-major bytes, each 0 or 1.
+    pub fn data(&self) -> &[u8] {
+        &self.data
+    }
+
+    /// For producers in this crate that write rows at a time: each byte must be 0 or 1.
+    /// (Readers that count or invert still treat any nonzero byte as set.)
+    pub(crate) fn data_mut(&mut self) -> &mut [u8] {
+        &mut self.data
     }
 
     pub fn get(&self, x: usize, y: usize) -> bool {
@@ -75,7 +97,7 @@ impl Mask {
 
     /// Number of set pixels.
     pub fn count(&self) -> usize {
-        self.data.iter().map(|&v| v as usize).sum()
+        self.data.iter().map(|&v| (v != 0) as usize).sum()
     }
 
     /// Fraction of set pixels (0 for an empty image).
@@ -92,7 +114,7 @@ impl Mask {
         Self {
             width: self.width,
             height: self.height,
-            data: self.data.iter().map(|&v| 1 - v).collect(),
+            data: self.data.iter().map(|&v| (v == 0) as u8).collect(),
         }
     }
 
@@ -103,7 +125,12 @@ impl Mask {
             (other.width, other.height),
             "mask sizes differ"
         );
-        let data = self.data.iter().zip(&other.data).map(|(&a, &b)| a | b).collect();
+        let data = self
+            .data
+            .iter()
+            .zip(&other.data)
+            .map(|(&a, &b)| ((a | b) != 0) as u8)
+            .collect();
         Mask {
             width: self.width,
             height: self.height,
@@ -129,6 +156,15 @@ impl Mask {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_producer_writing_255_still_makes_a_0_1_mask() {
+        let mask = Mask::from_vec(2, 2, vec![255, 0, 7, 1]);
+        assert_eq!(mask.data(), &[1, 0, 1, 1]);
+        assert_eq!(mask.count(), 3);
+        assert_eq!(mask.inverted().data(), &[0, 1, 0, 0]);
+        assert_eq!(mask.or(&Mask::empty(2, 2)).count(), 3);
+    }
 
     #[test]
     fn fill_box_takes_corners_in_either_order_and_clips() {

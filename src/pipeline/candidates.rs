@@ -112,7 +112,7 @@ pub fn disk_row_span(cx: f64, dy2: f64, r2: f64, width: usize) -> (usize, usize)
 
 /// `(area, unsafe pixels)` of the disk of centre `(cx, cy)` and radius `r`, clipped to the mask.
 fn disk_counts(unsafe_mask: &Mask, cx: f64, cy: f64, r: f64) -> (usize, usize) {
-    let (w, h) = (unsafe_mask.width, unsafe_mask.height);
+    let (w, h) = (unsafe_mask.width(), unsafe_mask.height());
     if w == 0 || h == 0 {
         return (0, 0);
     }
@@ -127,7 +127,7 @@ fn disk_counts(unsafe_mask: &Mask, cx: f64, cy: f64, r: f64) -> (usize, usize) {
             area += x1 - x0;
             // Masks hold 0/1, so the span's sum is its unsafe count; summing
             // bytes in u32 lanes lets the compiler vectorise it.
-            let row = &unsafe_mask.data[y * w + x0..y * w + x1];
+            let row = &unsafe_mask.data()[y * w + x0..y * w + x1];
             unsafe_px += row.iter().map(|&v| (v != 0) as u32).sum::<u32>() as usize;
         }
     }
@@ -141,7 +141,7 @@ pub fn score_lattice(unsafe_mask: &Mask, r: f64) -> Vec<Candidate> {
 
 /// [`score_lattice`] one circle at a time.
 fn scored_lattice(unsafe_mask: &Mask, r: f64) -> impl Iterator<Item = Candidate> + '_ {
-    lattice(unsafe_mask.width, unsafe_mask.height, r)
+    lattice(unsafe_mask.width(), unsafe_mask.height(), r)
         .enumerate()
         .map(move |(index, (cx, cy))| {
             let (area_px, unsafe_px) = disk_counts(unsafe_mask, cx, cy, r);
@@ -188,7 +188,7 @@ pub fn feasible_in_order(scored: &[Candidate], eta: f64, top_k: usize, width: us
 /// [`score_lattice`] without holding the whole lattice (a small radius on a
 /// large frame has millions of circles; this holds `top_k` of them).
 pub fn feasible_candidates(unsafe_mask: &Mask, r: f64, eta: f64, top_k: usize) -> Vec<Candidate> {
-    let (width, height) = (unsafe_mask.width, unsafe_mask.height);
+    let (width, height) = (unsafe_mask.width(), unsafe_mask.height());
     best_feasible(scored_lattice(unsafe_mask, r), eta, top_k, width, height)
 }
 
@@ -222,8 +222,8 @@ mod tests {
 
     fn reference_counts(mask: &Mask, cx: f64, cy: f64, r: f64) -> (usize, usize) {
         let (mut area, mut unsafe_px) = (0, 0);
-        for y in 0..mask.height {
-            for x in 0..mask.width {
+        for y in 0..mask.height() {
+            for x in 0..mask.width() {
                 let (dx, dy) = (x as f64 - cx, y as f64 - cy);
                 if dx * dx + dy * dy <= r * r {
                     area += 1;

@@ -266,10 +266,10 @@ pub fn decode_batch(input: &EncodedBatch, limits: DecodeLimits) -> Result<Batch,
             }
             Decoded::Mask(mask) => {
                 let size = (frames[0].width() as usize, frames[0].height() as usize);
-                if (mask.width, mask.height) != size {
+                if (mask.width(), mask.height()) != size {
                     return Err(size_mismatch(
                         what,
-                        (mask.width, mask.height),
+                        (mask.width(), mask.height()),
                         format!("the decision frame (frame {count})"),
                         size,
                     ));
@@ -474,7 +474,7 @@ mod tests {
             limits(),
         )
         .unwrap();
-        assert_eq!(m.data, vec![0, 0, 1, 1]);
+        assert_eq!(m.data(), vec![0, 0, 1, 1]);
     }
 
     fn batch(frames: Vec<Bytes>, depth: Vec<Bytes>, hazard_mask: Option<Bytes>) -> EncodedBatch {

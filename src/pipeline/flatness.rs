@@ -209,7 +209,7 @@ fn threshold_row(magnitudes: &[f32], tau_g: f32, out: &mut [u8]) {
 pub fn sub_threshold_mask(smoothed: &Plane, depth_levels: f32, tau_g: f32) -> Mask {
     let magnitudes = gradient_magnitude(smoothed, depth_levels);
     let mut out = Mask::empty(smoothed.width, smoothed.height);
-    threshold_row(&magnitudes.data, tau_g, &mut out.data);
+    threshold_row(&magnitudes.data, tau_g, out.data_mut());
     out
 }
 
@@ -404,14 +404,14 @@ fn stream_flat_rows_portable(depth: &Plane, params: &GradientParams, mut emit: &
 
 /// The flat mask of a sub-threshold mask by the clipped window rule.
 pub fn flat_by_window(sub_threshold: &Mask, window: usize, gamma: f32) -> Mask {
-    let (w, h) = (sub_threshold.width, sub_threshold.height);
+    let (w, h) = (sub_threshold.width(), sub_threshold.height());
     let mut out = Mask::empty(w, h);
     if w == 0 || h == 0 {
         return out;
     }
     let mut rule = WindowRule::new(w, h, window, gamma);
-    for row in sub_threshold.data.chunks_exact(w) {
-        rule.push(row, |y, flat| out.data[y * w..(y + 1) * w].copy_from_slice(flat));
+    for row in sub_threshold.data().chunks_exact(w) {
+        rule.push(row, |y, flat| out.data_mut()[y * w..(y + 1) * w].copy_from_slice(flat));
     }
     out
 }
@@ -529,7 +529,7 @@ mod tests {
     }
 
     fn reference_window(sub: &Mask, window: usize, gamma: f32) -> Mask {
-        let (w, h) = (sub.width, sub.height);
+        let (w, h) = (sub.width(), sub.height());
         let half = (window / 2) as isize;
         let mut out = Mask::empty(w, h);
         for y in 0..h as isize {
@@ -551,7 +551,7 @@ mod tests {
 
     /// Erosion (`all`) or dilation (`any`) over the in-image pixels of the window.
     fn reference_morph(mask: &Mask, k: usize, erosion: bool) -> Mask {
-        let (w, h) = (mask.width, mask.height);
+        let (w, h) = (mask.width(), mask.height());
         let half = (k / 2) as isize;
         let mut out = Mask::empty(w, h);
         for y in 0..h as isize {
@@ -576,11 +576,11 @@ mod tests {
     }
 
     fn reference_components(mask: &Mask, min_area: usize) -> Mask {
-        let (w, h) = (mask.width, mask.height);
+        let (w, h) = (mask.width(), mask.height());
         let mut out = mask.clone();
         let mut seen = vec![false; w * h];
         for start in 0..w * h {
-            if mask.data[start] == 0 || seen[start] {
+            if mask.data()[start] == 0 || seen[start] {
                 continue;
             }
             let mut stack = vec![start];
@@ -594,7 +594,7 @@ mod tests {
                         let (nx, ny) = (x + dx, y + dy);
                         if (0..w as isize).contains(&nx) && (0..h as isize).contains(&ny) {
                             let q = ny as usize * w + nx as usize;
-                            if mask.data[q] != 0 && !seen[q] {
+                            if mask.data()[q] != 0 && !seen[q] {
                                 seen[q] = true;
                                 stack.push(q);
                             }
@@ -604,7 +604,7 @@ mod tests {
             }
             if members.len() < min_area {
                 for p in members {
-                    out.data[p] = 0;
+                    out.data_mut()[p] = 0;
                 }
             }
         }
@@ -764,12 +764,12 @@ mod tests {
         // A ramp of slope s levels a pixel has gradient s everywhere.
         let ramp = |slope: f32| Plane::from_vec(6, 3, (0..18).map(|i| (i % 6) as f32 * slope / 255.0).collect());
         let below = sub_threshold_mask(&ramp(0.99), 255.0, 1.0);
-        assert!(below.data.iter().all(|&v| v == 1));
+        assert!(below.data().iter().all(|&v| v == 1));
         let above = sub_threshold_mask(&ramp(1.01), 255.0, 1.0);
-        assert!(above.data.iter().all(|&v| v == 0));
+        assert!(above.data().iter().all(|&v| v == 0));
         // Exactly τ_g is not below it.
         let exact = Plane::from_vec(3, 1, vec![0.0, 1.0, 2.0]);
-        assert_eq!(sub_threshold_mask(&exact, 1.0, 1.0).data, vec![0, 0, 0]);
+        assert_eq!(sub_threshold_mask(&exact, 1.0, 1.0).data(), vec![0, 0, 0]);
     }
 
     #[test]
@@ -781,7 +781,11 @@ mod tests {
             assert_eq!(gradient_magnitude(&plane, 255.0), reference, "{w}x{h}");
             for tau in [0.5f32, 1.0, 3.0] {
                 let expected: Vec<u8> = reference.data.iter().map(|&g| (g < tau) as u8).collect();
-                assert_eq!(sub_threshold_mask(&plane, 255.0, tau).data, expected, "{w}x{h} τ={tau}");
+                assert_eq!(
+                    sub_threshold_mask(&plane, 255.0, tau).data(),
+                    expected,
+                    "{w}x{h} τ={tau}"
+                );
             }
         }
     }
@@ -808,7 +812,7 @@ mod tests {
         // 5×5 window inside, 10 of 25 sub-threshold: exactly 0.4.
         let mut sub = Mask::empty(5, 5);
         for i in 0..10 {
-            sub.data[i] = 1;
+            sub.data_mut()[i] = 1;
         }
         let flat = flat_by_window(&sub, 5, 0.4);
         assert!(flat.get(2, 2));

@@ -28,8 +28,8 @@ pub fn detector_mask(detections: &[Detection], width: usize, height: usize) -> M
     let mut merged = Mask::empty(width, height);
     for detection in detections {
         match &detection.mask {
-            Some(mask) if mask.width == width && mask.height == height => {
-                for (m, &v) in merged.data.iter_mut().zip(&mask.data) {
+            Some(mask) if mask.width() == width && mask.height() == height => {
+                for (m, &v) in merged.data_mut().iter_mut().zip(mask.data()) {
                     *m |= (v != 0) as u8;
                 }
             }
@@ -44,10 +44,11 @@ fn fill_box(mask: &mut Mask, [x0, y0, x1, y1]: [f64; 4]) {
         return;
     }
     let clip = |v: f64, max: usize| v.round().clamp(0.0, max as f64) as usize;
-    let (xa, xb) = (clip(x0.min(x1), mask.width), clip(x0.max(x1), mask.width));
-    let (ya, yb) = (clip(y0.min(y1), mask.height), clip(y0.max(y1), mask.height));
+    let (xa, xb) = (clip(x0.min(x1), mask.width()), clip(x0.max(x1), mask.width()));
+    let (ya, yb) = (clip(y0.min(y1), mask.height()), clip(y0.max(y1), mask.height()));
     for y in ya..yb {
-        mask.data[y * mask.width + xa..y * mask.width + xb].fill(1);
+        let w = mask.width();
+        mask.data_mut()[y * w + xa..y * w + xb].fill(1);
     }
 }
 
@@ -68,7 +69,7 @@ mod tests {
     #[test]
     fn a_box_without_mask_fills_its_pixels() {
         let m = detector_mask(&[boxed([1.0, 1.0, 3.0, 2.0])], 4, 3);
-        assert_eq!(m.data, vec![0, 0, 0, 0, 0, 1, 1, 0, 0, 0, 0, 0]);
+        assert_eq!(m.data(), vec![0, 0, 0, 0, 0, 1, 1, 0, 0, 0, 0, 0]);
     }
 
     #[test]
@@ -82,7 +83,7 @@ mod tests {
                 ..boxed([0.0, 0.0, 0.0, 0.0])
             })
             .collect();
-        assert_eq!(detector_mask(&dets, 2, 2).data, vec![1, 0, 0, 1]);
+        assert_eq!(detector_mask(&dets, 2, 2).data(), vec![1, 0, 0, 1]);
     }
 
     #[test]
@@ -91,7 +92,7 @@ mod tests {
             mask: Some(Mask::full(5, 5)),
             ..boxed([0.0, 0.0, 1.0, 1.0])
         };
-        assert_eq!(detector_mask(&[det], 2, 2).data, vec![1, 0, 0, 0]);
+        assert_eq!(detector_mask(&[det], 2, 2).data(), vec![1, 0, 0, 0]);
     }
 
     #[test]
@@ -117,7 +118,7 @@ mod tests {
             let before = detector_mask(&dets, 16, 12);
             dets.push(boxed([extra.0, extra.1, extra.2, extra.3]));
             let after = detector_mask(&dets, 16, 12);
-            prop_assert!(before.data.iter().zip(&after.data).all(|(&b, &a)| a >= b));
+            prop_assert!(before.data().iter().zip(after.data()).all(|(&b, &a)| a >= b));
         }
     }
 }

@@ -29,8 +29,8 @@ const RANK_COLOURS: [[u8; 3]; 6] = [
 
 /// A mask as an 8-bit picture: 255 where set, 0 elsewhere.
 pub fn mask_image(mask: &Mask) -> GrayImage {
-    let data = mask.data.iter().map(|&v| if v != 0 { 255 } else { 0 }).collect();
-    GrayImage::from_raw(mask.width as u32, mask.height as u32, data).expect("one byte per mask pixel")
+    let data = mask.data().iter().map(|&v| if v != 0 { 255 } else { 0 }).collect();
+    GrayImage::from_raw(mask.width() as u32, mask.height() as u32, data).expect("one byte per mask pixel")
 }
 
 /// The frame with safe pixels tinted green and unsafe ones red, translucent.
@@ -39,12 +39,12 @@ pub fn mask_image(mask: &Mask) -> GrayImage {
 pub fn safety_overlay(frame: &RgbImage, unsafe_mask: &Mask) -> RgbImage {
     let mut out = frame.clone();
     let (w, h) = (frame.width() as usize, frame.height() as usize);
-    if (unsafe_mask.width, unsafe_mask.height) != (w, h) {
+    if (unsafe_mask.width(), unsafe_mask.height()) != (w, h) {
         return out;
     }
     let keep = 256 - TINT_WEIGHT;
     let blend = |c: u8, t: u8| ((c as u16 * keep + t as u16 * TINT_WEIGHT) >> 8) as u8;
-    for (px, &m) in out.as_mut().chunks_exact_mut(3).zip(&unsafe_mask.data) {
+    for (px, &m) in out.as_mut().chunks_exact_mut(3).zip(unsafe_mask.data()) {
         let tint = if m != 0 { UNSAFE_COLOUR } else { SAFE_COLOUR };
         px[0] = blend(px[0], tint[0]);
         px[1] = blend(px[1], tint[1]);

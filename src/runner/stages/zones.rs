@@ -88,15 +88,15 @@ pub fn pad_verdict(
 fn box_safe_ratio(unsafe_mask: &Mask, [x, y, w, h]: [f64; 4]) -> Option<f64> {
     let x0 = x.ceil().max(0.0) as usize;
     let y0 = y.ceil().max(0.0) as usize;
-    let x1 = ((x + w).floor() as usize).min(unsafe_mask.width.saturating_sub(1));
-    let y1 = ((y + h).floor() as usize).min(unsafe_mask.height.saturating_sub(1));
+    let x1 = ((x + w).floor() as usize).min(unsafe_mask.width().saturating_sub(1));
+    let y1 = ((y + h).floor() as usize).min(unsafe_mask.height().saturating_sub(1));
     if x0 > x1 || y0 > y1 {
         return None;
     }
     let mut unsafe_count = 0usize;
     for row in y0..=y1 {
-        let start = row * unsafe_mask.width;
-        unsafe_count += unsafe_mask.data[start + x0..=start + x1]
+        let start = row * unsafe_mask.width();
+        unsafe_count += unsafe_mask.data()[start + x0..=start + x1]
             .iter()
             .map(|&v| v as usize)
             .sum::<usize>();
