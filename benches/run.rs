@@ -2,16 +2,14 @@
 //! decoding of frames and 16-bit depth maps, every stage of the `gradient`
 //! method, and the pictures encoded as PNG: `cargo bench --bench run`.
 
-use std::sync::Arc;
-use std::time::Instant;
-
 use bytes::Bytes;
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use image::{ImageBuffer, Luma, Rgb, RgbImage};
 use seesay::backends::Backends;
-use seesay::pipeline::decode::{decode_batch, DecodeLimits, EncodedBatch};
+use seesay::pipeline::decode::{DecodeLimits, EncodedBatch};
 use seesay::pipeline::options::RunOptions;
 use seesay::pipeline::render::encode_png;
+use seesay::runner::stages::decode::decode;
 use seesay::runner::{CpuPool, NoEvents, Runner};
 
 /// Five frames of a yard with a raised deck and a ball, and their 16-bit depth maps.
@@ -51,11 +49,9 @@ fn whole_run(c: &mut Criterion) {
         group.bench_with_input(BenchmarkId::from_parameter(format!("{w}x{h}")), &input, |b, input| {
             b.iter(|| {
                 rt.block_on(async {
-                    let started = Instant::now();
-                    let decoded = decode_batch(input, DecodeLimits::default()).unwrap();
-                    let decode_ms = started.elapsed().as_secs_f64() * 1000.0;
+                    let decoded = decode(input, DecodeLimits::default()).unwrap();
                     runner
-                        .execute(Arc::new(decoded), decode_ms, &options, &NoEvents)
+                        .execute(decoded.batch, decoded.decode_ms, &options, &NoEvents)
                         .await
                         .unwrap()
                         .result

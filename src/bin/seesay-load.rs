@@ -16,7 +16,7 @@ use bytes::Bytes;
 use clap::Parser;
 use image::{DynamicImage, ImageBuffer, Luma, Rgb, RgbImage};
 use seesay::backends::Backends;
-use seesay::pipeline::decode::{decode_batch, DecodeLimits, EncodedBatch};
+use seesay::pipeline::decode::{DecodeLimits, EncodedBatch};
 use seesay::pipeline::options::RunOptions;
 use seesay::runner::{CpuPool, NoEvents, Runner};
 
@@ -160,14 +160,8 @@ async fn in_process(batch: &EncodedBatch, workers: usize, duration: Duration) ->
     let options: RunOptions = RunOptions::from_json(r#"{"method": "gradient"}"#)?;
     let once = |runner: Arc<Runner>, batch: EncodedBatch, options: RunOptions| async move {
         let started = Instant::now();
-        let decoded = runner
-            .cpu
-            .run(move || decode_batch(&batch, DecodeLimits::default()))
-            .await
-            .map_err(anyhow::Error::msg)??;
-        let decode_ms = started.elapsed().as_secs_f64() * 1000.0;
         runner
-            .execute(Arc::new(decoded), decode_ms, &options, &NoEvents)
+            .run_encoded(batch, DecodeLimits::default(), &options, &NoEvents)
             .await?;
         anyhow::Ok(started.elapsed().as_secs_f64() * 1000.0)
     };

@@ -2,16 +2,15 @@
 //! configured, and what came out, in words.
 
 use std::path::PathBuf;
-use std::sync::Arc;
-use std::time::Instant;
 
 use anyhow::Context;
 
 use super::dataset;
 use super::synth;
 use crate::config::DemoArgs;
-use crate::pipeline::decode::{decode_batch, DecodeLimits};
+use crate::pipeline::decode::DecodeLimits;
 use crate::pipeline::options::RunOptions;
+use crate::runner::stages::decode::decode;
 use crate::runner::{CpuPool, NoEvents, Runner};
 
 /// The demo's frame size: small enough to run in a second, large enough for r = 100 circles.
@@ -39,9 +38,7 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     println!("batch written to {}", batch_dir.display());
 
     let files = dataset::check_batch("batch", &batch_dir)?;
-    let started = Instant::now();
-    let batch = decode_batch(&files.encoded()?, DecodeLimits::default()).context("the demo batch cannot be decoded")?;
-    let decode_ms = started.elapsed().as_secs_f64() * 1000.0;
+    let decoded = decode(&files.encoded()?, DecodeLimits::default()).context("the demo batch cannot be decoded")?;
     let backends = crate::backends::build(&args.backends).context("cannot set up the backends")?;
     let runner = Runner::new(backends, CpuPool::per_core(), args.backends.pad_prompt.clone());
     let options = RunOptions {
@@ -49,7 +46,7 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         ..RunOptions::default()
     };
     let output = runner
-        .execute(Arc::new(batch), decode_ms, &options, &NoEvents)
+        .execute(decoded.batch, decoded.decode_ms, &options, &NoEvents)
         .await
         .map_err(|e| anyhow::anyhow!("the demo run failed: {e}"))?;
     let result = &output.result;

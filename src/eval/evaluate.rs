@@ -31,10 +31,11 @@ use super::metrics::{safe_labels, SafetyMapMetrics, ZoneMetrics, ETAS};
 use super::plot::{self, CurveKind, Panel};
 use super::report::{self, FrameEval, MethodOutcome, ReportContext};
 use crate::pipeline::candidates::score_lattice;
-use crate::pipeline::decode::{decode_batch, DecodeLimits};
+use crate::pipeline::decode::DecodeLimits;
 use crate::pipeline::options::{Method, RunOptions};
 use crate::pipeline::Mask;
 use crate::runner::offline::load_options;
+use crate::runner::stages::decode::{decode, Decoded};
 use crate::runner::{NoEvents, Runner};
 
 /// Whether a method's output can change between runs of one batch.
@@ -97,17 +98,14 @@ async fn evaluate_batch(
     let loaded = {
         let files = files.clone();
         blocking(move || -> anyhow::Result<_> {
-            let started = Instant::now();
             let encoded = files.encoded()?;
-            let batch = decode_batch(&encoded, DecodeLimits::default())
+            let decoded = decode(&encoded, DecodeLimits::default())
                 .with_context(|| format!("batch {}: cannot be decoded", files.name))?;
-            let decode_ms = started.elapsed().as_secs_f64() * 1000.0;
-            Ok((batch, decode_ms, files.ground_truth()?))
+            Ok((decoded, files.ground_truth()?))
         })
         .await??
     };
-    let (batch, decode_ms, truth) = loaded;
-    let batch = Arc::new(batch);
+    let (Decoded { batch, decode_ms }, truth) = loaded;
     let mut options = plan.options.clone();
     options.method = Some(method);
     options.pad_bbox = files.scene.pad_bbox.or(options.pad_bbox);

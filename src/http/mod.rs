@@ -1,5 +1,6 @@
 //! The REST and WebSocket API of API.md: a thin layer over the runner and the store.
 
+mod app;
 mod auth;
 mod error;
 mod events;
@@ -23,15 +24,15 @@ use tokio::sync::watch;
 use tower_http::cors::CorsLayer;
 use tower_http::trace::TraceLayer;
 
+pub use app::App;
 pub use error::{ApiError, Problem};
 pub use openapi::ApiDoc;
 
 use crate::config::ServeArgs;
 use crate::pipeline::decode::DecodeLimits;
 use crate::runner::hub::EventHub;
-use crate::runner::pool::{Job, Pool, PoolConfig};
-use crate::runner::{CpuPool, Runner};
-use crate::secret::Secret;
+use crate::runner::pool::Pool;
+use crate::runner::Runner;
 use crate::store::Store;
 
 /// What every handler shares.
@@ -71,96 +72,15 @@ impl Shared {
     }
 }
 
-/// `seesay serve`: runs the service until SIGTERM or Ctrl-C.
+/// `seesay serve`: runs the service on `--bind` until SIGTERM or Ctrl-C.
 pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
-    let metrics = prometheus()?;
-    let store = Store::open(&args.data_dir)
-        .await
-        .with_context(|| format!("opening the data folder {}", args.data_dir.display()))?;
-    let backends = crate::backends::build(&args.backends).context("setting up the backends")?;
-    let cpu = match args.workers {
-        Some(workers) => CpuPool::new(workers),
-        None => CpuPool::per_core(),
-    };
-    let workers = cpu.workers();
-    let runner = Arc::new(Runner::new(backends, cpu, args.backends.pad_prompt.clone()));
-    let limits = DecodeLimits {
-        max_pixels: args.max_frame_pixels,
-    };
-    let (stop, shutdown) = watch::channel(false);
-    let recovery = store.recover().await.context("recovering runs from the database")?;
-    for id in &recovery.failed {
-        tracing::warn!(run_id = %id, "failed: interrupted too often");
-    }
-    if recovery.orphans_removed > 0 {
-        tracing::info!(
-            folders = recovery.orphans_removed,
-            "removed the batches of runs the last service stopped before storing"
-        );
-    }
-    // Runs wait for upstreams without holding a CPU worker, so more runs than workers
-    // may be under way; the queue capacity bounds them all.
-    let run_slots = (workers * 4).max(4).min(args.queue_capacity.max(1));
-    let (pool, dispatcher) = Pool::start(
-        runner.clone(),
-        Arc::new(store.clone()),
-        PoolConfig {
-            queue_capacity: args.queue_capacity,
-            run_slots,
-            limits,
-            shutdown_grace: args.shutdown_grace,
-        },
-        shutdown.clone(),
-    );
-    if !recovery.queued.is_empty() {
-        tracing::info!(runs = recovery.queued.len(), "queued again after restart");
-    }
-    for (id, options) in recovery.queued {
-        let permit = pool.admission().reserve_recovered();
-        pool.enqueue(
-            permit,
-            Job {
-                id,
-                options,
-                decoded: None,
-            },
-        );
-    }
-    if let Some(age) = args.retention {
-        tokio::spawn(retention(store.clone(), age, shutdown.clone()));
-    }
-    let state = AppState(Arc::new(Shared {
-        store,
-        pool,
-        runner,
-        limits,
-        body_read_timeout: args.body_read_timeout,
-        decoding: tokio::sync::Semaphore::new(1),
-        keys: auth::ApiKeys::parse(args.api_keys.as_ref().map(Secret::expose)),
-        metrics,
-        shutdown: shutdown.clone(),
-    }));
-    let app = router(state.clone(), args.max_body, args.cors_origins.as_deref())?;
+    let app = App::build(&args).await?;
     let listener = tokio::net::TcpListener::bind(args.bind)
         .await
         .with_context(|| format!("binding {}", args.bind))?;
-    let address = listener.local_addr()?;
     // Tests and scripts read this line to find the port of `--bind 127.0.0.1:0`.
-    println!("listening on {address}");
-    tracing::info!(%address, workers, run_slots, queue_capacity = args.queue_capacity,
-        api_keys = state.keys.count(), "seesay is serving");
-    let signal = async move {
-        shutdown_signal().await;
-        tracing::info!("shutting down: no new requests; running runs may finish");
-        let _ = stop.send(true);
-    };
-    listen::serve(listener, app, args.header_read_timeout, args.shutdown_grace, signal).await;
-    // The dispatcher lets running runs finish within the grace and queues the rest again.
-    match tokio::time::timeout(args.shutdown_grace + Duration::from_secs(5), dispatcher).await {
-        Ok(_) => tracing::info!("stopped"),
-        Err(_) => tracing::warn!("stopped before every run was put back; they are re-run at the next start"),
-    }
-    Ok(())
+    println!("listening on {}", listener.local_addr()?);
+    app.serve(listener, shutdown_signal()).await
 }
 
 /// The OpenAPI document, as pretty JSON.

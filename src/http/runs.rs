@@ -17,10 +17,11 @@ use uuid::Uuid;
 
 use super::{ApiError, AppState, Problem};
 use crate::domain::RunStatus;
-use crate::pipeline::decode::{check_counts, decode_batch, Batch, EncodedBatch};
+use crate::pipeline::decode::{check_counts, Batch, EncodedBatch};
 use crate::pipeline::options::RunOptions;
 use crate::runner::admission::Permit;
 use crate::runner::pool::Job;
+use crate::runner::stages::decode::{decode, Decoded};
 use crate::store::{artifact_name, FrameInfo, NewRun, Run, RunFilter, ARTIFACT_NAMES};
 
 /// The longest `?wait=`, in seconds.
@@ -200,7 +201,7 @@ async fn admit(
                 Job {
                     id,
                     options,
-                    decoded: Some((Arc::new(decoded), decode_ms)),
+                    decoded: Some((decoded, decode_ms)),
                 },
             );
             Ok(run)
@@ -223,7 +224,7 @@ async fn store_decoded(
     id: Uuid,
     batch: &EncodedBatch,
     options: &RunOptions,
-) -> Result<(Run, Batch, f64), ApiError> {
+) -> Result<(Run, Arc<Batch>, f64), ApiError> {
     let written = Instant::now();
     let writing = async {
         let outcome = state.store.write_inputs(id, batch).await;
@@ -233,28 +234,22 @@ async fn store_decoded(
     let (encoded, limits) = (batch.clone(), state.limits);
     let decoding = async {
         let _turn = state.decoding.acquire().await;
-        tokio::task::spawn_blocking(move || {
-            let started = Instant::now();
-            let decoded = decode_batch(&encoded, limits);
-            (decoded, started.elapsed().as_secs_f64() * 1000.0)
-        })
-        .await
+        tokio::task::spawn_blocking(move || decode(&encoded, limits)).await
     };
     let ((stored, write_ms), decoded) = tokio::join!(writing, decoding);
     // The client's mistakes first: a bad batch is a 400 even on a full disk.
-    let (decoded, decode_ms) = decoded.map_err(|e| ApiError::Internal(format!("decoding stopped: {e}")))?;
-    let decoded: Batch = decoded?;
-    options.validate_for_frame(decoded.width(), decoded.height())?;
+    let Decoded { batch, decode_ms } = decoded.map_err(|e| ApiError::Internal(format!("decoding stopped: {e}")))??;
+    options.validate_for_frame(batch.width(), batch.height())?;
     stored?;
     let frames = FrameInfo {
-        count: decoded.frames.len() as u32,
-        width: decoded.width() as u32,
-        height: decoded.height() as u32,
+        count: batch.frames.len() as u32,
+        width: batch.width() as u32,
+        height: batch.height() as u32,
     };
     let run = state.store.insert_run(NewRun { id, options, frames }).await?;
     tracing::info!(run_id = %id, frames = frames.count, width = frames.width, height = frames.height,
         decode_ms, write_ms, "run accepted");
-    Ok((run, decoded, decode_ms))
+    Ok((run, batch, decode_ms))
 }
 
 async fn wait_for(state: &AppState, run: Run, wait: Duration) -> Result<Run, ApiError> {

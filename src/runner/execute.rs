@@ -6,13 +6,14 @@ use std::time::Instant;
 use thiserror::Error;
 
 use super::plan::Plan;
+use super::stages::decode::{self, Decoded};
 use super::stages::pictures::Pictures;
 use super::stages::refine::RefineInput;
 use super::stages::{self, depth, geometry, rank, refine, semantic, zones};
 use super::state::RunState;
 use super::{CpuError, CpuPool, EventSink, Stage};
 use crate::backends::Backends;
-use crate::pipeline::decode::Batch;
+use crate::pipeline::decode::{Batch, DecodeLimits, EncodedBatch};
 use crate::pipeline::options::{Method, RunOptions};
 use crate::pipeline::result::{ArtifactRef, Prompts, RunResult};
 use crate::pipeline::{Mask, PipelineError};
@@ -90,6 +91,23 @@ impl Runner {
         R: Send + 'static,
     {
         Ok(self.cpu.run(work).await?)
+    }
+
+    /// Decodes `encoded` on a CPU worker.
+    pub async fn decode(&self, encoded: EncodedBatch, limits: DecodeLimits) -> Result<Decoded, RunError> {
+        Ok(self.cpu(move || decode::decode(&encoded, limits)).await??)
+    }
+
+    /// Decodes `encoded`, then runs it: what a batch from outside goes through.
+    pub async fn run_encoded(
+        &self,
+        encoded: EncodedBatch,
+        limits: DecodeLimits,
+        options: &RunOptions,
+        events: &dyn EventSink,
+    ) -> Result<RunOutput, RunError> {
+        let decoded = self.decode(encoded, limits).await?;
+        self.execute(decoded.batch, decoded.decode_ms, options, events).await
     }
 
     /// Runs one decoded batch through every stage its plan names.

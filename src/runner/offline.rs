@@ -1,15 +1,13 @@
 //! `seesay run`: one batch from files to a folder.
 
 use std::path::Path;
-use std::sync::Arc;
-use std::time::Instant;
 
 use anyhow::Context;
 use bytes::Bytes;
 
 use super::{CpuPool, NoEvents, Runner};
 use crate::config::RunArgs;
-use crate::pipeline::decode::{decode_batch, DecodeLimits, EncodedBatch};
+use crate::pipeline::decode::{DecodeLimits, EncodedBatch};
 use crate::pipeline::options::RunOptions;
 
 /// Runs one batch offline and writes `result.json` and the pictures.
@@ -34,14 +32,7 @@ pub async fn run_command(args: RunArgs) -> anyhow::Result<()> {
         args.backends.pad_prompt.clone(),
     );
 
-    let started = Instant::now();
-    let batch = runner
-        .cpu
-        .run(move || decode_batch(&input, limits))
-        .await
-        .map_err(anyhow::Error::msg)??;
-    let decode_ms = started.elapsed().as_secs_f64() * 1000.0;
-    let output = runner.execute(Arc::new(batch), decode_ms, &options, &NoEvents).await?;
+    let output = runner.run_encoded(input, limits, &options, &NoEvents).await?;
 
     std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
     for artifact in &output.artifacts {

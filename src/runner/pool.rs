@@ -22,7 +22,7 @@ use super::admission::{Admission, Permit};
 use super::hub::EventHub;
 use super::{EventSink, RunError, RunOutput, Runner, Stage, StageState};
 use crate::domain::{RunEvent, RunFailure, RunStatus, SentEvent};
-use crate::pipeline::decode::{decode_batch, Batch, DecodeLimits, EncodedBatch};
+use crate::pipeline::decode::{Batch, DecodeLimits, EncodedBatch};
 use crate::pipeline::options::RunOptions;
 
 /// What a run task came to.
@@ -323,17 +323,11 @@ async fn decode_stored(context: &Context, id: Uuid) -> Result<(Arc<Batch>, f64),
         .load_batch(id)
         .await
         .map_err(|e| RunFailure::new("storage", e.to_string()))?;
-    let limits = context.limits;
-    let decoded = context
-        .runner
-        .cpu
-        .run(move || {
-            let started = Instant::now();
-            decode_batch(&encoded, limits).map(|batch| (Arc::new(batch), started.elapsed().as_secs_f64() * 1000.0))
-        })
-        .await
-        .map_err(|e| RunFailure::new("internal", e.to_string()))?;
-    decoded.map_err(|e| RunFailure::new("invalid_batch", e.to_string()))
+    match context.runner.decode(encoded, context.limits).await {
+        Ok(decoded) => Ok((decoded.batch, decoded.decode_ms)),
+        Err(RunError::Invalid(error)) => Err(RunFailure::new("invalid_batch", error.to_string())),
+        Err(error) => Err(RunFailure::new("internal", error.to_string())),
+    }
 }
 
 async fn finish(context: &Context, id: Uuid, outcome: RunOutcome) {

@@ -3,6 +3,7 @@
 //! its output; its warnings go into the state. CPU work goes to the runner's
 //! CPU pool, never onto the async threads.
 
+pub mod decode;
 pub mod depth;
 pub mod geometry;
 pub mod pictures;

@@ -1,0 +1,147 @@
+//! The composition root: one [`App`] built from the configuration (store,
+//! backends, runner, queue, recovery, routes), served on a listener it is
+//! given until a shutdown future it is given resolves. `seesay serve` binds
+//! `--bind` and waits for a signal; a test binds `127.0.0.1:0` and says when.
+
+use std::future::Future;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::Context as _;
+use axum::Router;
+use tokio::net::TcpListener;
+use tokio::sync::watch;
+use tokio::task::JoinHandle;
+
+use super::{auth, listen, prometheus, retention, router, AppState, Shared};
+use crate::config::ServeArgs;
+use crate::pipeline::decode::DecodeLimits;
+use crate::runner::pool::{Job, Pool, PoolConfig};
+use crate::runner::{CpuPool, Runner};
+use crate::secret::Secret;
+use crate::store::Store;
+
+/// The service, ready to serve.
+pub struct App {
+    router: Router,
+    stop: watch::Sender<bool>,
+    dispatcher: JoinHandle<()>,
+    header_read_timeout: Duration,
+    shutdown_grace: Duration,
+}
+
+impl App {
+    /// Opens the store, sets up the backends, recovers the runs a previous service left
+    /// and starts the run pool. Nothing listens yet.
+    pub async fn build(args: &ServeArgs) -> anyhow::Result<App> {
+        let metrics = prometheus()?;
+        let store = Store::open(&args.data_dir)
+            .await
+            .with_context(|| format!("opening the data folder {}", args.data_dir.display()))?;
+        let backends = crate::backends::build(&args.backends).context("setting up the backends")?;
+        let cpu = match args.workers {
+            Some(workers) => CpuPool::new(workers),
+            None => CpuPool::per_core(),
+        };
+        let workers = cpu.workers();
+        let runner = Arc::new(Runner::new(backends, cpu, args.backends.pad_prompt.clone()));
+        let limits = DecodeLimits {
+            max_pixels: args.max_frame_pixels,
+        };
+        let (stop, shutdown) = watch::channel(false);
+        let recovery = store.recover().await.context("recovering runs from the database")?;
+        for id in &recovery.failed {
+            tracing::warn!(run_id = %id, "failed: interrupted too often");
+        }
+        if recovery.orphans_removed > 0 {
+            tracing::info!(
+                folders = recovery.orphans_removed,
+                "removed the batches of runs the last service stopped before storing"
+            );
+        }
+        // Runs wait for upstreams without holding a CPU worker, so more runs than workers
+        // may be under way; the queue capacity bounds them all.
+        let run_slots = (workers * 4).max(4).min(args.queue_capacity.max(1));
+        let (pool, dispatcher) = Pool::start(
+            runner.clone(),
+            Arc::new(store.clone()),
+            PoolConfig {
+                queue_capacity: args.queue_capacity,
+                run_slots,
+                limits,
+                shutdown_grace: args.shutdown_grace,
+            },
+            shutdown.clone(),
+        );
+        if !recovery.queued.is_empty() {
+            tracing::info!(runs = recovery.queued.len(), "queued again after restart");
+        }
+        for (id, options) in recovery.queued {
+            let permit = pool.admission().reserve_recovered();
+            pool.enqueue(
+                permit,
+                Job {
+                    id,
+                    options,
+                    decoded: None,
+                },
+            );
+        }
+        if let Some(age) = args.retention {
+            tokio::spawn(retention(store.clone(), age, shutdown.clone()));
+        }
+        let state = AppState(Arc::new(Shared {
+            store,
+            pool,
+            runner,
+            limits,
+            body_read_timeout: args.body_read_timeout,
+            decoding: tokio::sync::Semaphore::new(1),
+            keys: auth::ApiKeys::parse(args.api_keys.as_ref().map(Secret::expose)),
+            metrics,
+            shutdown,
+        }));
+        let router = router(state.clone(), args.max_body, args.cors_origins.as_deref())?;
+        tracing::info!(
+            workers,
+            run_slots,
+            queue_capacity = args.queue_capacity,
+            api_keys = state.keys.count(),
+            "seesay is set up"
+        );
+        Ok(App {
+            router,
+            stop,
+            dispatcher,
+            header_read_timeout: args.header_read_timeout,
+            shutdown_grace: args.shutdown_grace,
+        })
+    }
+
+    /// Serves on `listener` until `shutdown` resolves; then takes no new requests, lets
+    /// running runs finish within `--shutdown-grace` and leaves the rest queued.
+    pub async fn serve(self, listener: TcpListener, shutdown: impl Future<Output = ()>) -> anyhow::Result<()> {
+        let address = listener.local_addr()?;
+        tracing::info!(%address, "seesay is serving");
+        let stop = self.stop;
+        let signal = async move {
+            shutdown.await;
+            tracing::info!("shutting down: no new requests; running runs may finish");
+            let _ = stop.send(true);
+        };
+        listen::serve(
+            listener,
+            self.router,
+            self.header_read_timeout,
+            self.shutdown_grace,
+            signal,
+        )
+        .await;
+        // The dispatcher lets running runs finish within the grace and queues the rest again.
+        match tokio::time::timeout(self.shutdown_grace + Duration::from_secs(5), self.dispatcher).await {
+            Ok(_) => tracing::info!("stopped"),
+            Err(_) => tracing::warn!("stopped before every run was put back; they are re-run at the next start"),
+        }
+        Ok(())
+    }
+}
