@@ -83,7 +83,8 @@ pub enum RunStatus {
     Succeeded,
     /// Finished with an error.
     Failed,
-    /// Canceled by the client.
+    /// Canceled by the client. Never stored: a canceled run is deleted; seen in events
+    /// (the `canceled` error) and accepted as a filter.
     Canceled,
 }
 

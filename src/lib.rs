@@ -5,7 +5,7 @@
 //! - [`pipeline`]: pure maths on image buffers (METHOD.md, steps 1-7 without models).
 //! - [`backends`]: the models behind small traits (ONNX depth, detectors, VLM).
 //! - [`runner`]: one run from start to end, its events, and the worker pool.
-//! - [`store`]: SQLite and the stored pictures.
+//! - [`store`]: the runs' records in SQLite, their images and pictures behind a blob interface.
 //! - [`http`]: the REST and WebSocket API.
 //! - [`eval`]: metrics, the dataset evaluator and the synthetic scene generator.
 //!

@@ -76,7 +76,7 @@ async fn history(
     let next = events.last().map(|e| e.seq).unwrap_or(0) + 1;
     let last = match run.status {
         RunStatus::Succeeded => Some(RunEvent::Result {
-            run: serde_json::to_value(&run).map_err(|e| ApiError::Internal(e.to_string()))?,
+            run: super::run_view::json(run).map_err(|e| ApiError::Internal(e.to_string()))?,
         }),
         RunStatus::Failed => {
             let error = run
@@ -87,6 +87,7 @@ async fn history(
                 message: error.message,
             })
         }
+        // Not read back from the store, which deletes a canceled run; answered as its event all the same.
         RunStatus::Canceled => Some(RunEvent::canceled()),
         RunStatus::Queued | RunStatus::Running => None,
     };

@@ -5,6 +5,7 @@ mod error;
 mod events;
 mod listen;
 mod openapi;
+mod run_view;
 mod runs;
 mod service;
 
@@ -102,7 +103,8 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let run_slots = (workers * 4).max(4).min(args.queue_capacity.max(1));
     let (pool, dispatcher) = Pool::start(
         runner.clone(),
-        Arc::new(store.clone()),
+        // The store as the pool's journal, with the API's view of a run for the `result` event.
+        Arc::new(store.journal(Arc::new(run_view::json))),
         PoolConfig {
             queue_capacity: args.queue_capacity,
             run_slots,

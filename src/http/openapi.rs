@@ -3,9 +3,8 @@
 use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::{Modify, OpenApi};
 
-use super::{error, events, runs, service};
+use super::{error, events, run_view, runs, service};
 use crate::pipeline;
-use crate::store;
 use crate::{domain, runner};
 
 /// The API of `seesay serve` (API.md in machine-readable form).
@@ -29,8 +28,8 @@ use crate::{domain, runner};
         service::metrics,
     ),
     components(schemas(
-        store::Run,
-        store::FrameInfo,
+        run_view::Run,
+        run_view::FrameInfo,
         runs::RunList,
         runs::CreateRunJson,
         runs::CreateRunMultipart,

@@ -15,13 +15,14 @@ use serde::{Deserialize, Serialize};
 use utoipa::{IntoParams, ToSchema};
 use uuid::Uuid;
 
+use super::run_view::Run;
 use super::{ApiError, AppState, Problem};
 use crate::domain::RunStatus;
 use crate::pipeline::decode::{check_counts, decode_batch, Batch, EncodedBatch};
 use crate::pipeline::options::RunOptions;
 use crate::runner::admission::Permit;
 use crate::runner::pool::Job;
-use crate::store::{artifact_name, FrameInfo, NewRun, Run, RunFilter, ARTIFACT_NAMES};
+use crate::store::{artifact_name, FrameInfo, NewRun, RunFilter, ARTIFACT_NAMES};
 
 /// The longest `?wait=`, in seconds.
 pub const MAX_WAIT_S: u64 = 120;
@@ -251,7 +252,7 @@ async fn store_decoded(
         width: decoded.width() as u32,
         height: decoded.height() as u32,
     };
-    let run = state.store.insert_run(NewRun { id, options, frames }).await?;
+    let run = Run::from(state.store.insert_run(NewRun { id, options, frames }).await?);
     tracing::info!(run_id = %id, frames = frames.count, width = frames.width, height = frames.height,
         decode_ms, write_ms, "run accepted");
     Ok((run, decoded, decode_ms))
@@ -270,9 +271,10 @@ async fn wait_for(state: &AppState, run: Run, wait: Duration) -> Result<Run, Api
 
 /// The run as stored, with live progress while it is active.
 async fn current(state: &AppState, id: Uuid) -> Result<Option<Run>, ApiError> {
-    let Some(mut run) = state.store.get_run(id).await? else {
+    let Some(record) = state.store.get_run(id).await? else {
         return Ok(None);
     };
+    let mut run = Run::from(record);
     if !run.status.is_final() {
         if let Some(progress) = state.hub().progress(id) {
             run.progress = progress;
@@ -414,7 +416,7 @@ pub async fn list_runs(
 ) -> Result<Json<RunList>, ApiError> {
     let filter = parse_list_query(&query?.0)?;
     let page = state.store.list_runs(&filter).await?;
-    let mut runs = page.runs;
+    let mut runs: Vec<Run> = page.runs.into_iter().map(Run::from).collect();
     for run in runs.iter_mut().filter(|r| !r.status.is_final()) {
         if let Some(progress) = state.hub().progress(run.id) {
             run.progress = progress;

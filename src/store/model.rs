@@ -1,0 +1,162 @@
+//! What the store keeps, whatever keeps it: a run's record, what goes in and
+//! comes out of the store, and its errors. Plain types; the SQL is in
+//! [`super::sqlite`], the bytes behind [`super::blobs`].
+
+use uuid::Uuid;
+
+use crate::domain::{RunFailure, RunStatus};
+use crate::pipeline::options::RunOptions;
+use crate::pipeline::result::RunResult;
+use crate::runner::pool::JournalError;
+
+pub use crate::runner::ARTIFACT_NAMES;
+
+/// The fixed artifact name equal to `name`, if any.
+pub fn artifact_name(name: &str) -> Option<&'static str> {
+    ARTIFACT_NAMES.iter().copied().find(|n| *n == name)
+}
+
+/// Where a run's picture is served. Part of the record: a stored result names its
+/// pictures by these URLs (they are in the rows already written).
+pub fn artifact_url(id: Uuid, name: &str) -> String {
+    format!("/v1/runs/{id}/artifacts/{name}")
+}
+
+/// Why the store could not do what was asked.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("database: {0}")]
+    Database(#[from] sqlx::Error),
+    #[error("database migration: {0}")]
+    Migrate(#[from] sqlx::migrate::MigrateError),
+    #[error("file system: {0}")]
+    Io(#[from] std::io::Error),
+    #[error("stored data is damaged: {0}")]
+    Corrupt(String),
+    /// A value that could not be written as JSON: a bug, not a passing fault.
+    #[error("JSON: {0}")]
+    Json(#[from] serde_json::Error),
+}
+
+impl StoreError {
+    /// True when the data folder cannot take writes (disk full, read-only, I/O failing):
+    /// the service is unavailable for new runs, not broken, and recovers with the storage.
+    pub fn is_storage_unavailable(&self) -> bool {
+        // ENOSPC, EROFS, EDQUOT, EIO.
+        let os_error = |e: &std::io::Error| matches!(e.raw_os_error(), Some(28 | 30 | 122 | 5));
+        match self {
+            StoreError::Io(e) => os_error(e),
+            StoreError::Database(sqlx::Error::Io(e)) => os_error(e),
+            StoreError::Database(sqlx::Error::Database(e)) => {
+                // SQLite's primary result codes are the low byte of the extended ones:
+                // IOERR 10, FULL 13, READONLY 8, CANTOPEN 14.
+                let code = e.code().and_then(|c| c.parse::<i32>().ok()).unwrap_or(0);
+                matches!(code & 0xff, 8 | 10 | 13 | 14)
+            }
+            _ => false,
+        }
+    }
+
+    /// True when trying again later may succeed: storage unavailable, or the database
+    /// busy or its pool timed out.
+    pub fn is_transient(&self) -> bool {
+        let busy = match self {
+            StoreError::Database(sqlx::Error::PoolTimedOut) => true,
+            StoreError::Database(sqlx::Error::Database(e)) => {
+                // SQLITE_BUSY 5, SQLITE_LOCKED 6.
+                let code = e.code().and_then(|c| c.parse::<i32>().ok()).unwrap_or(0);
+                matches!(code & 0xff, 5 | 6)
+            }
+            _ => false,
+        };
+        busy || self.is_storage_unavailable()
+    }
+}
+
+impl From<StoreError> for JournalError {
+    fn from(error: StoreError) -> Self {
+        if error.is_transient() {
+            JournalError::Unavailable(error.to_string())
+        } else {
+            JournalError::Permanent(error.to_string())
+        }
+    }
+}
+
+/// The size of a run's frames.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FrameInfo {
+    pub count: u32,
+    pub width: u32,
+    pub height: u32,
+}
+
+/// A run as stored. How the API shows it is `http`'s business (its `Run`).
+#[derive(Debug)]
+pub struct RunRecord {
+    pub id: Uuid,
+    /// Never [`RunStatus::Canceled`]: a canceled run is deleted, not stored.
+    pub status: RunStatus,
+    /// Milliseconds since the Unix epoch.
+    pub created_at_ms: i64,
+    pub started_at_ms: Option<i64>,
+    pub finished_at_ms: Option<i64>,
+    /// The effective options (method filled in); their labels are the run's.
+    pub options: RunOptions,
+    pub frames: FrameInfo,
+    /// How many times a worker started the run (restarts re-run interrupted runs).
+    pub attempts: u32,
+    /// Once the run succeeded.
+    pub result: Option<RunResult>,
+    /// Once the run failed.
+    pub error: Option<RunFailure>,
+}
+
+/// A run about to be stored, its batch already written by [`super::Store::write_inputs`].
+pub struct NewRun<'a> {
+    pub id: Uuid,
+    /// Effective options (method filled in).
+    pub options: &'a RunOptions,
+    pub frames: FrameInfo,
+}
+
+/// Which runs to list.
+#[derive(Debug, Clone, Default)]
+pub struct RunFilter {
+    pub status: Option<RunStatus>,
+    /// Every pair must match.
+    pub labels: Vec<(String, String)>,
+    /// Only runs older than this position (from a cursor).
+    pub before: Option<i64>,
+    pub limit: u32,
+}
+
+/// One page of runs, newest first.
+pub struct RunPage {
+    pub runs: Vec<RunRecord>,
+    /// The position to continue from, when there are more.
+    pub next: Option<i64>,
+}
+
+/// What was found at start.
+#[derive(Debug, Default)]
+pub struct Recovery {
+    /// Runs to queue again, oldest first, with their effective options.
+    pub queued: Vec<(Uuid, RunOptions)>,
+    /// Runs failed because they were interrupted too often.
+    pub failed: Vec<Uuid>,
+    /// Folders of batches whose run was never stored, removed.
+    pub orphans_removed: usize,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_the_fixed_artifact_names_are_accepted() {
+        assert_eq!(artifact_name("overlay"), Some("overlay"));
+        assert_eq!(artifact_name("../seesay.db"), None);
+        assert_eq!(artifact_name("overlay.png"), None);
+    }
+}

@@ -1,0 +1,530 @@
+//! The rows: runs, their labels and their events in SQLite through sqlx.
+//! Nothing here touches the bytes of a batch or a picture ([`super::blobs`]).
+
+use std::collections::HashSet;
+use std::path::Path;
+use std::str::FromStr;
+use std::time::Duration;
+
+use bytes::Bytes;
+use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
+use sqlx::{QueryBuilder, Sqlite, SqlitePool};
+use uuid::Uuid;
+
+use super::model::{FrameInfo, NewRun, Recovery, RunFilter, RunPage, RunRecord, StoreError};
+use crate::domain::{RunFailure, RunStatus, SentEvent, MAX_ATTEMPTS};
+use crate::pipeline::options::RunOptions;
+use crate::pipeline::result::RunResult;
+
+/// The database of runs.
+#[derive(Clone)]
+pub struct Database {
+    pool: SqlitePool,
+}
+
+/// How a run ended, as its row records it.
+pub enum Ending<'a> {
+    /// With this result (its artifacts named) and these stored pictures.
+    Succeeded {
+        result: &'a RunResult,
+        pictures: &'a [&'static str],
+    },
+    /// With this failure.
+    Failed(&'a RunFailure),
+}
+
+/// A row of `runs`, as [`run_columns`] selects it.
+#[derive(sqlx::FromRow)]
+struct RunRow {
+    seq: i64,
+    id: String,
+    status: String,
+    created_at_ms: i64,
+    started_at_ms: Option<i64>,
+    finished_at_ms: Option<i64>,
+    attempts: i64,
+    options: String,
+    frame_count: i64,
+    width: i64,
+    height: i64,
+    result: Option<String>,
+    error_code: Option<String>,
+    error_message: Option<String>,
+}
+
+/// The columns of a [`RunRow`] (a macro: sqlx takes only literal SQL).
+macro_rules! run_columns {
+    () => {
+        "seq, id, status, created_at_ms, started_at_ms, finished_at_ms, attempts, options, \
+         frame_count, width, height, result, error_code, error_message"
+    };
+}
+const SELECT_RUN: &str = concat!("SELECT ", run_columns!(), " FROM runs WHERE id = ?");
+
+impl RunRow {
+    fn into_record(self) -> Result<RunRecord, StoreError> {
+        let id = self.id;
+        let uuid = Uuid::from_str(&id).map_err(|e| StoreError::Corrupt(format!("run id {id:?}: {e}")))?;
+        let status = stored_status(&self.status)
+            .ok_or_else(|| StoreError::Corrupt(format!("run {id} has status {:?}", self.status)))?;
+        let options: RunOptions = serde_json::from_str(&self.options)
+            .map_err(|e| StoreError::Corrupt(format!("options of run {id}: {e}")))?;
+        let result = self
+            .result
+            .map(|text| serde_json::from_str::<RunResult>(&text))
+            .transpose()
+            .map_err(|e| StoreError::Corrupt(format!("result of run {id}: {e}")))?;
+        let error = self.error_code.map(|code| RunFailure {
+            code,
+            message: self.error_message.unwrap_or_default(),
+        });
+        Ok(RunRecord {
+            id: uuid,
+            status,
+            created_at_ms: self.created_at_ms,
+            started_at_ms: self.started_at_ms,
+            finished_at_ms: self.finished_at_ms,
+            options,
+            frames: FrameInfo {
+                count: self.frame_count as u32,
+                width: self.width as u32,
+                height: self.height as u32,
+            },
+            attempts: self.attempts as u32,
+            result,
+            error,
+        })
+    }
+}
+
+/// The status a row holds. The table admits `canceled` (migration 0001), but the store
+/// never writes it: a canceled run is deleted, so a row that says so is damaged.
+fn stored_status(name: &str) -> Option<RunStatus> {
+    RunStatus::parse(name).filter(|status| *status != RunStatus::Canceled)
+}
+
+impl Database {
+    /// Opens (creating if needed) the database file at `path` and applies the migrations.
+    pub async fn open(path: &Path) -> Result<Database, StoreError> {
+        let options = SqliteConnectOptions::new()
+            .filename(path)
+            .create_if_missing(true)
+            .journal_mode(SqliteJournalMode::Wal)
+            .synchronous(SqliteSynchronous::Full)
+            // Rows are small now that the images are files: 4 KiB pages, not the 64 KiB
+            // that suited BLOBs, so a status update writes 4 KiB to the WAL, not 64.
+            // (A data folder made with 64 KiB pages keeps them; both work.)
+            .page_size(4096)
+            .busy_timeout(Duration::from_secs(10))
+            .foreign_keys(true);
+        let pool = SqlitePoolOptions::new()
+            .max_connections(4)
+            .connect_with(options)
+            .await?;
+        sqlx::migrate!().run(&pool).await?;
+        Ok(Database { pool })
+    }
+
+    /// The pool, for tests that write rows no code path writes any more.
+    #[cfg(test)]
+    pub fn pool(&self) -> &SqlitePool {
+        &self.pool
+    }
+
+    /// Checks the database answers.
+    pub async fn ping(&self) -> Result<(), StoreError> {
+        sqlx::query("SELECT 1").execute(&self.pool).await?;
+        Ok(())
+    }
+
+    /// The runs whose batch an older data folder holds in `run_inputs`.
+    pub async fn runs_with_inputs_inside(&self) -> Result<Vec<Uuid>, StoreError> {
+        let ids: Vec<String> = sqlx::query_scalar("SELECT DISTINCT run_id FROM run_inputs")
+            .fetch_all(&self.pool)
+            .await?;
+        ids.iter()
+            .map(|id| Uuid::parse_str(id).map_err(|e| StoreError::Corrupt(format!("run id {id:?}: {e}"))))
+            .collect()
+    }
+
+    /// The images of run `id` in `run_inputs`: kind ("frame" or "depth"), position, bytes.
+    pub async fn inputs_inside(&self, id: Uuid) -> Result<Vec<(String, usize, Bytes)>, StoreError> {
+        let rows: Vec<(String, i64, Vec<u8>)> =
+            sqlx::query_as("SELECT kind, position, bytes FROM run_inputs WHERE run_id = ?")
+                .bind(id.to_string())
+                .fetch_all(&self.pool)
+                .await?;
+        Ok(rows
+            .into_iter()
+            .map(|(kind, position, bytes)| (kind, position as usize, Bytes::from(bytes)))
+            .collect())
+    }
+
+    /// Empties `run_inputs` of run `id`, once its images are stored elsewhere.
+    pub async fn drop_inputs_inside(&self, id: Uuid) -> Result<(), StoreError> {
+        sqlx::query("DELETE FROM run_inputs WHERE run_id = ?")
+            .bind(id.to_string())
+            .execute(&self.pool)
+            .await?;
+        Ok(())
+    }
+
+    /// Stores a new queued run.
+    pub async fn insert_run(&self, new: NewRun<'_>) -> Result<RunRecord, StoreError> {
+        let options = serde_json::to_string(new.options)?;
+        let id = new.id.to_string();
+        let now = now_ms();
+        let mut tx = self.pool.begin().await?;
+        sqlx::query(
+            "INSERT INTO runs (id, status, created_at_ms, options, frame_count, width, height) \
+             VALUES (?, 'queued', ?, ?, ?, ?, ?)",
+        )
+        .bind(&id)
+        .bind(now)
+        .bind(&options)
+        .bind(new.frames.count)
+        .bind(new.frames.width)
+        .bind(new.frames.height)
+        .execute(&mut *tx)
+        .await?;
+        for (key, value) in &new.options.labels {
+            sqlx::query("INSERT INTO run_labels (run_id, key, value) VALUES (?, ?, ?)")
+                .bind(&id)
+                .bind(key)
+                .bind(value)
+                .execute(&mut *tx)
+                .await?;
+        }
+        tx.commit().await?;
+        Ok(RunRecord {
+            id: new.id,
+            status: RunStatus::Queued,
+            created_at_ms: now,
+            started_at_ms: None,
+            finished_at_ms: None,
+            options: new.options.clone(),
+            frames: new.frames,
+            attempts: 0,
+            result: None,
+            error: None,
+        })
+    }
+
+    /// The run with this id.
+    pub async fn get_run(&self, id: Uuid) -> Result<Option<RunRecord>, StoreError> {
+        let row: Option<RunRow> = sqlx::query_as(SELECT_RUN)
+            .bind(id.to_string())
+            .fetch_optional(&self.pool)
+            .await?;
+        row.map(RunRow::into_record).transpose()
+    }
+
+    /// A page of runs, newest first.
+    pub async fn list_runs(&self, filter: &RunFilter) -> Result<RunPage, StoreError> {
+        let mut query: QueryBuilder<Sqlite> =
+            QueryBuilder::new(concat!("SELECT ", run_columns!(), " FROM runs WHERE 1 = 1"));
+        if let Some(status) = filter.status {
+            query.push(" AND status = ").push_bind(status.as_str());
+        }
+        for (key, value) in &filter.labels {
+            query
+                .push(" AND EXISTS (SELECT 1 FROM run_labels l WHERE l.run_id = runs.id AND l.key = ")
+                .push_bind(key.clone())
+                .push(" AND l.value = ")
+                .push_bind(value.clone())
+                .push(")");
+        }
+        if let Some(before) = filter.before {
+            query.push(" AND seq < ").push_bind(before);
+        }
+        query
+            .push(" ORDER BY seq DESC LIMIT ")
+            .push_bind(i64::from(filter.limit) + 1);
+        let rows: Vec<RunRow> = query.build_query_as().fetch_all(&self.pool).await?;
+        let more = rows.len() > filter.limit as usize;
+        let mut runs = Vec::with_capacity(rows.len());
+        let mut last_seq = None;
+        for row in rows.into_iter().take(filter.limit as usize) {
+            last_seq = Some(row.seq);
+            runs.push(row.into_record()?);
+        }
+        let next = if more { last_seq } else { None };
+        Ok(RunPage { runs, next })
+    }
+
+    /// Deletes a run's rows (labels and events go with it); false when there was none.
+    pub async fn delete_run(&self, id: Uuid) -> Result<bool, StoreError> {
+        let deleted = sqlx::query("DELETE FROM runs WHERE id = ?")
+            .bind(id.to_string())
+            .execute(&self.pool)
+            .await?
+            .rows_affected();
+        Ok(deleted > 0)
+    }
+
+    /// The stored events of a run's last attempt (without the final one), in order.
+    pub async fn events(&self, id: Uuid) -> Result<Vec<SentEvent>, StoreError> {
+        let rows: Vec<(i64, String)> = sqlx::query_as("SELECT seq, body FROM events WHERE run_id = ? ORDER BY seq")
+            .bind(id.to_string())
+            .fetch_all(&self.pool)
+            .await?;
+        Ok(rows
+            .into_iter()
+            .map(|(seq, body)| SentEvent {
+                run_id: id,
+                seq: seq as u64,
+                json: body.into(),
+                terminal: false,
+            })
+            .collect())
+    }
+
+    /// At start: queued runs stay queued, interrupted runs are queued again, and a run
+    /// interrupted for the third time fails. Leaves `orphans_removed` to the caller.
+    pub async fn recover(&self) -> Result<Recovery, StoreError> {
+        let mut tx = self.pool.begin().await?;
+        let rows: Vec<RunRow> = sqlx::query_as(concat!(
+            "SELECT ",
+            run_columns!(),
+            " FROM runs WHERE status IN ('queued', 'running') ORDER BY seq"
+        ))
+        .fetch_all(&mut *tx)
+        .await?;
+        let mut recovery = Recovery::default();
+        for row in rows {
+            let run = row.into_record()?;
+            let id = run.id.to_string();
+            if run.status == RunStatus::Running && run.attempts >= MAX_ATTEMPTS {
+                let message = format!(
+                    "the run was interrupted {} times (the service stopped while it ran); \
+                     it is not retried again",
+                    run.attempts
+                );
+                sqlx::query(
+                    "UPDATE runs SET status = 'failed', error_code = 'interrupted', error_message = ?, \
+                     finished_at_ms = ? WHERE id = ?",
+                )
+                .bind(message)
+                .bind(now_ms())
+                .bind(&id)
+                .execute(&mut *tx)
+                .await?;
+                recovery.failed.push(run.id);
+                continue;
+            }
+            sqlx::query("UPDATE runs SET status = 'queued', started_at_ms = NULL WHERE id = ?")
+                .bind(&id)
+                .execute(&mut *tx)
+                .await?;
+            // The interrupted attempt's events would contradict the new attempt's.
+            sqlx::query("DELETE FROM events WHERE run_id = ?")
+                .bind(&id)
+                .execute(&mut *tx)
+                .await?;
+            recovery.queued.push((run.id, run.options));
+        }
+        tx.commit().await?;
+        Ok(recovery)
+    }
+
+    /// The ids of every stored run, as text.
+    pub async fn run_ids(&self) -> Result<HashSet<String>, StoreError> {
+        let ids: Vec<String> = sqlx::query_scalar("SELECT id FROM runs").fetch_all(&self.pool).await?;
+        Ok(ids.into_iter().collect())
+    }
+
+    /// The finished runs created before `age` ago.
+    pub async fn finished_before(&self, age: Duration) -> Result<Vec<Uuid>, StoreError> {
+        let cutoff = now_ms() - age.as_millis() as i64;
+        // No `canceled`: never stored.
+        let ids: Vec<String> =
+            sqlx::query_scalar("SELECT id FROM runs WHERE created_at_ms < ? AND status IN ('succeeded', 'failed')")
+                .bind(cutoff)
+                .fetch_all(&self.pool)
+                .await?;
+        Ok(ids.iter().filter_map(|id| Uuid::parse_str(id).ok()).collect())
+    }
+
+    /// Marks a queued run running and counts the attempt; false when there is no such queued run.
+    pub async fn mark_running(&self, id: Uuid) -> Result<bool, StoreError> {
+        let updated = sqlx::query(
+            "UPDATE runs SET status = 'running', started_at_ms = ?, attempts = attempts + 1 \
+             WHERE id = ? AND status = 'queued'",
+        )
+        .bind(now_ms())
+        .bind(id.to_string())
+        .execute(&self.pool)
+        .await?;
+        Ok(updated.rows_affected() > 0)
+    }
+
+    /// Records how a running run ended and replaces its events by `events` (less the
+    /// final one), in one commit; answers the run as it now reads, or None when it was
+    /// no longer running (deleted while it ran).
+    pub async fn finish(
+        &self,
+        id: Uuid,
+        ending: Ending<'_>,
+        events: &[SentEvent],
+    ) -> Result<Option<RunRecord>, StoreError> {
+        let key = id.to_string();
+        let (status, result, failure, pictures) = match ending {
+            Ending::Succeeded { result, pictures } => (
+                RunStatus::Succeeded,
+                Some(serde_json::to_string(result)?),
+                None,
+                pictures,
+            ),
+            Ending::Failed(failure) => (RunStatus::Failed, None, Some(failure), &[][..]),
+        };
+        let pictures = serde_json::to_string(pictures)?;
+        let mut tx = self.pool.begin().await?;
+        let updated = sqlx::query(
+            "UPDATE runs SET status = ?, finished_at_ms = ?, result = ?, error_code = ?, error_message = ?, \
+             artifacts = ? WHERE id = ? AND status = 'running'",
+        )
+        .bind(status.as_str())
+        .bind(now_ms())
+        .bind(result)
+        .bind(failure.map(|f| f.code.clone()))
+        .bind(failure.map(|f| f.message.clone()))
+        .bind(pictures)
+        .bind(&key)
+        .execute(&mut *tx)
+        .await?;
+        if updated.rows_affected() == 0 {
+            return Ok(None);
+        }
+        sqlx::query("DELETE FROM events WHERE run_id = ?")
+            .bind(&key)
+            .execute(&mut *tx)
+            .await?;
+        for event in events.iter().filter(|e| !e.terminal) {
+            sqlx::query("INSERT INTO events (run_id, seq, body) VALUES (?, ?, ?)")
+                .bind(&key)
+                .bind(event.seq as i64)
+                .bind(event.json.as_ref())
+                .execute(&mut *tx)
+                .await?;
+        }
+        let row: RunRow = sqlx::query_as(SELECT_RUN).bind(&key).fetch_one(&mut *tx).await?;
+        tx.commit().await?;
+        row.into_record().map(Some)
+    }
+
+    /// Puts a running run back in the queue without counting the attempt.
+    pub async fn requeue(&self, id: Uuid) -> Result<(), StoreError> {
+        sqlx::query(
+            "UPDATE runs SET status = 'queued', started_at_ms = NULL, attempts = MAX(attempts - 1, 0) \
+             WHERE id = ? AND status = 'running'",
+        )
+        .bind(id.to_string())
+        .execute(&self.pool)
+        .await?;
+        Ok(())
+    }
+}
+
+fn now_ms() -> i64 {
+    let now = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap_or_default();
+    now.as_millis() as i64
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    async fn database() -> (tempfile::TempDir, Database) {
+        let dir = tempfile::tempdir().unwrap();
+        let database = Database::open(&dir.path().join("seesay.db")).await.unwrap();
+        (dir, database)
+    }
+
+    async fn insert(database: &Database, options: &RunOptions) -> Uuid {
+        let id = Uuid::now_v7();
+        database
+            .insert_run(NewRun {
+                id,
+                options,
+                frames: FrameInfo {
+                    count: 1,
+                    width: 8,
+                    height: 6,
+                },
+            })
+            .await
+            .unwrap();
+        id
+    }
+
+    #[tokio::test]
+    async fn a_run_interrupted_three_times_fails_at_the_next_start() {
+        let (_dir, database) = database().await;
+        let id = insert(&database, &RunOptions::default()).await;
+        for attempt in 1..=MAX_ATTEMPTS {
+            assert!(database.mark_running(id).await.unwrap());
+            let recovery = database.recover().await.unwrap();
+            if attempt < MAX_ATTEMPTS {
+                assert_eq!(recovery.queued.len(), 1, "attempt {attempt}");
+            } else {
+                assert_eq!(recovery.failed, vec![id]);
+            }
+        }
+        let run = database.get_run(id).await.unwrap().unwrap();
+        assert_eq!(run.status, RunStatus::Failed);
+        assert_eq!(run.error.unwrap().code, "interrupted");
+    }
+
+    #[tokio::test]
+    async fn listing_filters_by_label_and_pages_newest_first() {
+        let (_dir, database) = database().await;
+        let mut labelled = RunOptions::default();
+        labelled.labels.insert("drone_id".into(), "d1".into());
+        let mut ids = vec![insert(&database, &labelled).await];
+        for _ in 0..2 {
+            ids.push(insert(&database, &RunOptions::default()).await);
+        }
+        let page = database
+            .list_runs(&RunFilter {
+                limit: 2,
+                ..Default::default()
+            })
+            .await
+            .unwrap();
+        assert_eq!(page.runs.iter().map(|r| r.id).collect::<Vec<_>>(), vec![ids[2], ids[1]]);
+        let rest = database
+            .list_runs(&RunFilter {
+                limit: 2,
+                before: page.next,
+                ..Default::default()
+            })
+            .await
+            .unwrap();
+        assert_eq!(rest.runs.iter().map(|r| r.id).collect::<Vec<_>>(), vec![ids[0]]);
+        assert!(rest.next.is_none());
+        let labelled = database
+            .list_runs(&RunFilter {
+                limit: 10,
+                labels: vec![("drone_id".into(), "d1".into())],
+                ..Default::default()
+            })
+            .await
+            .unwrap();
+        assert_eq!(labelled.runs.len(), 1);
+    }
+
+    #[tokio::test]
+    async fn a_canceled_row_reads_as_damage() {
+        let (_dir, database) = database().await;
+        let id = insert(&database, &RunOptions::default()).await;
+        // Only a hand-edited database holds one: the store never writes `canceled`.
+        sqlx::query("UPDATE runs SET status = 'canceled' WHERE id = ?")
+            .bind(id.to_string())
+            .execute(&database.pool)
+            .await
+            .unwrap();
+        assert!(matches!(database.get_run(id).await, Err(StoreError::Corrupt(_))));
+    }
+}
