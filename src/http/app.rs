@@ -64,7 +64,8 @@ impl App {
         let run_slots = (workers * 4).max(4).min(args.queue_capacity.max(1));
         let (pool, dispatcher) = Pool::start(
             runner.clone(),
-            Arc::new(store.clone()),
+            // The store as the pool's journal, with the API's view of a run for the `result` event.
+            Arc::new(store.journal(Arc::new(super::run_view::json))),
             PoolConfig {
                 queue_capacity: args.queue_capacity,
                 run_slots,

@@ -6,6 +6,7 @@ mod error;
 mod events;
 mod listen;
 mod openapi;
+mod run_view;
 mod runs;
 mod service;
 
