@@ -9,7 +9,7 @@
 use criterion::measurement::{Measurement, ValueFormatter, WallTime};
 use criterion::{BenchmarkId, Criterion, Throughput};
 use image::{Rgb, RgbImage};
-use seesay::pipeline::candidates::{feasible_in_order, score_lattice, DEFAULT_RADIUS_PX};
+use seesay::pipeline::candidates::{feasible_candidates, feasible_in_order, score_lattice, DEFAULT_RADIUS_PX};
 use seesay::pipeline::depth::normalize;
 use seesay::pipeline::flatness::{
     close, flat_by_window, gaussian_smooth, geometric_hazards, open, remove_small_flat_components, sub_threshold_mask,
@@ -143,8 +143,7 @@ fn core(raw: &Plane, hazards: &Mask, params: &GradientParams) -> usize {
     let depth = normalize(raw);
     let geometric = geometric_hazards(&depth, params);
     let fused = geometric.or(hazards);
-    let scored = score_lattice(&fused, DEFAULT_RADIUS_PX);
-    let ordered = feasible_in_order(&scored, 0.95, 30, w, h);
+    let ordered = feasible_candidates(&fused, DEFAULT_RADIUS_PX, 0.95, 30);
     heuristic_zones(&ordered, 3, w, h).len()
 }
 
@@ -201,6 +200,9 @@ fn bench_steps<M: Measurement>(c: &mut Criterion<M>) {
         });
         group.bench_function(BenchmarkId::new("score_lattice", &size), |b| {
             b.iter(|| score_lattice(&fused, DEFAULT_RADIUS_PX))
+        });
+        group.bench_function(BenchmarkId::new("feasible_candidates", &size), |b| {
+            b.iter(|| feasible_candidates(&fused, DEFAULT_RADIUS_PX, 0.95, 30))
         });
         group.bench_function(BenchmarkId::new("order_and_rank", &size), |b| {
             b.iter(|| heuristic_zones(&feasible_in_order(&scored, 0.95, 30, w, h), 3, w, h))
