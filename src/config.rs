@@ -144,7 +144,7 @@ pub struct BackendArgs {
     /// Temperature to send; none for reasoning models (o3 only allows 1).
     #[arg(long, env = "SEESAY_VLM_TEMPERATURE")]
     pub vlm_temperature: Option<f32>,
-    /// Reasoning effort for o-series models (low, medium, high); none: not sent.
+    /// Reasoning effort for o-series models (minimal, low, medium, high); none: not sent.
     #[arg(long, env = "SEESAY_VLM_REASONING_EFFORT")]
     pub vlm_reasoning_effort: Option<String>,
     /// Long side, in pixels, of the images sent to the VLM.
@@ -209,13 +209,13 @@ pub struct RunArgs {
     #[arg(long = "depth", num_args = 1..)]
     pub depth: Vec<PathBuf>,
     /// Semantic hazard mask of the decision frame (PNG, >= 128 = unsafe), instead of a detector.
-    #[arg(long)]
+    #[arg(long, env = "SEESAY_HAZARD_MASK")]
     pub hazard_mask: Option<PathBuf>,
     /// Run options as JSON, or @file.json.
-    #[arg(long)]
+    #[arg(long, env = "SEESAY_OPTIONS")]
     pub options: Option<String>,
     /// Output folder for result.json and the pictures.
-    #[arg(long)]
+    #[arg(long, env = "SEESAY_OUT")]
     pub out: PathBuf,
     /// The most pixels one frame may have.
     #[arg(long, env = "SEESAY_MAX_FRAME_PIXELS", default_value_t = 40_000_000)]
@@ -228,22 +228,22 @@ pub struct RunArgs {
 #[derive(Debug, Clone, Args)]
 pub struct EvalArgs {
     /// Dataset folder: one folder per batch (frame_N.png, depth_N.png, gt_unsafe.png, scene.json).
-    #[arg(long)]
+    #[arg(long, env = "SEESAY_DATASET")]
     pub dataset: PathBuf,
     /// Methods, comma-separated (e.g. gradient,seesay).
-    #[arg(long, value_delimiter = ',', required = true)]
+    #[arg(long, env = "SEESAY_METHOD", value_delimiter = ',', required = true)]
     pub method: Vec<String>,
     /// Runs per batch for stochastic methods (VLM, detector).
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, env = "SEESAY_RUNS", default_value_t = 1)]
     pub runs: u32,
     /// Batches evaluated at once.
-    #[arg(long, env = "SEESAY_EVAL_JOBS")]
+    #[arg(long, env = "SEESAY_JOBS")]
     pub jobs: Option<usize>,
     /// Run options applied to every batch (JSON or @file.json).
-    #[arg(long)]
+    #[arg(long, env = "SEESAY_OPTIONS")]
     pub options: Option<String>,
     /// Output folder.
-    #[arg(long)]
+    #[arg(long, env = "SEESAY_OUT")]
     pub out: PathBuf,
     #[command(flatten)]
     pub backends: BackendArgs,
@@ -253,30 +253,30 @@ pub struct EvalArgs {
 #[derive(Debug, Clone, Args)]
 pub struct SynthArgs {
     /// Output folder (one folder per batch).
-    #[arg(long)]
+    #[arg(long, env = "SEESAY_OUT")]
     pub out: PathBuf,
     /// Number of batches.
-    #[arg(long, default_value_t = 24)]
+    #[arg(long, env = "SEESAY_SCENES", default_value_t = 24)]
     pub scenes: usize,
     /// Seed; the same seed gives the same files.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, env = "SEESAY_SEED", default_value_t = 1)]
     pub seed: u64,
     /// Frame size, WxH.
-    #[arg(long, default_value = "1280x720", value_parser = parse_frame_size)]
+    #[arg(long, env = "SEESAY_SIZE", default_value = "1280x720", value_parser = parse_frame_size)]
     pub size: (u32, u32),
     /// Frames per batch.
-    #[arg(long, default_value_t = 5)]
+    #[arg(long, env = "SEESAY_FRAMES", default_value_t = 5)]
     pub frames: usize,
 }
 
 /// `seesay demo`.
 #[derive(Debug, Clone, Args)]
 pub struct DemoArgs {
-    /// Where to keep the batch and its pictures (default: a new temporary folder).
-    #[arg(long)]
-    pub out: Option<PathBuf>,
+    /// Where to write the batch, result.json and the pictures (written over by each demo).
+    #[arg(long, env = "SEESAY_OUT", default_value = "seesay-demo")]
+    pub out: PathBuf,
     /// Seed of the synthetic batch.
-    #[arg(long, default_value_t = 7)]
+    #[arg(long, env = "SEESAY_SEED", default_value_t = 7)]
     pub seed: u64,
     #[command(flatten)]
     pub backends: BackendArgs,

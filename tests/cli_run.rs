@@ -112,7 +112,7 @@ fn a_five_frame_batch_gives_a_result_and_every_picture() {
 }
 
 #[test]
-fn without_depth_it_answers_with_a_warning() {
+fn without_depth_or_a_detector_nothing_is_checked_and_nothing_is_called_safe() {
     let dir = tempfile::tempdir().unwrap();
     let (frames, _) = write_batch(dir.path(), 1);
     let out = dir.path().join("out");
@@ -121,7 +121,13 @@ fn without_depth_it_answers_with_a_warning() {
     let result: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("result.json")).unwrap()).unwrap();
     let warnings = result["warnings"].to_string();
     assert!(warnings.contains("no depth"), "{warnings}");
-    assert_eq!(result["unsafe_fraction"], 0.0);
+    assert!(warnings.contains("nothing_checked"), "{warnings}");
+    assert_eq!(result["unsafe_fraction"], serde_json::Value::Null);
+    assert_eq!(result["zones"], serde_json::json!([]));
+    assert_eq!(result["candidates"], serde_json::json!([]));
+    assert_eq!(result["pad"]["safe"], serde_json::Value::Null);
+    assert_eq!(result["coverage"]["geometry"]["checked"], false);
+    assert_eq!(result["coverage"]["semantic"]["checked"], false);
 }
 
 #[test]

@@ -18,5 +18,16 @@ fn the_demo_prints_verdict_zones_and_picture_paths() {
     assert!(text.contains(&safety_map.display().to_string()), "{text}");
     assert!(safety_map.is_file());
     assert!(tmp.path().join("batch/frame_4.png").is_file());
-    assert!(tmp.path().join("pictures/result.json").is_file());
+    let result = tmp.path().join("result.json");
+    assert!(text.contains(&format!("result: {}", result.display())), "{text}");
+    assert!(result.is_file());
+    // A second demo writes over the first, leaving nothing of it behind.
+    std::fs::write(tmp.path().join("pictures/stale.png"), b"old").unwrap();
+    let again = Command::new(env!("CARGO_BIN_EXE_seesay"))
+        .args(["demo", "--seed", "3", "--out"])
+        .arg(tmp.path())
+        .output()
+        .expect("the binary runs");
+    assert!(again.status.success());
+    assert!(!tmp.path().join("pictures/stale.png").exists());
 }

@@ -93,7 +93,7 @@ fn gradient_eval_writes_every_output_with_figures_in_range() {
 }
 
 #[test]
-fn several_methods_are_keyed_by_name_and_degraded_ones_warned() {
+fn a_method_that_cannot_run_is_skipped_and_named_never_relabelled() {
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("data");
     let out = tmp.path().join("out");
@@ -119,21 +119,15 @@ fn several_methods_are_keyed_by_name_and_degraded_ones_warned() {
     let m: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap();
     assert_eq!(m["gradient"]["method"], "gradient");
-    assert_eq!(m["seesay"]["method"], "seesay");
-    // No detector or VLM is configured here: seesay degrades, and says so.
-    let warnings = m["seesay"]["warnings"]
-        .as_array()
-        .expect("warnings of the degraded method");
-    assert!(
-        warnings.iter().any(|w| w.as_str().unwrap().contains("ran gradient")),
-        "{warnings:?}"
-    );
-    assert_eq!(
-        m["seesay"]["runs"], 1,
-        "degraded to the deterministic gradient: one run is enough"
-    );
-    assert!(out.join("pred/seesay/scene_000/safety_map.png").is_file());
+    // No detector or VLM is configured here: seesay cannot run as itself, so it is skipped
+    // and named, never reported as gradient under another name.
+    assert!(m.get("seesay").is_none(), "{m}");
+    let why = m["skipped"]["seesay"].as_str().expect("seesay is listed as skipped");
+    assert!(why.contains("needs a detector"), "{why}");
+    assert!(String::from_utf8_lossy(&eval.stderr).contains("skipping seesay"));
+    assert!(!out.join("pred/seesay").exists());
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(report.contains("**seesay was not run**"), "{report}");
     assert!(report.contains("## Warnings"));
 }
 

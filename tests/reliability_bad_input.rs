@@ -561,7 +561,7 @@ fn cases() -> Vec<Case> {
             name: "body over --max-body",
             send: multipart("", vec![Part::png("frame", vec![7; 3 << 20])]),
             status: 413,
-            detail: "larger than the limit (--max-body)",
+            detail: "larger than the limit of 2 MiB (--max-body)",
         },
         Case {
             name: "JSON body that is no JSON",
@@ -647,7 +647,7 @@ fn cases() -> Vec<Case> {
             name: "JSON body over --max-body",
             send: json_body(json!({"frames": ["A".repeat(3 << 20)]})),
             status: 413,
-            detail: "larger than the limit (--max-body)",
+            detail: "larger than the limit of 2 MiB (--max-body)",
         },
         Case {
             name: "10000 tiny frame parts",

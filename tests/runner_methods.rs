@@ -26,7 +26,7 @@ use seesay::config::TokenLimitField;
 use seesay::pipeline::decode::{decode_batch, Batch, DecodeLimits, EncodedBatch};
 use seesay::pipeline::options::{Method, RunOptions, VISDRONE_PROMPTS};
 use seesay::pipeline::ranking::ZoneSource;
-use seesay::pipeline::result::PadSource;
+use seesay::pipeline::result::{PadSource, WarningCode};
 use seesay::pipeline::{Mask, Plane};
 use seesay::runner::{CpuPool, NoEvents, RunOutput, Runner};
 use serde_json::{json, Value};
@@ -798,7 +798,10 @@ async fn gradient_marks_the_raised_box_and_nothing_else() {
     let r = runner(Backends::default());
     let out = run(&r, batch(true), &options(Method::Gradient)).await;
     assert_eq!(out.result.method, Method::Gradient);
-    assert!(out.result.warnings.is_empty(), "{:?}", out.result.warnings);
+    // Geometry only: the answer says what it could not see.
+    let codes: Vec<WarningCode> = out.result.warnings.iter().map(|w| w.code).collect();
+    assert_eq!(codes, [WarningCode::SemanticUnchecked], "{:?}", out.result.warnings);
+    assert!(out.result.coverage.geometry.checked && !out.result.coverage.semantic.checked);
     assert!(out.safety_map.get(RAISED[0] as usize, 35), "box edge");
     assert!(!out.safety_map.get(50, 70), "open grass");
     assert_eq!(out.result.pad.source, PadSource::Unknown);

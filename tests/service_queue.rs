@@ -2,6 +2,7 @@
 //! that survive SIGKILL and SIGTERM, nothing lost.
 
 mod service_support;
+mod support;
 
 use std::time::Duration;
 
@@ -94,4 +95,52 @@ async fn sigterm_lets_the_service_stop_cleanly_and_queued_runs_resume() {
         Value::from(1),
         "a run cut off by a shutdown is not counted as interrupted"
     );
+}
+
+#[tokio::test]
+async fn a_delete_that_fails_leaves_the_running_run_to_finish() {
+    use sqlx::Connection as _;
+    // The run waits on a detection task that runs for ~15 s (30 polls 500 ms apart).
+    let mut polls: Vec<support::Reply> = (0..30).map(|_| support::dinox::status("running")).collect();
+    polls.push(support::dinox::success(vec![]));
+    let detector = support::dinox::server(vec![support::dinox::task_created()], polls).await;
+    let server = Server::start(
+        &[
+            "--detector",
+            "dinox",
+            "--detector-url",
+            &detector.base_url,
+            "--detector-timeout",
+            "60s",
+        ],
+        &[("DINOX_API_TOKEN", "delete-test-token")],
+    );
+    let options = serde_json::json!({"method": "detector", "radius_px": 6});
+    let (status, _, run) = post_batch(&server, "", &batch_parts(1, 64, 48, &options), None).await;
+    assert_eq!(status, 202, "{run}");
+    let id = run["id"].as_str().unwrap().to_string();
+    while get_json(&server, &format!("/v1/runs/{id}")).await.1["status"] != "running" {
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    // Another writer holds the database: the delete cannot happen, and must change nothing.
+    let db = sqlx::sqlite::SqliteConnectOptions::new().filename(server.data_dir.join("seesay.db"));
+    let mut holder = sqlx::SqliteConnection::connect_with(&db).await.unwrap();
+    sqlx::query("BEGIN IMMEDIATE").execute(&mut holder).await.unwrap();
+    let response = client()
+        .delete(server.url(&format!("/v1/runs/{id}")))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status(), 503, "{}", response.text().await.unwrap());
+    sqlx::query("ROLLBACK").execute(&mut holder).await.unwrap();
+    drop(holder);
+    // Not canceled behind the client's back: it runs to its end and stays readable.
+    let finished = wait_until_final(&server, &id, Duration::from_secs(60)).await;
+    assert_eq!(finished["status"], "succeeded", "{finished}");
+    let response = client()
+        .delete(server.url(&format!("/v1/runs/{id}")))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status(), 204);
 }

@@ -308,3 +308,48 @@ async fn retention_deletes_finished_runs_past_their_age() {
     }
     assert!(!server.data_dir.join("runs").join(id).exists());
 }
+
+#[tokio::test]
+async fn an_answer_says_what_it_looked_with_and_never_calls_the_unchecked_safe() {
+    let server = Server::start(&[], &[]);
+    // A frame and nothing else: no depth, no detector.
+    let parts = vec![Part::png("frame", frame_png(64, 48, 0))];
+    let (status, _, run) = post_batch(&server, "?wait=60", &parts, None).await;
+    assert_eq!((status, run["status"].as_str()), (200, Some("succeeded")), "{run}");
+    let result = &run["result"];
+    assert_eq!(result["zones"], json!([]), "{result}");
+    assert_eq!(result["candidates"], json!([]));
+    assert_eq!(result["pad"]["safe"], Value::Null);
+    assert_eq!(result["unsafe_fraction"], Value::Null);
+    let codes: Vec<&str> = result["warnings"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|w| w["code"].as_str().unwrap())
+        .collect();
+    assert!(codes.contains(&"nothing_checked"), "{codes:?}");
+
+    // Depth but no detector, and a preference without a VLM.
+    let options = json!({"method": "gradient", "radius_px": 6, "preference": "close to the garage door"});
+    let (_, _, run) = post_batch(&server, "?wait=60", &batch_parts(1, 64, 48, &options), None).await;
+    let result = &run["result"];
+    assert_eq!(
+        result["coverage"]["geometry"],
+        json!({"checked": true, "depth": "client"})
+    );
+    assert_eq!(result["coverage"]["semantic"]["checked"], false);
+    let warnings = result["warnings"].to_string();
+    assert!(
+        warnings.contains("semantic_unchecked") && warnings.contains("people"),
+        "{warnings}"
+    );
+    assert!(
+        warnings.contains("preference_ignored") && warnings.contains("garage door"),
+        "{warnings}"
+    );
+
+    // The configuration says the same before any run.
+    let (_, ready) = get_json(&server, "/readyz").await;
+    let unseen = ready["coverage"]["unseen"].to_string();
+    assert!(unseen.contains("people") && unseen.contains("preference"), "{ready}");
+}

@@ -18,18 +18,17 @@ pub const DEMO_SIZE: (u32, u32) = (960, 540);
 
 /// Makes the batch, runs it, writes the pictures and prints the verdict and zones.
 pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
-    let (root, _keep) = match &args.out {
-        Some(dir) => (dir.clone(), None),
-        None => {
-            let tmp = tempfile::Builder::new()
-                .prefix("seesay-demo-")
-                .tempdir()
-                .context("cannot make a temporary folder")?;
-            // Kept on disk after the process ends, so the pictures can be looked at.
-            let path = tmp.keep();
-            (path, Some(()))
+    // One folder, written over by each demo: the pictures stay to be looked at, and
+    // running the demo again leaves nothing new behind.
+    let root = args.out.clone();
+    for old in ["batch", "pictures"] {
+        match std::fs::remove_dir_all(root.join(old)) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                return Err(e).with_context(|| format!("cannot clear {}", root.join(old).display()))
+            }
+            _ => {}
         }
-    };
+    }
     let batch_dir = root.join("batch");
     let seed = args.seed;
     let generated = synth::generate_batch(seed, 0, DEMO_SIZE.0 as usize, DEMO_SIZE.1 as usize, 5);
@@ -53,10 +52,9 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
 
     let pictures: PathBuf = root.join("pictures");
     std::fs::create_dir_all(&pictures).with_context(|| format!("cannot create {}", pictures.display()))?;
-    std::fs::write(
-        pictures.join("result.json"),
-        serde_json::to_string_pretty(result)? + "\n",
-    )?;
+    let result_path = root.join("result.json");
+    std::fs::write(&result_path, serde_json::to_string_pretty(result)? + "\n")
+        .with_context(|| format!("cannot write {}", result_path.display()))?;
     let mut written = Vec::new();
     for a in &output.artifacts {
         let path = pictures.join(format!("{}.png", a.name));
@@ -76,10 +74,10 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         "pad: {verdict} (decided by {}; the scene's truth: {truth})",
         source.as_str().unwrap_or("unknown")
     );
-    println!(
-        "unsafe share of the decision frame: {:.1} %",
-        100.0 * result.unsafe_fraction
-    );
+    match result.unsafe_fraction {
+        Some(fraction) => println!("unsafe share of the decision frame: {:.1} %", 100.0 * fraction),
+        None => println!("nothing was checked: no depth and no detector"),
+    }
     if result.zones.is_empty() {
         println!(
             "zones: no candidate is safe enough (eta {}); nowhere to drop",
@@ -102,10 +100,10 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     for w in &result.warnings {
         println!("warning: {w}");
     }
+    println!("result: {}", result_path.display());
     println!("pictures:");
     for p in &written {
         println!("  {}", p.display());
     }
-    println!("  {}", pictures.join("result.json").display());
     Ok(())
 }

@@ -18,6 +18,7 @@
 //! - Pictures: `pred/<batch>/` with one method, `pred/<method>/<batch>/` with
 //!   several; from the first run of each batch, with its `result.json`.
 
+use std::io::IsTerminal as _;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
@@ -29,12 +30,13 @@ use futures_util::stream::{self, StreamExt};
 use super::dataset::{self, BatchFiles, Dataset};
 use super::metrics::{safe_labels, SafetyMapMetrics, ZoneMetrics, ETAS};
 use super::plot::{self, CurveKind, Panel};
-use super::report::{self, FrameEval, MethodOutcome, ReportContext};
+use super::report::{self, FrameEval, MethodOutcome, ReportContext, SkippedMethod};
 use crate::pipeline::candidates::score_lattice;
 use crate::pipeline::decode::DecodeLimits;
 use crate::pipeline::options::{Method, RunOptions};
 use crate::pipeline::Mask;
 use crate::runner::offline::load_options;
+use crate::runner::plan::Plan;
 use crate::runner::stages::decode::{decode, Decoded};
 use crate::runner::{NoEvents, Runner};
 
@@ -235,26 +237,37 @@ pub async fn evaluate(runner: &Runner, dataset: &Dataset, plan: &EvalPlan) -> an
     let total = work.len();
     let done = AtomicUsize::new(0);
     let started = Instant::now();
-    eprint!("evaluating: 0/{total} batch runs");
+    // A progress line redrawn in place on a terminal; one line per tenth in a file or pipe.
+    let terminal = std::io::stderr().is_terminal();
+    if terminal {
+        eprint!("evaluating: 0/{total} batch runs");
+    }
     let results: Vec<anyhow::Result<(usize, usize, FrameEval)>> = stream::iter(work)
         .map(|(m, b)| {
             let done = &done;
             async move {
                 let frame = evaluate_batch(runner, plan, &dataset.batches[b], plan.methods[m]).await?;
                 let n = done.fetch_add(1, Ordering::Relaxed) + 1;
-                eprint!(
-                    "\revaluating: {n}/{total} batch runs, {:.0} s, last {} with {}   ",
+                let line = format!(
+                    "evaluating: {n}/{total} batch runs, {:.0} s, last {} with {}",
                     started.elapsed().as_secs_f64(),
                     frame.batch,
                     plan.methods[m]
                 );
+                if terminal {
+                    eprint!("\r{line}   ");
+                } else if n == total || n % total.div_ceil(10) == 0 {
+                    eprintln!("{line}");
+                }
                 Ok((m, b, frame))
             }
         })
         .buffer_unordered(plan.jobs.max(1))
         .collect()
         .await;
-    eprintln!();
+    if terminal {
+        eprintln!();
+    }
     let mut per_method: Vec<Vec<(usize, FrameEval)>> = vec![Vec::new(); plan.methods.len()];
     for r in results {
         let (m, b, frame) = r?;
@@ -278,7 +291,10 @@ pub fn write_outputs(out: &Path, outcomes: &[MethodOutcome], ctx: &ReportContext
         let path = out.join(name);
         std::fs::write(&path, bytes).with_context(|| format!("cannot write {}", path.display()))
     };
-    write("metrics.json", (report::metrics_json(outcomes)? + "\n").as_bytes())?;
+    write(
+        "metrics.json",
+        (report::metrics_json(outcomes, ctx.skipped)? + "\n").as_bytes(),
+    )?;
     write("report.md", report::report_markdown(outcomes, ctx).as_bytes())?;
     for (kind, file) in [(CurveKind::Roc, "roc.png"), (CurveKind::PrecisionRecall, "pr.png")] {
         let panels: Vec<Panel> = ETAS
@@ -343,6 +359,15 @@ pub async fn run(args: crate::config::EvalArgs) -> anyhow::Result<()> {
     } else {
         described.join(", ")
     };
+    // A method whose backends are missing is skipped and named, never run as another
+    // method under its name (the report would hold one result twice).
+    let (methods, skipped) = runnable_methods(methods, &options, &backends);
+    for s in &skipped {
+        eprintln!("skipping {}: {}", s.method, s.reason);
+    }
+    if methods.is_empty() {
+        anyhow::bail!("none of the methods asked for can run with the configured backends");
+    }
     let runner = Runner::new(
         backends,
         crate::runner::CpuPool::new(jobs),
@@ -363,6 +388,7 @@ pub async fn run(args: crate::config::EvalArgs) -> anyhow::Result<()> {
         runs_asked: plan.runs,
         zone_radius: plan.options.radius_px,
         backends: &backends_text,
+        skipped: &skipped,
     };
     write_outputs(&args.out, &outcomes, &ctx)?;
     for o in &outcomes {
@@ -389,9 +415,47 @@ pub async fn run(args: crate::config::EvalArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The methods that can run as themselves with `backends`, and the others with the reason.
+fn runnable_methods(
+    methods: Vec<Method>,
+    options: &RunOptions,
+    backends: &crate::backends::Backends,
+) -> (Vec<Method>, Vec<SkippedMethod>) {
+    let mut skipped = Vec::new();
+    let runnable = methods
+        .into_iter()
+        .filter(|&method| {
+            let asked = RunOptions {
+                method: Some(method),
+                ..options.clone()
+            };
+            match Plan::resolve(&asked, backends, 1).1 {
+                None => true,
+                Some(fallback) => {
+                    skipped.push(SkippedMethod {
+                        method: method.to_string(),
+                        reason: fallback.message,
+                    });
+                    false
+                }
+            }
+        })
+        .collect();
+    (runnable, skipped)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_method_without_its_backends_is_skipped_with_the_reason() {
+        let methods = vec![Method::Gradient, Method::DetectorGradient, Method::Seesay];
+        let (runnable, skipped) = runnable_methods(methods, &RunOptions::default(), &Default::default());
+        assert_eq!(runnable, vec![Method::Gradient]);
+        assert_eq!(skipped.len(), 2);
+        assert!(skipped[0].reason.contains("needs a detector"), "{:?}", skipped[0]);
+    }
 
     #[test]
     fn only_gradient_is_deterministic() {

@@ -26,9 +26,9 @@ pub async fn eval_command(args: EvalArgs) -> anyhow::Result<()> {
 pub fn synth_command(args: SynthArgs) -> anyhow::Result<()> {
     let dirs = synth::write_dataset(&args.out, args.scenes, args.seed, args.size, args.frames)?;
     println!(
-        "wrote {} batches of {} frames at {}x{} to {}",
-        dirs.len(),
-        args.frames,
+        "wrote {} of {} at {}x{} to {}",
+        plural(dirs.len(), "batch", "batches"),
+        plural(args.frames, "frame", "frames"),
         args.size.0,
         args.size.1,
         args.out.display()
@@ -39,4 +39,9 @@ pub fn synth_command(args: SynthArgs) -> anyhow::Result<()> {
 /// `seesay demo`: one synthetic batch, run and explained.
 pub async fn demo_command(args: DemoArgs) -> anyhow::Result<()> {
     demo::run(args).await
+}
+
+/// `1 batch`, `2 batches`.
+pub fn plural(n: usize, one: &str, many: &str) -> String {
+    format!("{n} {}", if n == 1 { one } else { many })
 }

@@ -166,17 +166,28 @@ pub fn summarise(method: &str, frames: &[FrameEval]) -> MethodOutcome {
     }
 }
 
-/// `metrics.json`: one method's object, or an object per method name.
-pub fn metrics_json(outcomes: &[MethodOutcome]) -> serde_json::Result<String> {
-    if let [one] = outcomes {
-        serde_json::to_string_pretty(&one.summary)
-    } else {
-        let map: BTreeMap<&str, &MethodSummary> = outcomes
-            .iter()
-            .map(|o| (o.summary.method.as_str(), &o.summary))
-            .collect();
-        serde_json::to_string_pretty(&map)
+/// `metrics.json`: one method's object, or an object per method name; methods that could
+/// not run are under `skipped` (method name: why), and then the per-name form is used.
+pub fn metrics_json(outcomes: &[MethodOutcome], skipped: &[SkippedMethod]) -> serde_json::Result<String> {
+    if let ([one], []) = (outcomes, skipped) {
+        return serde_json::to_string_pretty(&one.summary);
     }
+    let mut map: BTreeMap<&str, serde_json::Value> = outcomes
+        .iter()
+        .map(|o| Ok((o.summary.method.as_str(), serde_json::to_value(&o.summary)?)))
+        .collect::<serde_json::Result<_>>()?;
+    if !skipped.is_empty() {
+        let why: BTreeMap<&str, &str> = skipped.iter().map(|s| (s.method.as_str(), s.reason.as_str())).collect();
+        map.insert("skipped", serde_json::to_value(why)?);
+    }
+    serde_json::to_string_pretty(&map)
+}
+
+/// A method asked for that was not run, and why (never run as another under its name).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SkippedMethod {
+    pub method: String,
+    pub reason: String,
 }
 
 /// A published row of the paper (METHOD.md, "Headline numbers").
@@ -237,6 +248,7 @@ pub struct ReportContext<'a> {
     pub runs_asked: u32,
     pub zone_radius: f64,
     pub backends: &'a str,
+    pub skipped: &'a [SkippedMethod],
 }
 
 /// `report.md`: Table 2 (safety map), Table 3 (drop zones), pad decisions,
@@ -251,6 +263,9 @@ pub fn report_markdown(outcomes: &[MethodOutcome], ctx: &ReportContext<'_>) -> S
          frames (mean ± population std).\n",
         ctx.dataset, ctx.batches, ctx.backends, ctx.runs_asked
     );
+    for s in ctx.skipped {
+        let _ = writeln!(md, "**{} was not run**: {}.\n", s.method, s.reason);
+    }
     let _ = writeln!(md, "## Table 2: safety map (positive = unsafe)\n");
     let _ = writeln!(
         md,
@@ -387,13 +402,25 @@ mod tests {
     #[test]
     fn one_method_is_the_object_and_several_are_keyed_by_name() {
         let a = summarise("gradient", &[frame("a", 0.5, Some(0.8), None)]);
-        let one: serde_json::Value = serde_json::from_str(&metrics_json(std::slice::from_ref(&a)).unwrap()).unwrap();
+        let one: serde_json::Value =
+            serde_json::from_str(&metrics_json(std::slice::from_ref(&a), &[]).unwrap()).unwrap();
         assert_eq!(one["method"], "gradient");
         assert!(one["zones"]["0.90"]["ap"]["mean"].is_number());
         assert!(one["pad"]["success_rate"].is_null());
         let b = summarise("seesay", &[frame("a", 0.5, None, Some(0.0))]);
-        let two: serde_json::Value = serde_json::from_str(&metrics_json(&[a, b]).unwrap()).unwrap();
+        let two: serde_json::Value = serde_json::from_str(&metrics_json(&[a.clone(), b], &[]).unwrap()).unwrap();
         assert_eq!(two["seesay"]["pad"]["success_rate"], 0.0);
         assert_eq!(two["gradient"]["frames"], 1);
+        let skipped = [SkippedMethod {
+            method: "seesay".into(),
+            reason: "it needs a detector, which is not configured".into(),
+        }];
+        let with_skipped: serde_json::Value = serde_json::from_str(&metrics_json(&[a], &skipped).unwrap()).unwrap();
+        assert_eq!(with_skipped["gradient"]["frames"], 1);
+        assert!(with_skipped["skipped"]["seesay"].as_str().unwrap().contains("detector"));
+        assert!(
+            with_skipped.get("seesay").is_none(),
+            "a method that did not run has no figures"
+        );
     }
 }

@@ -503,7 +503,7 @@ fn layout_scene(width: usize, height: usize, scene_seed: u64) -> Layout {
         });
     }
     if !walkers.is_empty() {
-        objects.push(format!("{} people", walkers.len()));
+        objects.push(super::plural(walkers.len(), "person", "people"));
     }
     let ball_on_pad = (0.45..0.55).contains(&pad_event);
     if ball_on_pad {

@@ -16,6 +16,7 @@ use tokio::task::JoinHandle;
 use super::{auth, listen, prometheus, retention, router, AppState, Shared};
 use crate::config::ServeArgs;
 use crate::pipeline::decode::DecodeLimits;
+use crate::runner::coverage::ConfiguredCoverage;
 use crate::runner::pool::{Job, Pool, PoolConfig};
 use crate::runner::{CpuPool, Runner};
 use crate::secret::Secret;
@@ -97,6 +98,7 @@ impl App {
             runner,
             limits,
             body_read_timeout: args.body_read_timeout,
+            max_body: args.max_body,
             decoding: tokio::sync::Semaphore::new(1),
             keys: auth::ApiKeys::parse(args.api_keys.as_ref().map(Secret::expose)),
             metrics,
@@ -110,6 +112,9 @@ impl App {
             api_keys = state.keys.count(),
             "seesay is set up"
         );
+        for unseen in ConfiguredCoverage::of(&state.runner.backends).unseen {
+            tracing::warn!("runs cannot see {unseen}");
+        }
         Ok(App {
             router,
             stop,

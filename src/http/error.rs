@@ -161,6 +161,10 @@ impl From<StoreError> for ApiError {
                     .into(),
             );
         }
+        if error.is_transient() {
+            tracing::warn!(%error, "storage busy");
+            return ApiError::NotReady("the service's database is busy; nothing was changed, retry shortly".into());
+        }
         ApiError::Internal(error.to_string())
     }
 }

@@ -47,6 +47,8 @@ struct Shared {
     limits: DecodeLimits,
     /// The longest a request body may take to arrive.
     body_read_timeout: Duration,
+    /// The largest request body (`--max-body`), named in a 413.
+    max_body: usize,
     /// One posted batch decodes at a time: each already spreads over every core, and
     /// more at once only crowd out the runs (`seesay-load`, README).
     decoding: tokio::sync::Semaphore,

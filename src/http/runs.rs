@@ -143,7 +143,14 @@ pub async fn create_run(
                 "the request body did not arrive within {} (--body-read-timeout)",
                 humantime::format_duration(timeout)
             ))
-        })??;
+        })?
+        .map_err(|error| match error {
+            ApiError::PayloadTooLarge(_) => ApiError::PayloadTooLarge(format!(
+                "the request body is larger than the limit of {} (--max-body); send smaller or fewer images",
+                byte_size(state.max_body)
+            )),
+            other => other,
+        })?;
     let mut options = options.unwrap_or_default();
     options.method = Some(options.method.unwrap_or_else(|| state.runner.default_method()));
 
@@ -563,6 +570,20 @@ pub async fn get_artifact(
     }))
 }
 
+/// `64 MiB`, `1.5 MiB`, `900 bytes`.
+fn byte_size(bytes: usize) -> String {
+    match bytes {
+        b if b >= 1 << 20 => format!("{} MiB", trim_float(b as f64 / (1 << 20) as f64)),
+        b if b >= 1 << 10 => format!("{} KiB", trim_float(b as f64 / (1 << 10) as f64)),
+        b => format!("{b} bytes"),
+    }
+}
+
+fn trim_float(v: f64) -> String {
+    let text = format!("{v:.1}");
+    text.strip_suffix(".0").map(str::to_string).unwrap_or(text)
+}
+
 /// Parses a run id from the path; anything else is an unknown run.
 pub(super) fn run_id(text: &str) -> Result<Uuid, ApiError> {
     Uuid::parse_str(text).map_err(|_| ApiError::NotFound(format!("there is no run {text:?} (run ids are UUIDs)")))
@@ -578,6 +599,14 @@ mod tests {
 
     fn pairs(list: &[(&str, &str)]) -> Vec<(String, String)> {
         list.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect()
+    }
+
+    #[test]
+    fn sizes_read_as_people_write_them() {
+        assert_eq!(byte_size(64 << 20), "64 MiB");
+        assert_eq!(byte_size(3 << 19), "1.5 MiB");
+        assert_eq!(byte_size(2048), "2 KiB");
+        assert_eq!(byte_size(900), "900 bytes");
     }
 
     #[test]

@@ -8,6 +8,7 @@ use serde::Serialize;
 use utoipa::ToSchema;
 
 use super::{ApiError, AppState, Problem};
+use crate::runner::coverage::ConfiguredCoverage;
 
 /// `GET /healthz`.
 #[derive(Debug, Serialize, ToSchema)]
@@ -48,6 +49,8 @@ pub struct Readiness {
     pub backends: ConfiguredBackends,
     /// The method a run gets when its options name none.
     pub default_method: String,
+    /// What runs can look with in this configuration, and what they cannot see.
+    pub coverage: ConfiguredCoverage,
 }
 
 /// The process is alive.
@@ -92,6 +95,7 @@ pub async fn readyz(State(state): State<AppState>) -> Result<Json<Readiness>, Ap
             vlm: backends.vlm.as_ref().map(|b| b.describe()),
         },
         default_method: state.runner.default_method().name().to_string(),
+        coverage: ConfiguredCoverage::of(backends),
     }))
 }
 

@@ -60,8 +60,9 @@ pub struct RunResult {
     pub future_prediction: Option<String>,
     pub reasoning: Option<String>,
     pub prompts: Prompts,
-    /// Share of the decision frame's pixels that are unsafe in the final map.
-    pub unsafe_fraction: f64,
+    /// Share of the decision frame's pixels that are unsafe in the final map; null when
+    /// no hazard source ran (nothing was measured).
+    pub unsafe_fraction: Option<f64>,
     /// Radius of the candidate circles, in pixels.
     pub radius_px: f64,
     /// Feasible circles (safe ratio >= eta) in heuristic order, at most `top_k`.
@@ -71,8 +72,72 @@ pub struct RunResult {
     pub artifacts: Vec<ArtifactRef>,
     /// Wall time of each stage that ran, and `total`, in milliseconds.
     pub timings_ms: BTreeMap<String, f64>,
+    /// Which hazard sources this run looked with, and what that left unseen.
+    pub coverage: Coverage,
     /// Backends that failed or were absent, and what was used instead.
     pub warnings: Vec<Warning>,
+}
+
+/// What a run looked with. A hazard the run had no source for is not in its
+/// safety map: `unseen` says which kinds, and the zones are safe only from what was seen.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Coverage {
+    /// Raised or uneven ground (steps, decks, roofs), from depth.
+    pub geometry: GeometryCoverage,
+    /// Objects on the ground (people, vehicles, animals, balls, hoses), from a detector,
+    /// the VLM or the client's hazard mask.
+    pub semantic: SemanticCoverage,
+    /// Whether VLM agent 1 answered (pad verdict, refined hazard list).
+    pub vlm: bool,
+    /// The kinds of hazard this run could not see, in words; empty when it saw all kinds.
+    pub unseen: Vec<String>,
+}
+
+impl Coverage {
+    /// True when at least one hazard source ran.
+    pub fn checked_anything(&self) -> bool {
+        self.geometry.checked || self.semantic.checked
+    }
+}
+
+/// Geometric hazards: looked for or not, and on whose depth.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct GeometryCoverage {
+    pub checked: bool,
+    /// `client` (depth maps posted with the frames) or `model` (the depth model); null when not checked.
+    pub depth: Option<DepthSource>,
+}
+
+/// Where a run's depth came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum DepthSource {
+    Client,
+    Model,
+}
+
+/// Semantic hazards: looked for or not, by what, with which words.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct SemanticCoverage {
+    pub checked: bool,
+    /// Null when not checked.
+    pub source: Option<SemanticSource>,
+    /// The prompts of the last detection pass that answered (detector sources only).
+    pub vocabulary: Option<Vec<String>>,
+}
+
+/// What found a run's semantic hazards.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum SemanticSource {
+    /// The open-vocabulary detector with the run's prompts.
+    Detector,
+    /// The detector's flat ground, everything else unsafe.
+    FlatGround,
+    /// The VLM's own unsafe boxes.
+    VlmBoxes,
+    /// Only the hazard mask the client sent.
+    ClientMask,
 }
 
 /// Something a run could not do as asked, and what it did instead.
@@ -123,4 +188,10 @@ pub enum WarningCode {
     RankingFallback,
     /// The candidate radius from the pad box was out of bounds and was brought in.
     RadiusBounded,
+    /// No semantic source ran: people, vehicles and objects on the ground cannot be seen.
+    SemanticUnchecked,
+    /// No hazard source ran at all: no zones and no pad verdict are given.
+    NothingChecked,
+    /// The run's `preference` was not used (ranking by preference needs agent 2).
+    PreferenceIgnored,
 }

@@ -5,6 +5,7 @@ use std::time::Instant;
 
 use thiserror::Error;
 
+use super::coverage::{self, Looked};
 use super::plan::Plan;
 use super::stages::decode::{self, Decoded};
 use super::stages::pictures::Pictures;
@@ -186,7 +187,23 @@ impl Runner {
         )
         .await?;
 
-        // 6. Final fusion, candidates and the pad verdict.
+        // What was looked at decides what may be answered.
+        let coverage = coverage::of_run(Looked {
+            geometry: gradient_unsafe.is_some(),
+            client_depth: batch.depth.is_some(),
+            semantic: semantic.source,
+            vocabulary: refined.vocabulary.clone().or(semantic.vocabulary.clone()),
+            vlm: refined.assessment.is_some(),
+        });
+        run.warnings.extend(coverage::warnings(
+            &coverage,
+            &self.backends,
+            options,
+            plan.agent_ranking,
+        ));
+        let checked = coverage.checked_anything();
+
+        // 6. Final fusion, candidates and the pad verdict; none where nothing was looked at.
         let final_unsafe = match &refined.unsafe_mask {
             Some(refined_unsafe) => {
                 let fuse = stages::fusing(gradient_unsafe.clone(), Some(refined_unsafe.clone()), width, height);
@@ -200,12 +217,12 @@ impl Runner {
             refined.pad_bbox,
             options.radius_px,
             options.eta,
-            options.top_k,
+            if checked { options.top_k } else { 0 },
             &mut run,
         )
         .await?;
         let pad = zones::pad_verdict(
-            refined.pad_bbox,
+            refined.pad_bbox.filter(|_| checked),
             refined.assessment.as_ref(),
             &final_unsafe,
             options.eta,
@@ -257,7 +274,7 @@ impl Runner {
                 initial: initial_prompts,
                 refined: refined.prompts,
             },
-            unsafe_fraction: final_unsafe.fraction(),
+            unsafe_fraction: checked.then(|| final_unsafe.fraction()),
             radius_px: zones.radius,
             candidates: zones.feasible,
             zones: ranked.zones,
@@ -269,6 +286,7 @@ impl Runner {
                 })
                 .collect(),
             timings_ms: run.timings,
+            coverage,
             warnings: run.warnings,
         };
         Ok(RunOutput {

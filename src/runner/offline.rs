@@ -46,11 +46,14 @@ pub async fn run_command(args: RunArgs) -> anyhow::Result<()> {
     for warning in &output.result.warnings {
         eprintln!("warning: {warning}");
     }
+    let unsafe_fraction = match output.result.unsafe_fraction {
+        Some(fraction) => format!("unsafe fraction {fraction:.3}"),
+        None => "nothing checked".to_string(),
+    };
     eprintln!(
-        "{} zones, {} feasible candidates, unsafe fraction {:.3}; wrote {}",
+        "{} zones, {} feasible candidates, {unsafe_fraction}; wrote {}",
         output.result.zones.len(),
         output.result.candidates.len(),
-        output.result.unsafe_fraction,
         args.out.display()
     );
     Ok(())

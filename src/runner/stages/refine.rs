@@ -24,6 +24,8 @@ pub struct Refined {
     pub unsafe_mask: Option<Arc<Mask>>,
     /// The prompt list of the last round agent 1 answered.
     pub prompts: Option<Vec<String>>,
+    /// The prompts of the last refined detection that answered (empty: nothing left to detect).
+    pub vocabulary: Option<Vec<String>>,
     /// Agent 1's last verdict and the share of samples agreeing with it.
     pub assessment: Option<(PadAssessment, f64)>,
     pub pad_bbox: Option<[f64; 4]>,
@@ -53,6 +55,7 @@ pub async fn refine(
     let mut refined = Refined {
         unsafe_mask: None,
         prompts: None,
+        vocabulary: None,
         assessment: None,
         pad_bbox: input.pad_bbox,
     };
@@ -149,6 +152,7 @@ pub async fn refine(
             .cpu(fusing(input.gradient_unsafe.clone(), Some(mask.clone()), width, height))
             .await?;
         refined.unsafe_mask = Some(mask);
+        refined.vocabulary = Some(prompts.clone());
     }
     Ok(refined)
 }

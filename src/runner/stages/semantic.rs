@@ -7,7 +7,7 @@ use std::sync::Arc;
 use image::RgbImage;
 
 use crate::pipeline::hazards::{self, Detection};
-use crate::pipeline::result::WarningCode;
+use crate::pipeline::result::{SemanticSource, WarningCode};
 use crate::pipeline::Mask;
 use crate::runner::plan::Semantic;
 use crate::runner::state::RunState;
@@ -26,6 +26,10 @@ pub struct SemanticHazards {
     pub unsafe_mask: Option<Arc<Mask>>,
     /// The pad box `[x, y, w, h]`, the client's or the best detected one.
     pub pad_bbox: Option<[f64; 4]>,
+    /// What found them; None when no source answered.
+    pub source: Option<SemanticSource>,
+    /// The prompts the detector answered (detector sources only).
+    pub vocabulary: Option<Vec<String>>,
 }
 
 /// The run's semantic hazards from `source`. `prompts` are the initial ones; the pad
@@ -43,18 +47,22 @@ pub async fn hazards(
     let mut found = SemanticHazards {
         unsafe_mask: client_hazards.clone(),
         pad_bbox,
+        source: client_hazards.is_some().then_some(SemanticSource::ClientMask),
+        vocabulary: None,
     };
     match source {
         Semantic::None => {}
         Semantic::Detector => {
-            let mut prompts = prompts.to_vec();
+            let mut pass_prompts = prompts.to_vec();
             if pad_bbox.is_none() {
-                prompts.push(runner.pad_prompt.clone());
+                pass_prompts.push(runner.pad_prompt.clone());
             }
-            match detect(runner, Stage::Detect, decision, &prompts, run).await {
+            match detect(runner, Stage::Detect, decision, &pass_prompts, run).await {
                 Ok(detections) => {
                     let (pad, hazards) = split_pad(&runner.pad_prompt, detections);
                     found.pad_bbox = pad_bbox.or(pad);
+                    found.source = Some(SemanticSource::Detector);
+                    found.vocabulary = Some(prompts.to_vec());
                     found.unsafe_mask = Some(
                         runner
                             .cpu(move || {
@@ -71,6 +79,8 @@ pub async fn hazards(
             let prompts = [FLAT_GROUND_PROMPT.to_string()];
             match detect(runner, Stage::Detect, decision, &prompts, run).await {
                 Ok(detections) => {
+                    found.source = Some(SemanticSource::FlatGround);
+                    found.vocabulary = Some(prompts.to_vec());
                     found.unsafe_mask = Some(
                         runner
                             .cpu(move || {
@@ -104,6 +114,7 @@ pub async fn hazards(
                         );
                         boxes.truncate(MAX_DETECTIONS);
                     }
+                    found.source = Some(SemanticSource::VlmBoxes);
                     found.unsafe_mask = Some(
                         runner
                             .cpu(move || {

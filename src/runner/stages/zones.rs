@@ -10,7 +10,7 @@ use crate::pipeline::Mask;
 use crate::runner::state::RunState;
 use crate::runner::{RunError, Runner, Stage};
 
-/// The candidate radius and the first `top_k` feasible circles.
+/// The candidate radius and the first `top_k` feasible circles (none when `top_k` is 0).
 pub struct Zones {
     pub radius: f64,
     pub feasible: Vec<Candidate>,
@@ -38,6 +38,11 @@ pub async fn feasible(
                 candidates::MAX_RADIUS_PX
             ),
         );
+    }
+    if top_k == 0 {
+        // None asked for (nothing was looked at): no lattice to score.
+        let feasible = run.timed(Stage::Zones, async { Vec::new() }).await;
+        return Ok(Zones { radius, feasible });
     }
     let mask = final_unsafe.clone();
     let feasible = run
