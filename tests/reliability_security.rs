@@ -240,6 +240,11 @@ async fn upstream_keys_appear_only_in_their_headers(log_format: &str) {
         .unwrap();
     answers.push(String::from_utf8_lossy(&help.stdout).to_string());
     let log = server.stop_and_read_log();
+    // Its stderr is a pipe, not a terminal: plain text, no colour codes.
+    assert!(
+        !log.contains('\u{1b}'),
+        "ANSI escape codes in a log that is not a terminal"
+    );
 
     let mut places = 0;
     for marker in [&openai_key, &dinox_token] {

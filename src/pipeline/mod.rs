@@ -3,6 +3,7 @@
 
 mod bits;
 pub mod buffers;
+pub mod camera;
 pub mod candidates;
 pub mod decode;
 pub mod depth;
