@@ -3,7 +3,7 @@
 //! not read "safe" where nothing was looked at.
 
 use crate::backends::Backends;
-use crate::pipeline::options::RunOptions;
+use crate::pipeline::options::{Method, RunOptions};
 use crate::pipeline::result::{
     Coverage, DepthSource, GeometryCoverage, SemanticCoverage, SemanticSource, Warning, WarningCode,
 };
@@ -90,6 +90,15 @@ pub fn warnings(coverage: &Coverage, backends: &Backends, options: &RunOptions, 
         }
     }
     warnings
+}
+
+/// One line for the pictures: the method and what the run could not see.
+pub fn caption(method: Method, coverage: &Coverage) -> String {
+    if coverage.unseen.is_empty() {
+        format!("method {method}")
+    } else {
+        format!("method {method} · not checked: {}", coverage.unseen.join("; "))
+    }
 }
 
 /// What the configured backends can see, for `/readyz` and the start-up log.
@@ -189,6 +198,14 @@ mod tests {
         assert_eq!(found[0].code, WarningCode::PreferenceIgnored);
         assert!(found[0].message.contains("garage door"));
         assert!(warnings(&coverage, &Backends::default(), &options, true).is_empty());
+    }
+
+    #[test]
+    fn the_caption_names_the_method_and_what_was_not_seen() {
+        let text = caption(Method::Gradient, &of_run(looked(true, None)));
+        assert_eq!(text, format!("method gradient · not checked: {SEMANTIC_KINDS}"));
+        let all_seen = of_run(looked(true, Some(SemanticSource::Detector)));
+        assert_eq!(caption(Method::DetectorGradient, &all_seen), "method detector+gradient");
     }
 
     #[test]
