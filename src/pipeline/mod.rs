@@ -15,6 +15,7 @@ pub mod parallel;
 pub mod ranking;
 pub mod render;
 pub mod result;
+pub mod text;
 
 pub use buffers::{Mask, Plane};
 pub use error::PipelineError;
