@@ -16,7 +16,11 @@ use seesay::pipeline::flatness::{
 };
 use seesay::pipeline::options::GradientParams;
 use seesay::pipeline::ranking::heuristic_zones;
-use seesay::pipeline::render::{candidates_overlay, encode_png, mask_image, ranked_overlay, safety_overlay};
+use seesay::pipeline::render::{
+    candidates_overlay, encode_png, hazard_overlay, hazard_wash, mask_image, no_candidate_overlay, ranked_overlay,
+    safety_overlay,
+};
+use seesay::pipeline::result::{PadSource, PadVerdict};
 use seesay::pipeline::{Mask, Plane};
 
 /// CPU time of the calling thread, in nanoseconds.
@@ -226,15 +230,31 @@ fn bench_render<M: Measurement>(c: &mut Criterion<M>) {
         group.bench_function(BenchmarkId::new("safety_map_png", &size), |b| {
             b.iter(|| encode_png(&mask_image(&fused)))
         });
-        group.bench_function(BenchmarkId::new("overlay_png", &size), |b| {
-            b.iter(|| encode_png(&safety_overlay(&frame, &fused)))
+        // The pictures for people: the hazards marked once, then each picture's text and zones.
+        let caption = "method gradient · not checked: people, vehicles, objects (no detector)";
+        let pad = PadVerdict {
+            safe: Some(true),
+            source: PadSource::Geometry,
+            bbox: Some([0.45 * w as f64, 0.4 * h as f64, 0.1 * w as f64, 0.1 * h as f64]),
+            confidence: None,
+        };
+        group.bench_function(BenchmarkId::new("hazard_wash", &size), |b| {
+            b.iter(|| hazard_wash(&frame, &fused))
         });
+        group.bench_function(BenchmarkId::new("overlay_png", &size), |b| {
+            b.iter(|| encode_png(&hazard_overlay(&hazard_wash(&frame, &fused), caption)))
+        });
+        let wash = hazard_wash(&frame, &fused);
+        group.bench_function(BenchmarkId::new("ranked_overlay_png", &size), |b| {
+            b.iter(|| encode_png(&ranked_overlay(&wash, &zones, &pad, caption)))
+        });
+        group.bench_function(BenchmarkId::new("no_candidate_overlay_png", &size), |b| {
+            b.iter(|| encode_png(&no_candidate_overlay(&wash, &pad, caption)))
+        });
+        // What agent 2 sees (and `candidates_overlay` stores): the green/red tints, numbered.
         let overlay = safety_overlay(&frame, &fused);
         group.bench_function(BenchmarkId::new("candidates_overlay_png", &size), |b| {
             b.iter(|| encode_png(&candidates_overlay(&overlay, &scored)))
-        });
-        group.bench_function(BenchmarkId::new("ranked_overlay_png", &size), |b| {
-            b.iter(|| encode_png(&ranked_overlay(&overlay, &zones)))
         });
     }
     group.finish();

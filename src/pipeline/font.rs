@@ -1,7 +1,9 @@
-//! A 5×7 bitmap font for the labels of the pictures: digits and '#'.
+//! A 5×7 bitmap font of digits for the candidate numbers of the overlay
+//! agent 2 sees (`render::candidates_overlay`), which keeps its look; the
+//! pictures for people use `text` (a TrueType font).
 //!
 //! Drawn scaled with a dark backing box, so numbers stay readable on any
-//! background at 1280×720 and above. No font files are needed.
+//! background at 1280×720 and above.
 
 use image::{Rgb, RgbImage};
 
@@ -22,7 +24,6 @@ fn glyph(c: char) -> Option<[u8; GLYPH_HEIGHT]> {
         '7' => [0x1f, 0x01, 0x02, 0x04, 0x08, 0x08, 0x08],
         '8' => [0x0e, 0x11, 0x11, 0x0e, 0x11, 0x11, 0x0e],
         '9' => [0x0e, 0x11, 0x11, 0x0f, 0x01, 0x02, 0x0c],
-        '#' => [0x0a, 0x0a, 0x1f, 0x0a, 0x1f, 0x0a, 0x0a],
         _ => return None,
     })
 }
@@ -95,7 +96,7 @@ mod tests {
 
     #[test]
     fn every_digit_has_a_distinct_glyph() {
-        let glyphs: Vec<_> = "0123456789#".chars().map(|c| glyph(c).unwrap()).collect();
+        let glyphs: Vec<_> = "0123456789".chars().map(|c| glyph(c).unwrap()).collect();
         for (i, a) in glyphs.iter().enumerate() {
             assert!(glyphs[i + 1..].iter().all(|b| a != b));
         }

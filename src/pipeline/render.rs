@@ -1,11 +1,22 @@
 //! Pictures of each stage, as the VLM and the user see them.
+//!
+//! Two families. What the VLM agents see is what METHOD.md describes (and
+//! the prompts say): the frame tinted green where safe and red where unsafe
+//! ([`safety_overlay`]), and that overlay with every candidate numbered
+//! ([`candidates_overlay`]). What people look at is drawn for reading: safe
+//! ground left as the camera saw it, hazards under a hatched red wash with a
+//! crisp outline ([`hazard_wash`]), a legend, a caption, the ranked zones
+//! with their key and the pad's verdict ([`hazard_overlay`],
+//! [`ranked_overlay`], [`no_candidate_overlay`]).
 
 use image::codecs::png::{CompressionType, FilterType, PngEncoder};
 use image::{GrayImage, ImageEncoder, Rgb, RgbImage};
 
 use super::candidates::{disk_row_span, Candidate};
 use super::font::{draw_label, label_scale};
-use super::ranking::RankedZone;
+use super::ranking::{RankedZone, ZoneSource};
+use super::result::{PadSource, PadVerdict};
+use super::text::{boxed, centred_badge, fitted_line, shade_rect, Line, Rect};
 use super::Mask;
 
 /// Tint of safe pixels in the overlays.
@@ -17,15 +28,6 @@ const TINT_WEIGHT: u16 = 115;
 
 /// Outline colour of the candidate circles.
 const CANDIDATE_COLOUR: Rgb<u8> = Rgb([255, 255, 255]);
-/// Colours of ranks 1, 2, 3, ... (repeating): gold, cyan, magenta, orange, blue, lime.
-const RANK_COLOURS: [[u8; 3]; 6] = [
-    [255, 215, 0],
-    [0, 229, 255],
-    [255, 64, 255],
-    [255, 140, 0],
-    [64, 120, 255],
-    [160, 255, 64],
-];
 
 /// A mask as an 8-bit picture: 255 where set, 0 elsewhere.
 pub fn mask_image(mask: &Mask) -> GrayImage {
@@ -116,22 +118,524 @@ pub fn candidates_overlay(overlay: &RgbImage, candidates: &[Candidate]) -> RgbIm
     out
 }
 
+/// The wash over unsafe pixels in the pictures for people.
+pub const HAZARD_COLOUR: [u8; 3] = [235, 20, 20];
+/// The outline at the boundary of the unsafe areas, and of the legend's swatch.
+pub const HAZARD_EDGE: [u8; 3] = [255, 36, 36];
+/// Weight of the wash between the hatch lines, and on them, out of 256.
+const WASH_WEIGHT: u16 = 92;
+const HATCH_WEIGHT: u16 = 176;
+
+/// Colours of ranks 1, 2, 3, ... in the ranked overlay (repeating): yellow,
+/// cyan, blue, white, violet, cream; none of them near the unsafe red or the
+/// pad's verdict colours.
+const RANK_COLOURS: [[u8; 3]; 6] = [
+    [255, 214, 0],
+    [0, 214, 255],
+    [80, 130, 255],
+    [250, 250, 250],
+    [196, 150, 255],
+    [255, 236, 140],
+];
+
+/// Colours of the pad box by verdict: safe, unsafe, unknown.
+const PAD_SAFE: Rgb<u8> = Rgb([90, 232, 90]);
+const PAD_UNSAFE: Rgb<u8> = Rgb([255, 84, 84]);
+const PAD_UNKNOWN: Rgb<u8> = Rgb([160, 160, 160]);
+/// The legend's and caption's text.
+const TEXT_COLOUR: Rgb<u8> = Rgb([240, 240, 240]);
+/// The outlines that keep coloured lines apart from any background.
+const DARK: Rgb<u8> = Rgb([15, 15, 15]);
+
 /// The colour of rank `rank` (1 = best) in the ranked overlay.
 pub fn rank_colour(rank: usize) -> Rgb<u8> {
     Rgb(RANK_COLOURS[rank.saturating_sub(1) % RANK_COLOURS.len()])
 }
 
-/// The overlay with the ranked zones in distinct colours, labelled 1..n.
-pub fn ranked_overlay(overlay: &RgbImage, zones: &[RankedZone]) -> RgbImage {
-    let mut out = overlay.clone();
-    let (thickness, scale) = (2.0 * line_width(&out), label_scale(out.width(), out.height()) + 1);
-    // Worst first, so the best zone's outline is on top where circles touch.
-    for z in zones.iter().rev() {
-        draw_ring(&mut out, z.cx, z.cy, z.r, thickness, rank_colour(z.rank));
+/// How the hazards of a picture are marked, from its size.
+struct HazardStyle {
+    /// Width of the outline, inside the unsafe area.
+    edge: usize,
+    /// The hatch: a line `stripe` pixels wide every `period` pixels, diagonal.
+    period: usize,
+    stripe: usize,
+}
+
+impl HazardStyle {
+    fn of(img: &RgbImage) -> HazardStyle {
+        let period = (img.width().min(img.height()) as usize / 40).max(8);
+        HazardStyle {
+            edge: line_width(img) as usize,
+            period,
+            stripe: (period / 4).max(2),
+        }
     }
-    for z in zones.iter().rev() {
-        draw_label(&mut out, &z.rank.to_string(), z.cx, z.cy, scale, rank_colour(z.rank));
+}
+
+/// Set where `mask` is set and a clear pixel lies within `thickness`
+/// pixels (in x and in y): the inner rim of each unsafe area, `thickness`
+/// wide. The picture's border is no boundary.
+fn hazard_edge(mask: &Mask, thickness: usize) -> Vec<u8> {
+    let (w, h) = (mask.width(), mask.height());
+    let reach = thickness.min(w.max(h));
+    let data = mask.data();
+    // Per row: a clear pixel within `reach` columns, by ORs of the row's
+    // clear pixels shifted by 1..=reach either way (loops that vectorise).
+    let mut near = vec![0u8; w * h];
+    let mut clear = vec![0u8; w];
+    for (row, out) in data.chunks_exact(w).zip(near.chunks_exact_mut(w)) {
+        clear.iter_mut().zip(row).for_each(|(c, &m)| *c = u8::from(m == 0));
+        out.copy_from_slice(&clear);
+        for d in 1..=reach.min(w - 1) {
+            out[d..].iter_mut().zip(&clear[..w - d]).for_each(|(o, &c)| *o |= c);
+            out[..w - d].iter_mut().zip(&clear[d..]).for_each(|(o, &c)| *o |= c);
+        }
     }
+    // Then per column: such a pixel within `reach` rows.
+    let mut edge = vec![0u8; w * h];
+    for (y, out) in edge.chunks_exact_mut(w).enumerate() {
+        for near_row in near[y.saturating_sub(reach) * w..(y + reach + 1).min(h) * w].chunks_exact(w) {
+            out.iter_mut().zip(near_row).for_each(|(o, &n)| *o |= n);
+        }
+        out.iter_mut()
+            .zip(&data[y * w..(y + 1) * w])
+            .for_each(|(o, &m)| *o &= u8::from(m != 0));
+    }
+    edge
+}
+
+/// Marks the unsafe pixels of `img` in place: the hatched wash, the outline at their rim.
+fn paint_hazards(img: &mut RgbImage, mask: &Mask, style: &HazardStyle) {
+    let w = img.width() as usize;
+    if w == 0 {
+        return;
+    }
+    let edge = hazard_edge(mask, style.edge);
+    // The wash's weight at each hatch phase, (x + y) mod period, laid out so
+    // that row y reads its weights from offset y mod period.
+    let weights: Vec<u16> = (0..w + style.period)
+        .map(|k| {
+            if k % style.period < style.stripe {
+                HATCH_WEIGHT
+            } else {
+                WASH_WEIGHT
+            }
+        })
+        .collect();
+    let pixels: &mut [u8] = img;
+    let rows = pixels
+        .chunks_exact_mut(w * 3)
+        .zip(mask.data().chunks_exact(w))
+        .zip(edge.chunks_exact(w));
+    for (y, ((row, mask_row), edge_row)) in rows.enumerate() {
+        let weights = &weights[y % style.period..y % style.period + w];
+        // Runs of unsafe pixels; clear ones are skipped untouched.
+        let mut x = 0;
+        while let Some(start) = mask_row[x..].iter().position(|&m| m != 0) {
+            let start = x + start;
+            let end = mask_row[start..].iter().position(|&m| m == 0).map_or(w, |n| start + n);
+            let run = row[start * 3..end * 3]
+                .chunks_exact_mut(3)
+                .zip(&edge_row[start..end])
+                .zip(&weights[start..end]);
+            for ((px, &e), &weight) in run {
+                if e != 0 {
+                    px.copy_from_slice(&HAZARD_EDGE);
+                } else {
+                    for (p, c) in px.iter_mut().zip(HAZARD_COLOUR) {
+                        *p = ((*p as u16 * (256 - weight) + c as u16 * weight + 128) >> 8) as u8;
+                    }
+                }
+            }
+            x = end;
+        }
+    }
+}
+
+/// The frame as people see it: safe pixels exactly as the camera saw them,
+/// unsafe ones under a translucent hatched red wash, outlined in red at
+/// their boundary. A mask of another size than the frame marks nothing.
+pub fn hazard_wash(frame: &RgbImage, unsafe_mask: &Mask) -> RgbImage {
+    let mut out = frame.clone();
+    if (unsafe_mask.width(), unsafe_mask.height()) == (frame.width() as usize, frame.height() as usize) {
+        paint_hazards(&mut out, unsafe_mask, &HazardStyle::of(frame));
+    }
+    out
+}
+
+/// Sizes of the text of a picture, from its shorter side: legible at
+/// 1280×720 (a 28 px line) and growing with the frame.
+struct TextSizes {
+    /// Line height of the legend, the caption and the pad label.
+    text: f32,
+    /// Padding around text and between legend rows.
+    pad: i64,
+    /// Line height of the rank numbers and of "no safe zone".
+    big: f32,
+}
+
+impl TextSizes {
+    fn of(img: &RgbImage) -> TextSizes {
+        let short = img.width().min(img.height()) as f32;
+        let text = (short / 26.0).max(11.0);
+        TextSizes {
+            text,
+            pad: (text * 0.3).round().max(2.0) as i64,
+            big: (short / 9.0).max(16.0),
+        }
+    }
+}
+
+/// What a legend row shows left of its words.
+enum Swatch {
+    /// A patch of ground marked unsafe.
+    Hazard,
+    /// A patch of ground left as it is.
+    Clear,
+    /// A zone's ring.
+    Ring(Rgb<u8>),
+    /// Words only.
+    None,
+}
+
+struct LegendRow {
+    swatch: Swatch,
+    text: String,
+    colour: Rgb<u8>,
+}
+
+impl LegendRow {
+    fn new(swatch: Swatch, text: impl Into<String>) -> LegendRow {
+        LegendRow {
+            swatch,
+            text: text.into(),
+            colour: TEXT_COLOUR,
+        }
+    }
+}
+
+/// The neutral ground of the legend's swatches.
+const SWATCH_GROUND: Rgb<u8> = Rgb([150, 150, 150]);
+
+fn stroke_rect(img: &mut RgbImage, rect: Rect, width: i64, colour: Rgb<u8>) {
+    let w = width.max(1);
+    for side in [
+        Rect::at(rect.x0, rect.y0, rect.width(), w),
+        Rect::at(rect.x0, rect.y1 - w, rect.width(), w),
+        Rect::at(rect.x0, rect.y0, w, rect.height()),
+        Rect::at(rect.x1 - w, rect.y0, w, rect.height()),
+    ] {
+        shade_rect(img, side, colour, 256);
+    }
+}
+
+fn draw_swatch(img: &mut RgbImage, swatch: &Swatch, rect: Rect, style: &HazardStyle) {
+    let line = (rect.height() / 8).max(2);
+    match swatch {
+        Swatch::Hazard | Swatch::Clear => {
+            let (w, h) = (rect.width().max(0) as u32, rect.height().max(0) as u32);
+            let mut tile = RgbImage::from_pixel(w, h, SWATCH_GROUND);
+            if matches!(swatch, Swatch::Hazard) {
+                // A patch of unsafe ground inside clear ground, so its rim shows.
+                let mut mask = Mask::empty(w as usize, h as usize);
+                for y in 1..(h as usize).saturating_sub(1) {
+                    for x in 1..(w as usize).saturating_sub(1) {
+                        mask.set(x, y, true);
+                    }
+                }
+                let tile_style = HazardStyle {
+                    edge: line as usize,
+                    ..*style
+                };
+                paint_hazards(&mut tile, &mask, &tile_style);
+            } else {
+                stroke_rect(&mut tile, Rect::at(0, 0, w as i64, h as i64), 1, TEXT_COLOUR);
+            }
+            image::imageops::replace(img, &tile, rect.x0, rect.y0);
+        }
+        Swatch::Ring(colour) => {
+            let (cx, cy) = ((rect.x0 + rect.x1) as f64 / 2.0, (rect.y0 + rect.y1) as f64 / 2.0);
+            let r = rect.height() as f64 / 2.0;
+            draw_ring(img, cx, cy, r, (line + 1) as f64, *colour);
+        }
+        Swatch::None => {}
+    }
+}
+
+/// The picture's caption: one line on a dark strip along the bottom.
+/// Returns the strip's height (0 without a caption).
+fn draw_caption(img: &mut RgbImage, caption: &str, sizes: &TextSizes) -> i64 {
+    if caption.trim().is_empty() {
+        return 0;
+    }
+    let (w, h) = (img.width() as i64, img.height() as i64);
+    let line = fitted_line(caption.trim(), sizes.text, (w - 2 * sizes.pad) as f32);
+    let strip_h = sizes.text.ceil() as i64 + 2 * sizes.pad;
+    shade_rect(img, Rect::at(0, h - strip_h, w, strip_h), Rgb([0, 0, 0]), 180);
+    // Vertically centred in the strip whatever size the line was fitted to.
+    let top = (h - strip_h) as f32 + (strip_h as f32 - line.height()) / 2.0;
+    line.draw_at(img, sizes.pad as f32, top, TEXT_COLOUR);
+    strip_h
+}
+
+/// Draws the legend in the corner where it covers least of `avoid` (top
+/// left on ties), above a bottom strip `bottom` pixels high; returns its box.
+fn draw_legend(img: &mut RgbImage, rows: &[LegendRow], avoid: &[Rect], bottom: i64, sizes: &TextSizes) -> Rect {
+    let style = HazardStyle::of(img);
+    let (w, h) = (img.width() as i64, img.height() as i64);
+    let pad = sizes.pad;
+    let lines: Vec<Line> = rows.iter().map(|r| Line::new(&r.text, sizes.text)).collect();
+    let row_h = sizes.text.ceil() as i64 + pad;
+    let swatch = (sizes.text * 0.8).round() as i64;
+    let widest = lines.iter().map(|l| l.width.ceil() as i64).max().unwrap_or(0);
+    let (legend_w, legend_h) = (3 * pad + swatch + widest, pad + rows.len() as i64 * row_h);
+    let margin = pad;
+    let corners = [
+        (margin, margin),
+        (w - legend_w - margin, margin),
+        (margin, h - bottom - legend_h - margin),
+        (w - legend_w - margin, h - bottom - legend_h - margin),
+    ];
+    let cost = |&(x, y): &(i64, i64)| -> i64 {
+        let rect = Rect::at(x, y, legend_w, legend_h);
+        avoid.iter().map(|a| rect.overlap(a)).sum()
+    };
+    let (x, y) = corners.iter().copied().min_by_key(|c| cost(c)).expect("four corners");
+    let rect = Rect::at(x, y, legend_w, legend_h).moved_inside(img.width(), img.height());
+    shade_rect(img, rect, Rgb([0, 0, 0]), 175);
+    for (i, (row, line)) in rows.iter().zip(&lines).enumerate() {
+        let top = rect.y0 + pad + i as i64 * row_h;
+        let text_top = top + (sizes.text.ceil() as i64 - line.height().round() as i64) / 2;
+        let swatch_top = top + (sizes.text.ceil() as i64 - swatch) / 2;
+        draw_swatch(
+            img,
+            &row.swatch,
+            Rect::at(rect.x0 + pad, swatch_top, swatch, swatch),
+            &style,
+        );
+        line.draw_at(img, (rect.x0 + 2 * pad + swatch) as f32, text_top as f32, row.colour);
+    }
+    rect
+}
+
+/// The legend rows every picture for people has.
+fn hazard_rows() -> Vec<LegendRow> {
+    vec![
+        LegendRow::new(Swatch::Hazard, "unsafe: hazard found"),
+        LegendRow::new(Swatch::Clear, "clear: no hazard seen"),
+    ]
+}
+
+/// "pad: safe (VLM, 80% agree)", "pad: unsafe (geometry)", "pad: unknown (not judged)".
+pub fn pad_text(pad: &PadVerdict) -> String {
+    let verdict = match pad.safe {
+        Some(true) => "safe",
+        Some(false) => "unsafe",
+        None => "unknown",
+    };
+    let source = match (pad.source, pad.confidence) {
+        (PadSource::Vlm, Some(share)) => format!("VLM, {:.0}% agree", share * 100.0),
+        (PadSource::Vlm, None) => "VLM".to_string(),
+        (PadSource::Geometry, _) => "geometry".to_string(),
+        (PadSource::Unknown, _) => "not judged".to_string(),
+    };
+    format!("pad: {verdict} ({source})")
+}
+
+fn pad_colour(pad: &PadVerdict) -> Rgb<u8> {
+    match pad.safe {
+        Some(true) => PAD_SAFE,
+        Some(false) => PAD_UNSAFE,
+        None => PAD_UNKNOWN,
+    }
+}
+
+/// The pad's box and its verdict, placed: the box, and the label above it
+/// (below it at the top of the picture).
+struct PadMark {
+    bbox: Rect,
+    label: Line,
+    label_at: Rect,
+}
+
+fn place_pad(img: &RgbImage, pad: &PadVerdict, sizes: &TextSizes) -> Option<PadMark> {
+    let [x, y, w, h] = pad.bbox?;
+    if ![x, y, w, h].iter().all(|v| v.is_finite()) || w <= 0.0 || h <= 0.0 {
+        return None;
+    }
+    let bbox = Rect {
+        x0: x.round() as i64,
+        y0: y.round() as i64,
+        x1: (x + w).round() as i64,
+        y1: (y + h).round() as i64,
+    };
+    let label = Line::new(&pad_text(pad), sizes.text);
+    let (label_w, label_h) = (
+        label.width.ceil() as i64 + 2 * sizes.pad,
+        label.height().ceil() as i64 + 2 * sizes.pad,
+    );
+    let gap = 2 * line_width(img) as i64 + 4;
+    let above = bbox.y0 - gap - label_h;
+    let label_y = if above >= 0 { above } else { bbox.y1 + gap };
+    let label_at = Rect::at(bbox.x0, label_y, label_w, label_h).moved_inside(img.width(), img.height());
+    Some(PadMark { bbox, label, label_at })
+}
+
+/// Dashes of `colour` along the sides of `rect`, `width` thick (inside it),
+/// `dash` long with gaps as long, from each corner.
+fn dash_rect(img: &mut RgbImage, rect: Rect, width: i64, dash: i64, colour: Rgb<u8>) {
+    let dash = dash.max(1);
+    for x in (rect.x0..rect.x1).step_by(2 * dash as usize) {
+        let len = dash.min(rect.x1 - x);
+        shade_rect(img, Rect::at(x, rect.y0, len, width), colour, 256);
+        shade_rect(img, Rect::at(x, rect.y1 - width, len, width), colour, 256);
+    }
+    for y in (rect.y0..rect.y1).step_by(2 * dash as usize) {
+        let len = dash.min(rect.y1 - y);
+        shade_rect(img, Rect::at(rect.x0, y, width, len), colour, 256);
+        shade_rect(img, Rect::at(rect.x1 - width, y, width, len), colour, 256);
+    }
+}
+
+/// The pad's box (dashed in its verdict's colour, just outside the box, on
+/// a dark line) and its label.
+fn draw_pad(img: &mut RgbImage, mark: &PadMark, pad: &PadVerdict, sizes: &TextSizes) {
+    let t = 2 * line_width(img) as i64;
+    let colour = pad_colour(pad);
+    let b = mark.bbox;
+    let around = |by: i64| Rect::at(b.x0 - by, b.y0 - by, b.width() + 2 * by, b.height() + 2 * by);
+    stroke_rect(img, around(t + 1), t + 2, DARK);
+    dash_rect(img, around(t), t, 3 * t, colour);
+    boxed(img, &mark.label, mark.label_at.x0, mark.label_at.y0, sizes.pad, colour);
+}
+
+/// The legend row of a pad verdict without a box to label, in the verdict's colour.
+fn pad_row(pad: &PadVerdict) -> LegendRow {
+    LegendRow {
+        colour: pad_colour(pad),
+        ..LegendRow::new(Swatch::None, pad_text(pad))
+    }
+}
+
+/// A picture of the hazards for people: `wash` ([`hazard_wash`]) with the
+/// legend and `caption` (the method and what it could not see).
+pub fn hazard_overlay(wash: &RgbImage, caption: &str) -> RgbImage {
+    let mut out = wash.clone();
+    let sizes = TextSizes::of(&out);
+    let bottom = draw_caption(&mut out, caption, &sizes);
+    draw_legend(&mut out, &hazard_rows(), &[], bottom, &sizes);
+    out
+}
+
+/// Legend rows of the rank key: one per colour used, "1 best", "2", ...
+/// (ranks sharing a colour on one row), and who ordered the zones.
+fn rank_rows(zones: &[RankedZone]) -> Vec<LegendRow> {
+    let n = zones.iter().map(|z| z.rank).max().unwrap_or(0);
+    let mut rows: Vec<LegendRow> = (1..=n.min(RANK_COLOURS.len()))
+        .map(|first| {
+            let ranks: Vec<String> = (first..=n).step_by(RANK_COLOURS.len()).map(|r| r.to_string()).collect();
+            let mut text = ranks.join(", ");
+            if first == 1 {
+                text = text.replacen('1', "1 best", 1);
+            }
+            LegendRow::new(Swatch::Ring(rank_colour(first)), text)
+        })
+        .collect();
+    let by_vlm = zones.iter().filter(|z| z.source == ZoneSource::Vlm).count();
+    let order = match by_vlm {
+        0 => "order: heuristic",
+        k if k == zones.len() => "order: VLM",
+        _ => "order: VLM + heuristic",
+    };
+    rows.push(LegendRow::new(Swatch::None, order));
+    rows
+}
+
+/// The box of a zone's circle.
+fn zone_box(z: &RankedZone) -> Rect {
+    Rect {
+        x0: (z.cx - z.r).floor() as i64,
+        y0: (z.cy - z.r).floor() as i64,
+        x1: (z.cx + z.r).ceil() as i64,
+        y1: (z.cy + z.r).ceil() as i64,
+    }
+}
+
+/// The ranked zones for people: `wash` ([`hazard_wash`]) with each zone's
+/// circle in its rank's colour and its rank in large numbers, the pad's box
+/// and verdict, a legend with the rank key, and `caption`.
+pub fn ranked_overlay(wash: &RgbImage, zones: &[RankedZone], pad: &PadVerdict, caption: &str) -> RgbImage {
+    let mut out = wash.clone();
+    let sizes = TextSizes::of(&out);
+    let t = 2.0 * line_width(&out);
+    // Worst first, so the best zone's ring and number are on top where circles touch.
+    for z in zones.iter().rev() {
+        draw_ring(&mut out, z.cx, z.cy, z.r + 1.0, t + 2.0, DARK);
+        draw_ring(&mut out, z.cx, z.cy, z.r, t, rank_colour(z.rank));
+    }
+    let mut avoid: Vec<Rect> = zones.iter().map(zone_box).collect();
+    for z in zones.iter().rev() {
+        let label = Line::new(&z.rank.to_string(), sizes.big);
+        avoid.push(centred_badge(
+            &mut out,
+            &label,
+            z.cx,
+            z.cy,
+            sizes.pad,
+            rank_colour(z.rank),
+        ));
+    }
+    let mark = place_pad(&out, pad, &sizes);
+    if let Some(mark) = &mark {
+        draw_pad(&mut out, mark, pad, &sizes);
+        avoid.extend([mark.bbox, mark.label_at]);
+    }
+    let bottom = draw_caption(&mut out, caption, &sizes);
+    let mut rows = hazard_rows();
+    rows.extend(rank_rows(zones));
+    if mark.is_none() {
+        rows.push(pad_row(pad));
+    }
+    draw_legend(&mut out, &rows, &avoid, bottom, &sizes);
+    out
+}
+
+/// The picture when no zone is safe: `wash` ([`hazard_wash`]) with "no safe
+/// zone" written across its middle (above or below the pad where it would
+/// cover it), the pad's box and verdict, the legend and `caption`.
+pub fn no_candidate_overlay(wash: &RgbImage, pad: &PadVerdict, caption: &str) -> RgbImage {
+    let mut out = wash.clone();
+    let sizes = TextSizes::of(&out);
+    let (w, h) = (out.width() as f64, out.height() as f64);
+    let words = fitted_line("no safe zone", sizes.big, (w * 0.9) as f32);
+    let mark = place_pad(&out, pad, &sizes);
+    let mut avoid = Vec::new();
+    if let Some(mark) = &mark {
+        draw_pad(&mut out, mark, pad, &sizes);
+        avoid.extend([mark.bbox, mark.label_at]);
+    }
+    // The middle, else the upper or lower quarter: the first clear of the pad.
+    let banner_pad = 2 * sizes.pad;
+    let banner_at = |cy: f64| -> Rect {
+        let (x0, y0, x1, y1) = words.ink_bounds(0.0, 0.0).unwrap_or((0, 0, 0, 0));
+        let (bw, bh) = (x1 - x0 + 2 * banner_pad, y1 - y0 + 2 * banner_pad);
+        Rect::at((w / 2.0) as i64 - bw / 2, cy as i64 - bh / 2, bw, bh)
+    };
+    let cover = |cy: f64| -> i64 { avoid.iter().map(|a| banner_at(cy).overlap(a)).sum() };
+    let cy = [h / 2.0, h / 4.0, h * 3.0 / 4.0]
+        .into_iter()
+        .min_by_key(|&cy| cover(cy))
+        .expect("three places");
+    let banner = centred_badge(&mut out, &words, w / 2.0, cy, banner_pad, TEXT_COLOUR);
+    let edge = line_width(&out) as i64;
+    stroke_rect(&mut out, banner, edge, Rgb(HAZARD_EDGE));
+    avoid.push(banner);
+    let bottom = draw_caption(&mut out, caption, &sizes);
+    let mut rows = hazard_rows();
+    if mark.is_none() {
+        rows.push(pad_row(pad));
+    }
+    draw_legend(&mut out, &rows, &avoid, bottom, &sizes);
     out
 }
 
@@ -216,26 +720,322 @@ mod tests {
         assert_eq!(*out.get_pixel(300, 300 - 10), Rgb([20, 20, 20]));
     }
 
+    fn zone(rank: usize, cx: f64, cy: f64) -> RankedZone {
+        RankedZone {
+            rank,
+            index: rank,
+            cx,
+            cy,
+            r: 100.0,
+            safe_ratio: 1.0,
+            reason: String::new(),
+            source: ZoneSource::Heuristic,
+        }
+    }
+
+    fn pad(safe: Option<bool>, source: PadSource, bbox: Option<[f64; 4]>) -> PadVerdict {
+        PadVerdict {
+            safe,
+            source,
+            bbox,
+            confidence: None,
+        }
+    }
+
+    fn distance(a: [u8; 3], b: [u8; 3]) -> f64 {
+        a.iter()
+            .zip(b)
+            .map(|(&x, y)| (x as f64 - y as f64).powi(2))
+            .sum::<f64>()
+            .sqrt()
+    }
+
     #[test]
     fn ranked_zones_get_distinct_colours() {
         let base = RgbImage::from_pixel(1280, 720, Rgb([0, 0, 0]));
-        let zones: Vec<RankedZone> = [(1, 100.0), (2, 300.0), (3, 500.0)]
+        let zones: Vec<RankedZone> = [(1, 300.0), (2, 600.0), (3, 900.0)]
             .iter()
-            .map(|&(rank, cx)| RankedZone {
-                rank,
-                index: rank,
-                cx,
-                cy: 100.0,
-                r: 100.0,
-                safe_ratio: 1.0,
-                reason: String::new(),
-                source: ZoneSource::Heuristic,
-            })
+            .map(|&(rank, cx)| zone(rank, cx, 300.0))
             .collect();
-        let out = ranked_overlay(&base, &zones);
-        let colours: Vec<Rgb<u8>> = zones.iter().map(|z| *out.get_pixel(z.cx as u32, 1)).collect();
+        let out = ranked_overlay(&base, &zones, &pad(None, PadSource::Unknown, None), "");
+        // The top of each ring, the ring's own colour.
+        let colours: Vec<Rgb<u8>> = zones.iter().map(|z| *out.get_pixel(z.cx as u32, 201)).collect();
         assert_eq!(colours, vec![rank_colour(1), rank_colour(2), rank_colour(3)]);
         assert!(colours[0] != colours[1] && colours[1] != colours[2] && colours[0] != colours[2]);
+        // Inside a ring, away from its number, the picture is unchanged.
+        assert_eq!(*out.get_pixel(250, 250), Rgb([0, 0, 0]));
+        // The number sits on a dark box at the centre, in the rank's colour.
+        let centre = (260..340).flat_map(|x| (260..340).map(move |y| (x, y)));
+        assert!(centre.clone().any(|(x, y)| *out.get_pixel(x, y) == rank_colour(1)));
+    }
+
+    /// Hue in degrees (0 = red) and saturation (0 to 1) of a colour.
+    fn hue_saturation(c: [u8; 3]) -> (f64, f64) {
+        let [r, g, b] = c.map(|v| v as f64 / 255.0);
+        let (max, min) = (r.max(g).max(b), r.min(g).min(b));
+        let chroma = max - min;
+        if chroma == 0.0 {
+            return (0.0, 0.0);
+        }
+        let hue = if max == r {
+            60.0 * ((g - b) / chroma).rem_euclid(6.0)
+        } else if max == g {
+            60.0 * ((b - r) / chroma + 2.0)
+        } else {
+            60.0 * ((r - g) / chroma + 4.0)
+        };
+        (hue, chroma / max)
+    }
+
+    #[test]
+    fn rank_colours_are_far_from_the_unsafe_red_and_from_each_other() {
+        for (i, a) in RANK_COLOURS.iter().enumerate() {
+            for red in [HAZARD_COLOUR, HAZARD_EDGE, UNSAFE_COLOUR, PAD_UNSAFE.0] {
+                assert!(distance(*a, red) > 150.0, "rank {} {a:?} near {red:?}", i + 1);
+            }
+            // Not a red, orange, pink or magenta: a hue from yellow round to violet, or none (white).
+            let (hue, saturation) = hue_saturation(*a);
+            assert!(
+                saturation < 0.1 || (45.0..=285.0).contains(&hue),
+                "rank {} {a:?}: hue {hue:.0}°",
+                i + 1
+            );
+            for b in RANK_COLOURS[i + 1..].iter().chain([&PAD_SAFE.0, &PAD_UNKNOWN.0]) {
+                assert!(distance(*a, *b) > 90.0, "{a:?} near {b:?}");
+            }
+        }
+        assert_eq!(rank_colour(1), rank_colour(1 + RANK_COLOURS.len()));
+        // The palette of the old ranked overlay failed this: orange and magenta.
+        assert!(hue_saturation([255, 140, 0]).0 < 45.0 && hue_saturation([255, 64, 255]).0 > 285.0);
+    }
+
+    /// The rim by testing every pixel's neighbourhood.
+    fn reference_edge(mask: &Mask, thickness: usize) -> Vec<u8> {
+        let (w, h) = (mask.width() as i64, mask.height() as i64);
+        let reach = thickness as i64;
+        let mut out = vec![0u8; (w * h) as usize];
+        for y in 0..h {
+            for x in 0..w {
+                if !mask.get(x as usize, y as usize) {
+                    continue;
+                }
+                let near_clear = (y - reach..=y + reach).any(|yy| {
+                    (x - reach..=x + reach)
+                        .any(|xx| xx >= 0 && yy >= 0 && xx < w && yy < h && !mask.get(xx as usize, yy as usize))
+                });
+                out[(y * w + x) as usize] = u8::from(near_clear);
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn the_hazard_rim_is_the_unsafe_pixels_near_a_clear_one() {
+        let mut seed = 0x6564_6765_u64;
+        for case in 0..60 {
+            let (w, h) = (1 + case % 13, 1 + (case * 7) % 11);
+            let mut mask = Mask::empty(w, h);
+            for y in 0..h {
+                for x in 0..w {
+                    seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                    mask.set(x, y, (seed >> 60) < 11);
+                }
+            }
+            for thickness in 1..=4 {
+                assert_eq!(
+                    hazard_edge(&mask, thickness),
+                    reference_edge(&mask, thickness),
+                    "{w}x{h} thickness {thickness}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn the_wash_marks_hazards_and_leaves_safe_ground_as_it_is() {
+        let frame = RgbImage::from_fn(200, 100, |x, y| Rgb([(x % 256) as u8, (y * 2) as u8, 60]));
+        let mut mask = Mask::empty(200, 100);
+        // A hazard touching the picture's left border.
+        mask.fill_box(0.0, 20.0, 80.0, 70.0);
+        let out = hazard_wash(&frame, &mask);
+        for (x, y, p) in out.enumerate_pixels() {
+            if !mask.get(x as usize, y as usize) {
+                assert_eq!(p, frame.get_pixel(x, y), "safe pixel ({x}, {y}) changed");
+            }
+        }
+        let edge = line_width(&frame) as u32;
+        // The rim: solid red on the hazard's side of its boundary, not at the picture's border.
+        let (x0, y0, x1, y1) = (0, 20, 80, 70);
+        for y in y0..y1 {
+            assert_eq!(*out.get_pixel(x1 - 1, y), Rgb(HAZARD_EDGE));
+            assert_eq!(*out.get_pixel(x1 - edge, y), Rgb(HAZARD_EDGE));
+            if y >= y0 + edge && y < y1 - edge {
+                assert_ne!(*out.get_pixel(x0, y), Rgb(HAZARD_EDGE), "row {y}");
+                assert_ne!(*out.get_pixel(x1 - edge - 1, y), Rgb(HAZARD_EDGE), "row {y}");
+            }
+        }
+        for x in 0..x1 {
+            assert_eq!(*out.get_pixel(x, y0), Rgb(HAZARD_EDGE));
+            assert_eq!(*out.get_pixel(x, y1 - 1), Rgb(HAZARD_EDGE));
+        }
+        // Inside: redder than the frame, yet the frame still shows through.
+        for (x, y) in [(20, 40), (40, 45), (60, 50)] {
+            let (before, after) = (frame.get_pixel(x, y), out.get_pixel(x, y));
+            assert!(
+                after[0] > before[0] && after[2] < before[2],
+                "({x}, {y}) {before:?} -> {after:?}"
+            );
+            assert!(after[1] > 0 || before[1] == 0);
+        }
+        // Hatched: two weights of wash inside the hazard.
+        let row: Vec<Rgb<u8>> = (10..60)
+            .map(|x| {
+                let (f, o) = (frame.get_pixel(x, 45), out.get_pixel(x, 45));
+                Rgb([o[0].saturating_sub(f[0]), 0, 0])
+            })
+            .collect();
+        let (lo, hi) = (
+            row.iter().map(|p| p[0]).min().unwrap(),
+            row.iter().map(|p| p[0]).max().unwrap(),
+        );
+        assert!(hi > lo + 40, "hatch contrast {lo}..{hi}");
+        // A mask of another size marks nothing.
+        assert_eq!(hazard_wash(&frame, &Mask::full(10, 10)), frame);
+    }
+
+    fn changed_in(a: &RgbImage, b: &RgbImage, rect: Rect) -> usize {
+        a.enumerate_pixels()
+            .filter(|(x, y, p)| {
+                let (x, y) = (*x as i64, *y as i64);
+                x >= rect.x0 && x < rect.x1 && y >= rect.y0 && y < rect.y1 && *p != b.get_pixel(x as u32, y as u32)
+            })
+            .count()
+    }
+
+    #[test]
+    fn the_hazard_overlay_has_a_legend_and_a_caption_and_leaves_the_rest() {
+        let wash = RgbImage::from_pixel(1280, 720, Rgb([120, 160, 90]));
+        let out = hazard_overlay(&wash, "method gradient · not checked: people (no detector)");
+        let sizes = TextSizes::of(&wash);
+        let strip = sizes.text.ceil() as i64 + 2 * sizes.pad;
+        // The caption: along the bottom, dark, with light letters.
+        let caption = Rect::at(0, 720 - strip, 1280, strip);
+        assert!(changed_in(&out, &wash, caption) as i64 > 1280 * strip * 9 / 10);
+        assert!((0..600).any(|x| out.get_pixel(x, (720 - strip / 2) as u32)[0] > 200));
+        // The legend: top left, dark.
+        assert!(out.get_pixel(12, 12)[0] < 60);
+        // The middle of the picture is untouched.
+        assert_eq!(changed_in(&out, &wash, Rect::at(300, 200, 700, 300)), 0);
+        // The legend's hazard swatch shows the rim colour.
+        assert!(out.pixels().any(|p| *p == Rgb(HAZARD_EDGE)));
+    }
+
+    #[test]
+    fn text_grows_with_the_frame_and_reads_at_720p() {
+        let at = |w, h| TextSizes::of(&RgbImage::new(w, h));
+        let (hd, full_hd) = (at(1280, 720), at(1920, 1080));
+        assert!(hd.text >= 26.0 && hd.big >= 70.0, "{} {}", hd.text, hd.big);
+        assert!(full_hd.text > 1.4 * hd.text && full_hd.big > 1.4 * hd.big);
+        // The rank digits are about 1/14 of the shorter side tall.
+        let line = Line::new("1", hd.big);
+        let (_, y0, _, y1) = line.ink_bounds(0.0, 100.0).unwrap();
+        assert!(y1 - y0 >= 48, "{} px", y1 - y0);
+    }
+
+    #[test]
+    fn the_pad_box_is_drawn_in_its_verdict_colour_with_its_label() {
+        let wash = RgbImage::from_pixel(1280, 720, Rgb([100, 100, 100]));
+        let bbox = [600.0, 400.0, 120.0, 80.0];
+        for (safe, colour) in [(Some(true), PAD_SAFE), (Some(false), PAD_UNSAFE), (None, PAD_UNKNOWN)] {
+            let verdict = pad(safe, PadSource::Geometry, Some(bbox));
+            let out = ranked_overlay(&wash, &[zone(1, 200.0, 200.0)], &verdict, "");
+            let t = 2 * line_width(&wash) as u32;
+            // Just outside the box's edges, dashed from each corner: a dash, then dark.
+            let corner = (600 - t, 400 - t);
+            assert_eq!(*out.get_pixel(corner.0 + 1, corner.1), colour);
+            assert_eq!(*out.get_pixel(corner.0 + 4 * t, 400 - 1), DARK);
+            assert_eq!(*out.get_pixel(corner.0 + 6 * t, 400 - 1), colour);
+            assert_eq!(*out.get_pixel(600 - 1, corner.1 + 1), colour);
+            assert_eq!(*out.get_pixel(600 - 1, corner.1 + 4 * t), DARK);
+            // The label above it, in the same colour on a dark box.
+            let label = Rect::at(600, 300, 400, 100 - t as i64 - 2);
+            assert!(changed_in(&out, &wash, label) > 1000);
+            assert!(out.pixels().filter(|p| **p == colour).count() > (120 + 80) * t as usize);
+            // Inside the box: the ground as it was.
+            assert_eq!(*out.get_pixel(660, 440), Rgb([100, 100, 100]));
+            let unboxed = ranked_overlay(
+                &wash,
+                &[zone(1, 200.0, 200.0)],
+                &pad(safe, PadSource::Unknown, None),
+                "",
+            );
+            assert_eq!(*unboxed.get_pixel(corner.0 + 1, corner.1), Rgb([100, 100, 100]));
+        }
+    }
+
+    #[test]
+    fn pad_verdicts_are_worded_with_their_source() {
+        assert_eq!(
+            pad_text(&pad(Some(true), PadSource::Geometry, None)),
+            "pad: safe (geometry)"
+        );
+        let vlm = PadVerdict {
+            confidence: Some(0.8),
+            ..pad(Some(false), PadSource::Vlm, None)
+        };
+        assert_eq!(pad_text(&vlm), "pad: unsafe (VLM, 80% agree)");
+        assert_eq!(
+            pad_text(&pad(None, PadSource::Unknown, None)),
+            "pad: unknown (not judged)"
+        );
+    }
+
+    #[test]
+    fn the_rank_key_names_the_best_and_the_order() {
+        let zones: Vec<RankedZone> = (1..=3).map(|r| zone(r, 100.0 * r as f64, 100.0)).collect();
+        let texts: Vec<String> = rank_rows(&zones).into_iter().map(|r| r.text).collect();
+        assert_eq!(texts, ["1 best", "2", "3", "order: heuristic"]);
+        let many: Vec<RankedZone> = (1..=8)
+            .map(|r| RankedZone {
+                source: ZoneSource::Vlm,
+                ..zone(r, 0.0, 0.0)
+            })
+            .collect();
+        let texts: Vec<String> = rank_rows(&many).into_iter().map(|r| r.text).collect();
+        assert_eq!(texts, ["1 best, 7", "2, 8", "3", "4", "5", "6", "order: VLM"]);
+    }
+
+    #[test]
+    fn no_candidate_overlay_says_no_safe_zone_across_the_middle() {
+        let wash = RgbImage::from_pixel(1280, 720, Rgb([90, 110, 70]));
+        let out = no_candidate_overlay(&wash, &pad(None, PadSource::Unknown, None), "method gradient");
+        let sizes = TextSizes::of(&wash);
+        let words = Line::new("no safe zone", sizes.big);
+        let (x0, y0, x1, y1) = words.ink_bounds(0.0, 0.0).unwrap();
+        let (ink_w, ink_h) = (x1 - x0, y1 - y0);
+        let ink = Rect::at(640 - ink_w / 2, 360 - ink_h / 2, ink_w, ink_h);
+        // Light letters on a dark box, the width of the words.
+        let light = |x: i64| (ink.y0..ink.y1).any(|y| out.get_pixel(x as u32, y as u32)[0] > 200);
+        assert!(light(ink.x0 + 2) && light(ink.x1 - 3));
+        assert!((ink.x0..ink.x1).filter(|&x| light(x)).count() as i64 > ink_w / 2);
+        assert!(out.get_pixel(640, (ink.y0 - 3) as u32)[0] < 60);
+        // The same picture with other words differs there.
+        let mut other = wash.clone();
+        centred_badge(
+            &mut other,
+            &Line::new("no safe zone", sizes.big),
+            640.0,
+            360.0,
+            2 * sizes.pad,
+            TEXT_COLOUR,
+        );
+        assert_eq!(
+            changed_in(&out, &other, ink),
+            0,
+            "the words are \"no safe zone\", centred"
+        );
+        // Legend (top left) and caption (bottom) are there too.
+        assert!(out.get_pixel(12, 12)[0] < 60 && out.get_pixel(5, 715)[0] < 60);
     }
 
     /// The ring by testing every pixel of its bounding box.

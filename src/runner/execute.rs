@@ -234,6 +234,8 @@ impl Runner {
             final_overlay: ranked.final_overlay,
             candidates_overlay: ranked.candidates_overlay,
             zones: ranked.zones.clone(),
+            caption: format!("method {}", plan.method),
+            pad: pad.clone(),
         };
         let artifacts = run.timed(Stage::Render, self.cpu(move || pictures.render())).await?;
 

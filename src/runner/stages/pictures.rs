@@ -1,10 +1,15 @@
 //! The pictures of a run: the masks, the depth view and the overlays, drawn
 //! and encoded as PNG on every core (PNG coding is most of a run's time on
 //! photo-like frames).
+//!
+//! The overlays stored for people (`overlay_initial`, `overlay`,
+//! `ranked_overlay`, `no_candidate_overlay`) are drawn here for reading
+//! (render.rs: hazards washed red, a legend, the caption, the zones' key and
+//! the pad's verdict); `candidates_overlay` is stored as agent 2 saw it.
 
 use std::sync::Arc;
 
-use image::{GrayImage, RgbImage};
+use image::RgbImage;
 
 use crate::pipeline::options::DepthConvention;
 use crate::pipeline::parallel::parallel_map;
@@ -22,22 +27,34 @@ pub struct Pictures {
     pub refined_unsafe: Option<Arc<Mask>>,
     pub initial_unsafe: Arc<Mask>,
     pub final_unsafe: Arc<Mask>,
+    /// The final green/red overlay agent 2 saw under its numbers; the
+    /// pictures for people are drawn anew from `decision` and `final_unsafe`.
     pub final_overlay: Arc<RgbImage>,
     pub candidates_overlay: Arc<RgbImage>,
     pub zones: Vec<RankedZone>,
+    /// One line naming the method and what it could not see, e.g. "method gradient · not checked: people, vehicles, objects (no detector)".
+    pub caption: String,
+    /// The pad verdict, drawn on `ranked_overlay` and `no_candidate_overlay`.
+    pub pad: crate::pipeline::result::PadVerdict,
 }
 
-/// One picture before encoding.
-enum Picture {
-    Gray(GrayImage),
-    Rgb(RgbImage),
-    Drawn(Arc<RgbImage>),
+/// One picture to draw and encode.
+enum Picture<'a> {
+    Mask(&'a Mask),
+    Depth(&'a Plane),
+    /// The hazards of a mask other than the final one, for people.
+    Hazards(&'a Mask),
+    /// The final hazards for people (`overlay`).
+    Final,
+    Ranked,
+    NoCandidate,
+    Drawn(&'a RgbImage),
 }
 
 impl Pictures {
-    /// Draws every picture, then encodes them on every core. Blocking: call on a CPU worker.
+    /// Draws every picture and encodes them, on every core. Blocking: call on a CPU worker.
     pub fn render(self) -> Vec<Artifact> {
-        let mut pictures: Vec<(&'static str, Picture)> = Vec::new();
+        let mut pictures: Vec<(&'static str, Picture<'_>)> = Vec::new();
         let masks = [
             ("safety_map", Some(&self.final_unsafe)),
             ("gradient_mask", self.gradient_unsafe.as_ref()),
@@ -46,35 +63,41 @@ impl Pictures {
         ];
         for (name, mask) in masks {
             if let Some(mask) = mask {
-                pictures.push((name, Picture::Gray(render::mask_image(mask))));
+                pictures.push((name, Picture::Mask(mask)));
             }
         }
         if let Some(d) = &self.depth {
-            pictures.push(("depth", Picture::Gray(depth::depth_view(d, self.depth_convention))));
+            pictures.push(("depth", Picture::Depth(d)));
         }
         // Without a refinement the first overlay is the final one: drawn and encoded once.
         let initial_is_final = self.initial_unsafe == self.final_unsafe;
         let initial_at = pictures.len();
         if !initial_is_final {
-            let initial_overlay = render::safety_overlay(&self.decision, &self.initial_unsafe);
-            pictures.push(("overlay_initial", Picture::Rgb(initial_overlay)));
+            pictures.push(("overlay_initial", Picture::Hazards(&self.initial_unsafe)));
         }
         if self.zones.is_empty() {
-            pictures.push(("no_candidate_overlay", Picture::Drawn(self.final_overlay.clone())));
+            pictures.push(("no_candidate_overlay", Picture::NoCandidate));
         } else {
-            pictures.push((
-                "ranked_overlay",
-                Picture::Rgb(render::ranked_overlay(&self.final_overlay, &self.zones)),
-            ));
+            pictures.push(("ranked_overlay", Picture::Ranked));
         }
-        pictures.push(("overlay", Picture::Drawn(self.final_overlay)));
-        pictures.push(("candidates_overlay", Picture::Drawn(self.candidates_overlay)));
-        let mut artifacts = parallel_map(&pictures, |(name, picture)| Artifact {
+        pictures.push(("overlay", Picture::Final));
+        pictures.push(("candidates_overlay", Picture::Drawn(&self.candidates_overlay)));
+        // The final hazards under `overlay` and the zones' pictures, marked once.
+        let wash = render::hazard_wash(&self.decision, &self.final_unsafe);
+        let caption = self.caption.as_str();
+        let mut artifacts = parallel_map(&pictures, |&(name, ref picture)| Artifact {
             name,
             png: match picture {
-                Picture::Gray(gray) => render::encode_png(gray),
-                Picture::Rgb(rgb) => render::encode_png(rgb),
-                Picture::Drawn(rgb) => render::encode_png(rgb.as_ref()),
+                Picture::Mask(mask) => render::encode_png(&render::mask_image(mask)),
+                Picture::Depth(d) => render::encode_png(&depth::depth_view(d, self.depth_convention)),
+                Picture::Hazards(mask) => render::encode_png(&render::hazard_overlay(
+                    &render::hazard_wash(&self.decision, mask),
+                    caption,
+                )),
+                Picture::Final => render::encode_png(&render::hazard_overlay(&wash, caption)),
+                Picture::Ranked => render::encode_png(&render::ranked_overlay(&wash, &self.zones, &self.pad, caption)),
+                Picture::NoCandidate => render::encode_png(&render::no_candidate_overlay(&wash, &self.pad, caption)),
+                Picture::Drawn(rgb) => render::encode_png(*rgb),
             },
         });
         if initial_is_final {
@@ -95,7 +118,17 @@ impl Pictures {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::pipeline::result::{PadSource, PadVerdict};
     use crate::runner::ARTIFACT_NAMES;
+
+    fn unjudged() -> PadVerdict {
+        PadVerdict {
+            safe: None,
+            source: PadSource::Unknown,
+            bbox: None,
+            confidence: None,
+        }
+    }
 
     #[test]
     fn every_picture_a_run_makes_has_a_known_name() {
@@ -114,6 +147,8 @@ mod tests {
             final_overlay: Arc::new(RgbImage::new(40, 30)),
             candidates_overlay: Arc::new(RgbImage::new(40, 30)),
             zones: Vec::new(),
+            caption: "method gradient".into(),
+            pad: unjudged(),
         };
         for artifact in pictures.render() {
             assert!(ARTIFACT_NAMES.contains(&artifact.name), "{}", artifact.name);
@@ -138,6 +173,8 @@ mod tests {
             final_overlay: Arc::new(render::safety_overlay(&decision, &hazards)),
             candidates_overlay: Arc::new(RgbImage::new(40, 30)),
             zones: Vec::new(),
+            caption: "method gradient".into(),
+            pad: unjudged(),
         };
         let png = |artifacts: &[Artifact], name: &str| {
             artifacts
@@ -153,7 +190,10 @@ mod tests {
         let changed = pictures(before.clone()).render();
         assert_eq!(
             png(&changed, "overlay_initial"),
-            render::encode_png(&render::safety_overlay(&decision, &before))
+            render::encode_png(&render::hazard_overlay(
+                &render::hazard_wash(&decision, &before),
+                "method gradient"
+            ))
         );
         assert_ne!(png(&changed, "overlay_initial"), png(&changed, "overlay"));
         assert_eq!(
@@ -161,5 +201,59 @@ mod tests {
             names(&changed),
             "the same pictures in the same order"
         );
+    }
+
+    #[test]
+    fn the_overlays_for_people_keep_safe_ground_and_candidates_are_stored_as_agent_2_saw_them() {
+        let decision = RgbImage::from_pixel(320, 180, image::Rgb([90, 120, 60]));
+        let mut hazards = Mask::empty(320, 180);
+        hazards.fill_box(200.0, 20.0, 300.0, 120.0);
+        let hazards = Arc::new(hazards);
+        let candidates = Arc::new(render::candidates_overlay(
+            &render::safety_overlay(&decision, &hazards),
+            &[],
+        ));
+        let zone = RankedZone {
+            rank: 1,
+            index: 0,
+            cx: 100.0,
+            cy: 90.0,
+            r: 30.0,
+            safe_ratio: 1.0,
+            reason: String::new(),
+            source: crate::pipeline::ranking::ZoneSource::Heuristic,
+        };
+        let pictures = |zones: Vec<RankedZone>| Pictures {
+            decision: Arc::new(decision.clone()),
+            depth: None,
+            depth_convention: Default::default(),
+            gradient_unsafe: Some(hazards.clone()),
+            detector_unsafe: None,
+            refined_unsafe: None,
+            initial_unsafe: hazards.clone(),
+            final_unsafe: hazards.clone(),
+            final_overlay: Arc::new(render::safety_overlay(&decision, &hazards)),
+            candidates_overlay: candidates.clone(),
+            zones,
+            caption: "method gradient".into(),
+            pad: unjudged(),
+        };
+        let decode = |artifacts: &[Artifact], name: &str| {
+            let a = artifacts.iter().find(|a| a.name == name).unwrap();
+            image::load_from_memory(&a.png).unwrap().into_rgb8()
+        };
+        for (zones, zone_picture) in [(vec![], "no_candidate_overlay"), (vec![zone], "ranked_overlay")] {
+            let artifacts = pictures(zones).render();
+            for name in ["overlay", zone_picture] {
+                let picture = decode(&artifacts, name);
+                // Safe ground below the hazard and above the caption, as the camera saw it.
+                assert_eq!(*picture.get_pixel(250, 140), image::Rgb([90, 120, 60]), "{name}");
+                // The hazard is red, and not the VLM's tint.
+                let hazard = picture.get_pixel(250, 100);
+                assert!(hazard[0] > 120 && hazard[1] < 120, "{name} {hazard:?}");
+                assert_ne!(picture, render::safety_overlay(&decision, &hazards), "{name}");
+            }
+            assert_eq!(decode(&artifacts, "candidates_overlay"), *candidates);
+        }
     }
 }
