@@ -28,7 +28,7 @@ use futures_util::stream::{self, StreamExt};
 
 use super::dataset::{self, BatchFiles, Dataset};
 use super::metrics::{safe_labels, SafetyMapMetrics, ZoneMetrics, ETAS};
-use super::plot::{self, CurveKind, Panel};
+use super::plot::{self, Curve, CurveKind, Panel};
 use super::report::{self, FrameEval, MethodOutcome, ReportContext};
 use crate::pipeline::candidates::score_lattice;
 use crate::pipeline::decode::DecodeLimits;
@@ -285,8 +285,8 @@ pub fn write_outputs(out: &Path, outcomes: &[MethodOutcome], ctx: &ReportContext
             .iter()
             .enumerate()
             .map(|(k, &eta)| Panel {
-                title: format!("{} ETA = {eta:.2}", if kind == CurveKind::Roc { "ROC" } else { "PR" }),
-                lines: outcomes
+                title: format!("{} · η = {eta:.2}", if kind == CurveKind::Roc { "ROC" } else { "PR" }),
+                curves: outcomes
                     .iter()
                     .map(|o| {
                         let (scores, labels) = &o.pooled[k];
@@ -300,7 +300,17 @@ pub fn write_outputs(out: &Path, outcomes: &[MethodOutcome], ctx: &ReportContext
                                 p
                             }),
                         };
-                        (o.summary.method.clone(), points.unwrap_or_default())
+                        // The pooled figures of the same pairs (report.md's "pooled" columns).
+                        let pooled = o.summary.pooled.get(&report::eta_key(eta));
+                        let area = pooled.and_then(|p| match kind {
+                            CurveKind::Roc => p.roc_auc,
+                            CurveKind::PrecisionRecall => p.ap,
+                        });
+                        Curve {
+                            method: o.summary.method.clone(),
+                            points: points.unwrap_or_default(),
+                            area,
+                        }
                     })
                     .collect(),
             })
