@@ -587,7 +587,6 @@ pub fn ranked_overlay(wash: &RgbImage, zones: &[RankedZone], pad: &PadVerdict, c
     }
     let mark = place_pad(&out, pad, &sizes);
     if let Some(mark) = &mark {
-        draw_pad(&mut out, mark, pad, &sizes);
         avoid.extend([mark.bbox, mark.label_at]);
     }
     let bottom = draw_caption(&mut out, caption, &sizes);
@@ -597,6 +596,10 @@ pub fn ranked_overlay(wash: &RgbImage, zones: &[RankedZone], pad: &PadVerdict, c
         rows.push(pad_row(pad));
     }
     draw_legend(&mut out, &rows, &avoid, bottom, &sizes);
+    // The verdict last: nothing covers it.
+    if let Some(mark) = &mark {
+        draw_pad(&mut out, mark, pad, &sizes);
+    }
     out
 }
 
@@ -611,7 +614,6 @@ pub fn no_candidate_overlay(wash: &RgbImage, pad: &PadVerdict, caption: &str) ->
     let mark = place_pad(&out, pad, &sizes);
     let mut avoid = Vec::new();
     if let Some(mark) = &mark {
-        draw_pad(&mut out, mark, pad, &sizes);
         avoid.extend([mark.bbox, mark.label_at]);
     }
     // The middle, else the upper or lower quarter: the first clear of the pad.
@@ -636,6 +638,9 @@ pub fn no_candidate_overlay(wash: &RgbImage, pad: &PadVerdict, caption: &str) ->
         rows.push(pad_row(pad));
     }
     draw_legend(&mut out, &rows, &avoid, bottom, &sizes);
+    if let Some(mark) = &mark {
+        draw_pad(&mut out, mark, pad, &sizes);
+    }
     out
 }
 
