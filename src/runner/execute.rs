@@ -248,9 +248,10 @@ impl Runner {
             refined_unsafe: refined.unsafe_mask,
             initial_unsafe,
             final_unsafe: final_unsafe.clone(),
-            final_overlay: ranked.final_overlay,
             candidates_overlay: ranked.candidates_overlay,
             zones: ranked.zones.clone(),
+            caption: coverage::caption(plan.method, &coverage),
+            pad: pad.clone(),
         };
         let artifacts = run.timed(Stage::Render, self.cpu(move || pictures.render())).await?;
 

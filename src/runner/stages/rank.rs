@@ -16,12 +16,10 @@ use crate::pipeline::{render, Mask};
 use crate::runner::state::RunState;
 use crate::runner::{RunError, Runner, Stage};
 
-/// The ranked zones and the overlays drawn for them.
+/// The ranked zones and the overlay drawn for them.
 pub struct Ranked {
     pub zones: Vec<RankedZone>,
-    /// The final safety overlay of the decision frame.
-    pub final_overlay: Arc<RgbImage>,
-    /// The final overlay with every feasible circle numbered.
+    /// The final green/red overlay with every feasible circle numbered, as agent 2 sees it.
     pub candidates_overlay: Arc<RgbImage>,
 }
 
@@ -40,17 +38,15 @@ pub async fn rank(
             (batch.decision_frame().clone(), final_unsafe.clone(), feasible.to_vec());
         move || {
             let final_overlay = render::safety_overlay(&decision, &final_unsafe);
-            let candidates_overlay = render::candidates_overlay(&final_overlay, &feasible);
-            (Arc::new(final_overlay), Arc::new(candidates_overlay))
+            Arc::new(render::candidates_overlay(&final_overlay, &feasible))
         }
     };
     let (ranked, warning) = run
         .timed(Stage::Rank, async {
-            let (final_overlay, candidates_overlay) = runner.cpu(draw).await?;
+            let candidates_overlay = runner.cpu(draw).await?;
             let (zones, warning) = order(runner, batch, feasible, &candidates_overlay, by_agent, options).await;
             let ranked = Ranked {
                 zones,
-                final_overlay,
                 candidates_overlay,
             };
             Ok::<_, RunError>((ranked, warning))
