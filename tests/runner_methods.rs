@@ -1099,7 +1099,13 @@ async fn gradient_estimates_only_the_decision_frame() {
         vlm: None,
     });
     let out = run(&r, batch(false), &options(Method::Gradient)).await;
-    assert!(out.result.warnings.is_empty(), "{:?}", out.result.warnings);
+    // Nothing failed; only what a geometry-only run cannot see is said.
+    let codes: Vec<WarningCode> = out.result.warnings.iter().map(|w| w.code).collect();
+    assert_eq!(codes, [WarningCode::SemanticUnchecked], "{:?}", out.result.warnings);
+    assert_eq!(
+        out.result.coverage.geometry.depth,
+        Some(seesay::pipeline::result::DepthSource::Model)
+    );
     assert_eq!(*depth.frames.lock().unwrap(), vec![4]);
     assert!(out.safety_map.get(RAISED[0] as usize, 35));
 }
