@@ -1,122 +1,14 @@
-//! Pictures of each stage, as the VLM and the user see them.
-//!
-//! Two families. What the VLM agents see is what METHOD.md describes (and
-//! the prompts say): the frame tinted green where safe and red where unsafe
-//! ([`safety_overlay`]), and that overlay with every candidate numbered
-//! ([`candidates_overlay`]). What people look at is drawn for reading: safe
-//! ground left as the camera saw it, hazards under a hatched red wash with a
-//! crisp outline ([`hazard_wash`]), a legend, a caption, the ranked zones
-//! with their key and the pad's verdict ([`hazard_overlay`],
-//! [`ranked_overlay`], [`no_candidate_overlay`]).
+//! What people look at, drawn for reading: safe ground left as the camera
+//! saw it, hazards under a hatched red wash with a crisp outline, a legend,
+//! a caption, the ranked zones with their key and the pad's verdict.
 
-use image::codecs::png::{CompressionType, FilterType, PngEncoder};
-use image::{GrayImage, ImageEncoder, Rgb, RgbImage};
+use image::{Rgb, RgbImage};
 
-use super::candidates::{disk_row_span, Candidate};
-use super::font::{draw_label, label_scale};
-use super::ranking::{RankedZone, ZoneSource};
-use super::result::{PadSource, PadVerdict};
-use super::text::{boxed, centred_badge, fitted_line, shade_rect, Line, Rect};
-use super::Mask;
-
-/// Tint of safe pixels in the overlays.
-pub const SAFE_COLOUR: [u8; 3] = [0, 200, 0];
-/// Tint of unsafe pixels in the overlays.
-pub const UNSAFE_COLOUR: [u8; 3] = [220, 0, 0];
-/// Weight of the tint, out of 256 (the frame keeps the rest).
-const TINT_WEIGHT: u16 = 115;
-
-/// Outline colour of the candidate circles.
-const CANDIDATE_COLOUR: Rgb<u8> = Rgb([255, 255, 255]);
-
-/// A mask as an 8-bit picture: 255 where set, 0 elsewhere.
-pub fn mask_image(mask: &Mask) -> GrayImage {
-    let data = mask.data().iter().map(|&v| if v != 0 { 255 } else { 0 }).collect();
-    GrayImage::from_raw(mask.width() as u32, mask.height() as u32, data).expect("one byte per mask pixel")
-}
-
-/// The frame with safe pixels tinted green and unsafe ones red, translucent.
-///
-/// A mask of another size than the frame tints nothing beyond the pixels they share.
-pub fn safety_overlay(frame: &RgbImage, unsafe_mask: &Mask) -> RgbImage {
-    let mut out = frame.clone();
-    let (w, h) = (frame.width() as usize, frame.height() as usize);
-    if (unsafe_mask.width(), unsafe_mask.height()) != (w, h) {
-        return out;
-    }
-    let keep = 256 - TINT_WEIGHT;
-    let blend = |c: u8, t: u8| ((c as u16 * keep + t as u16 * TINT_WEIGHT) >> 8) as u8;
-    for (px, &m) in out.as_mut().chunks_exact_mut(3).zip(unsafe_mask.data()) {
-        let tint = if m != 0 { UNSAFE_COLOUR } else { SAFE_COLOUR };
-        px[0] = blend(px[0], tint[0]);
-        px[1] = blend(px[1], tint[1]);
-        px[2] = blend(px[2], tint[2]);
-    }
-    out
-}
-
-/// Paints the ring of pixels at distance `(r - thickness, r]` from `(cx, cy)`.
-///
-/// Row by row, the ring is the outer disk's span less the inner disk's span
-/// (`disk_row_span`, exact), so it holds the same pixels as testing each one
-/// of the bounding box, without visiting the inside of the circle.
-fn draw_ring(img: &mut RgbImage, cx: f64, cy: f64, r: f64, thickness: f64, colour: Rgb<u8>) {
-    let (w, h) = (img.width() as i64, img.height() as i64);
-    let outer = r * r;
-    let inner_r = (r - thickness).max(0.0);
-    let inner = inner_r * inner_r;
-    let y0 = ((cy - r).floor() as i64).max(0);
-    let y1 = ((cy + r).ceil() as i64).min(h - 1);
-    let x0 = ((cx - r).floor() as i64).max(0);
-    let x1 = ((cx + r).ceil() as i64).min(w - 1);
-    if x0 > x1 {
-        return;
-    }
-    let (width, box_lo, box_hi) = (w as usize, x0 as usize, x1 as usize + 1);
-    let pixels: &mut [u8] = img;
-    for y in y0..=y1 {
-        let dy = y as f64 - cy;
-        let dy2 = dy * dy;
-        let (lo, hi) = disk_row_span(cx, dy2, outer, width);
-        let (lo, hi) = (lo.max(box_lo), hi.min(box_hi));
-        if lo >= hi {
-            continue;
-        }
-        let (hole_lo, hole_hi) = disk_row_span(cx, dy2, inner, width);
-        let row = &mut pixels[y as usize * width * 3..(y as usize + 1) * width * 3];
-        let mut paint = |a: usize, b: usize| {
-            if a < b {
-                row[a * 3..b * 3]
-                    .chunks_exact_mut(3)
-                    .for_each(|px| px.copy_from_slice(&colour.0));
-            }
-        };
-        if hole_lo >= hole_hi {
-            paint(lo, hi);
-        } else {
-            paint(lo, hole_lo.min(hi));
-            paint(hole_hi.max(lo), hi);
-        }
-    }
-}
-
-/// The outline thickness for a picture: about 1/360 of its shorter side, at least 2 px.
-fn line_width(img: &RgbImage) -> f64 {
-    ((img.width().min(img.height()) / 360) as f64).max(2.0)
-}
-
-/// The overlay with every candidate circle drawn and numbered by its index.
-pub fn candidates_overlay(overlay: &RgbImage, candidates: &[Candidate]) -> RgbImage {
-    let mut out = overlay.clone();
-    let (thickness, scale) = (line_width(&out), label_scale(out.width(), out.height()));
-    for c in candidates {
-        draw_ring(&mut out, c.cx, c.cy, c.r, thickness, CANDIDATE_COLOUR);
-    }
-    for c in candidates {
-        draw_label(&mut out, &c.index.to_string(), c.cx, c.cy, scale, CANDIDATE_COLOUR);
-    }
-    out
-}
+use super::{draw_ring, line_width};
+use crate::pipeline::ranking::{RankedZone, ZoneSource};
+use crate::pipeline::result::{PadSource, PadVerdict};
+use crate::pipeline::text::{boxed, centred_badge, fitted_line, shade_rect, Line, Rect};
+use crate::pipeline::Mask;
 
 /// The wash over unsafe pixels in the pictures for people.
 pub const HAZARD_COLOUR: [u8; 3] = [235, 20, 20];
@@ -589,17 +481,9 @@ pub fn ranked_overlay(wash: &RgbImage, zones: &[RankedZone], pad: &PadVerdict, c
     if let Some(mark) = &mark {
         avoid.extend([mark.bbox, mark.label_at]);
     }
-    let bottom = draw_caption(&mut out, caption, &sizes);
     let mut rows = hazard_rows();
     rows.extend(rank_rows(zones));
-    if mark.is_none() {
-        rows.push(pad_row(pad));
-    }
-    draw_legend(&mut out, &rows, &avoid, bottom, &sizes);
-    // The verdict last: nothing covers it.
-    if let Some(mark) = &mark {
-        draw_pad(&mut out, mark, pad, &sizes);
-    }
+    finish_with_pad(&mut out, rows, &avoid, mark.as_ref(), pad, caption, &sizes);
     out
 }
 
@@ -632,98 +516,35 @@ pub fn no_candidate_overlay(wash: &RgbImage, pad: &PadVerdict, caption: &str) ->
     let edge = line_width(&out) as i64;
     stroke_rect(&mut out, banner, edge, Rgb(HAZARD_EDGE));
     avoid.push(banner);
-    let bottom = draw_caption(&mut out, caption, &sizes);
-    let mut rows = hazard_rows();
-    if mark.is_none() {
-        rows.push(pad_row(pad));
-    }
-    draw_legend(&mut out, &rows, &avoid, bottom, &sizes);
-    if let Some(mark) = &mark {
-        draw_pad(&mut out, mark, pad, &sizes);
-    }
+    finish_with_pad(&mut out, hazard_rows(), &avoid, mark.as_ref(), pad, caption, &sizes);
     out
 }
 
-/// PNG bytes of an 8-bit gray or RGB picture, with fast compression.
-///
-/// A fixed filter rather than the adaptive choice, which tries all five on
-/// every row; timed at 1920×1080. `Up` for 8-bit pictures: on masks and on
-/// overlays of a noisy photo-like frame it encodes faster than adaptive
-/// (about 25%) at about the same size, and decodes fastest (`Paeth` encodes
-/// fast too but doubles the decoding time of RGB pictures). `Sub` for 16-bit
-/// depth maps, where `Up` would be far larger.
-///
-/// Encoding into memory cannot fail for a picture with pixels; a picture
-/// without any (0 wide or high, which no PNG can hold) gives an empty `Vec`.
-pub fn encode_png<P, C>(picture: &image::ImageBuffer<P, C>) -> Vec<u8>
-where
-    P: image::PixelWithColorType,
-    [P::Subpixel]: image::EncodableLayout,
-    C: std::ops::Deref<Target = [P::Subpixel]>,
-{
-    use image::EncodableLayout;
-    let mut bytes = Vec::new();
-    let filter = match P::COLOR_TYPE {
-        image::ExtendedColorType::L16 => FilterType::Sub,
-        _ => FilterType::Up,
-    };
-    let encoder = PngEncoder::new_with_quality(&mut bytes, CompressionType::Fast, filter);
-    let (w, h) = picture.dimensions();
-    let raw: &[P::Subpixel] = picture.as_raw();
-    match encoder.write_image(raw.as_bytes(), w, h, P::COLOR_TYPE) {
-        Ok(()) => bytes,
-        Err(_) => Vec::new(),
+/// The caption, the legend (`rows`, and the pad's verdict as a row when it has no box
+/// to label) where it covers least of `avoid`, and last, so nothing covers it, the pad.
+fn finish_with_pad(
+    img: &mut RgbImage,
+    mut rows: Vec<LegendRow>,
+    avoid: &[Rect],
+    mark: Option<&PadMark>,
+    pad: &PadVerdict,
+    caption: &str,
+    sizes: &TextSizes,
+) {
+    let bottom = draw_caption(img, caption, sizes);
+    if mark.is_none() {
+        rows.push(pad_row(pad));
+    }
+    draw_legend(img, &rows, avoid, bottom, sizes);
+    if let Some(mark) = mark {
+        draw_pad(img, mark, pad, sizes);
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::pipeline::ranking::ZoneSource;
-
-    #[test]
-    fn mask_pictures_are_255_where_set() {
-        let img = mask_image(&Mask::from_vec(3, 1, vec![0, 1, 0]));
-        assert_eq!(img.as_raw(), &vec![0, 255, 0]);
-    }
-
-    #[test]
-    fn overlay_tints_safe_green_and_unsafe_red() {
-        let frame = RgbImage::from_pixel(2, 1, Rgb([100, 100, 100]));
-        let out = safety_overlay(&frame, &Mask::from_vec(2, 1, vec![0, 1]));
-        let (safe, unsafe_px) = (out.get_pixel(0, 0), out.get_pixel(1, 0));
-        assert!(safe[1] > safe[0] && safe[1] > safe[2], "{safe:?}");
-        assert!(
-            unsafe_px[0] > unsafe_px[1] && unsafe_px[0] > unsafe_px[2],
-            "{unsafe_px:?}"
-        );
-        // Translucent: the frame still shows through.
-        assert!(safe[0] > 0 && unsafe_px[1] > 0);
-    }
-
-    fn candidate(index: usize, cx: f64, cy: f64) -> Candidate {
-        Candidate {
-            index,
-            cx,
-            cy,
-            r: 100.0,
-            safe_ratio: 1.0,
-            area_px: 31417,
-        }
-    }
-
-    #[test]
-    fn candidate_circles_are_outlined_and_labelled() {
-        let base = RgbImage::from_pixel(1280, 720, Rgb([0, 90, 0]));
-        let out = candidates_overlay(&base, &[candidate(12, 300.0, 300.0)]);
-        // The outline passes through (300, 201) and (399, 300).
-        assert_eq!(*out.get_pixel(300, 201), CANDIDATE_COLOUR);
-        assert_eq!(*out.get_pixel(399, 300), CANDIDATE_COLOUR);
-        // Inside, away from the label, the overlay is unchanged.
-        assert_eq!(*out.get_pixel(250, 250), Rgb([0, 90, 0]));
-        // The label's dark box sits on the centre.
-        assert_eq!(*out.get_pixel(300, 300 - 10), Rgb([20, 20, 20]));
-    }
+    use crate::pipeline::render::UNSAFE_COLOUR;
 
     fn zone(rank: usize, cx: f64, cy: f64) -> RankedZone {
         RankedZone {
@@ -1041,67 +862,5 @@ mod tests {
         );
         // Legend (top left) and caption (bottom) are there too.
         assert!(out.get_pixel(12, 12)[0] < 60 && out.get_pixel(5, 715)[0] < 60);
-    }
-
-    /// The ring by testing every pixel of its bounding box.
-    fn reference_ring(img: &mut RgbImage, cx: f64, cy: f64, r: f64, thickness: f64, colour: Rgb<u8>) {
-        let (w, h) = (img.width() as i64, img.height() as i64);
-        let (outer, inner_r) = (r * r, (r - thickness).max(0.0));
-        let inner = inner_r * inner_r;
-        for y in ((cy - r).floor() as i64).max(0)..=((cy + r).ceil() as i64).min(h - 1) {
-            for x in ((cx - r).floor() as i64).max(0)..=((cx + r).ceil() as i64).min(w - 1) {
-                let (dx, dy) = (x as f64 - cx, y as f64 - cy);
-                let d = dx * dx + dy * dy;
-                if d <= outer && d > inner {
-                    img.put_pixel(x as u32, y as u32, colour);
-                }
-            }
-        }
-    }
-
-    #[test]
-    fn ring_spans_paint_the_same_pixels_as_testing_each_one() {
-        let mut seed = 0x7269_6e67_u64;
-        let mut next = |scale: f64| {
-            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            (seed >> 11) as f64 / (1u64 << 53) as f64 * scale
-        };
-        let mut cases = vec![
-            (50.0, 40.0, 30.0, 2.0),
-            (0.0, 0.0, 25.0, 3.0),
-            (99.5, 79.5, 40.0, 4.0),
-            (50.0, 40.0, 1.5, 2.0),
-            (50.0, 40.0, 0.0, 2.0),
-            (f64::NAN, 40.0, 10.0, 2.0),
-            (50.0, 40.0, f64::INFINITY, 2.0),
-        ];
-        for _ in 0..200 {
-            let (cx, cy, r, t) = (
-                next(140.0) - 20.0,
-                next(120.0) - 20.0,
-                next(60.0),
-                1.0 + next(6.0).floor(),
-            );
-            cases.push((cx, cy, r, t));
-            cases.push((cx.round(), cy.round(), r.round(), t));
-        }
-        for (cx, cy, r, t) in cases {
-            let mut fast = RgbImage::from_pixel(100, 80, Rgb([1, 2, 3]));
-            let mut reference = fast.clone();
-            draw_ring(&mut fast, cx, cy, r, t, Rgb([255, 255, 255]));
-            reference_ring(&mut reference, cx, cy, r, t, Rgb([255, 255, 255]));
-            assert!(fast == reference, "ring ({cx}, {cy}) r {r} thickness {t}");
-        }
-    }
-
-    #[test]
-    fn png_encoding_round_trips() {
-        let img = mask_image(&Mask::from_vec(3, 2, vec![0, 1, 0, 1, 1, 0]));
-        let bytes = encode_png(&img);
-        let back = image::load_from_memory(&bytes).unwrap().into_luma8();
-        assert_eq!(back, img);
-        let rgb = RgbImage::from_pixel(5, 3, Rgb([1, 2, 3]));
-        assert_eq!(image::load_from_memory(&encode_png(&rgb)).unwrap().into_rgb8(), rgb);
-        assert!(encode_png(&RgbImage::new(0, 0)).is_empty());
     }
 }
