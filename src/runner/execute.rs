@@ -1,4 +1,4 @@
-//! A run from start to end: the plan, then its stages in METHOD.md's order.
+//! A run from start to end: the plan, then its stages in the method's order.
 
 use std::sync::Arc;
 use std::time::Instant;

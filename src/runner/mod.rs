@@ -1,5 +1,5 @@
 //! One run from start to end: a method resolved into a [`plan`], then the
-//! [`stages`] of METHOD.md in order, their events, timings and warnings;
+//! [`stages`] of the method in order, their events, timings and warnings;
 //! admission, the event fan-out and the dispatch of queued runs.
 
 pub mod admission;

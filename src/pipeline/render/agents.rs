@@ -1,4 +1,4 @@
-//! What the VLM agents see, as METHOD.md describes it and the prompts say:
+//! What the VLM agents see, as the paper describes it and the prompts say:
 //! the frame tinted green where safe and red where unsafe, and that overlay
 //! with every candidate circle outlined and numbered by its index.
 

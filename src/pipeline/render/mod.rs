@@ -1,6 +1,6 @@
 //! Pictures of each stage, as the VLM and the user see them.
 //!
-//! Two families. What the VLM agents see is what METHOD.md describes (and
+//! Two families. What the VLM agents see is what the paper describes (and
 //! the prompts say): the frame tinted green where safe and red where unsafe
 //! ([`safety_overlay`]), and that overlay with every candidate numbered
 //! ([`candidates_overlay`]). What people look at is drawn for reading: safe

@@ -1,5 +1,5 @@
 //! Steps 2-3: geometric hazards from the decision frame's depth (gradient
-//! flatness, METHOD.md).
+//! flatness).
 
 use std::sync::Arc;
 

@@ -1,4 +1,4 @@
-//! The stages of a run (METHOD.md), one module each. A stage takes what the
+//! The stages of a run (the paper's steps), one module each. A stage takes what the
 //! run has so far and its [`RunState`](super::state::RunState), and returns
 //! its output; its warnings go into the state. CPU work goes to the runner's
 //! CPU pool, never onto the async threads.
