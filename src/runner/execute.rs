@@ -19,8 +19,6 @@ use crate::pipeline::options::{Method, RunOptions};
 use crate::pipeline::result::{ArtifactRef, Prompts, RunResult};
 use crate::pipeline::{Mask, PipelineError};
 
-pub use super::stages::semantic::FLAT_GROUND_PROMPT;
-
 /// The pictures a run may make (API.md, plus the numbered candidates the
 /// ranking agent sees); the only names that reach the file system.
 pub const ARTIFACT_NAMES: [&str; 10] = [

@@ -16,4 +16,4 @@ mod state;
 
 pub use cpu::{CpuError, CpuPool};
 pub use events::{EventSink, NoEvents, Stage, StageState};
-pub use execute::{Artifact, RunError, RunOutput, Runner, ARTIFACT_NAMES, FLAT_GROUND_PROMPT};
+pub use execute::{Artifact, RunError, RunOutput, Runner, ARTIFACT_NAMES};

@@ -1,0 +1,231 @@
+//! Drawing one frame of a laid-out scene: colour, inverse depth and surface per pixel.
+
+use super::pixel_noise;
+use super::scene::*;
+
+pub(super) fn inside(r: &Rect, x: f64, y: f64) -> bool {
+    x >= r.x0 && x < r.x1 && y >= r.y0 && y < r.y1
+}
+
+pub(super) fn ground(layout: &Layout, canvas: &mut Canvas) {
+    let cam = layout.camera;
+    let salt = layout.salt;
+    for y in 0..canvas.height {
+        for x in 0..canvas.width {
+            let (fx, fy) = (x as f64, y as f64);
+            let n = pixel_noise(x as i64, y as i64, salt);
+            let ppm = cam.px_per_m(fy);
+            // A slow undulation of the lawn, a few millimetres.
+            let bump = 0.004 * ((fx / ppm * 0.7).sin() * (fy / ppm * 0.9 + 1.0).cos());
+            let disparity = cam.disparity(fy, bump);
+            let (rgb, surface) = if layout.road.is_some_and(|r| inside(&r, fx, fy)) {
+                let r = layout.road.expect("checked");
+                let along_x = r.x1 - r.x0 > r.y1 - r.y0;
+                let (c, len) = if along_x {
+                    ((r.y0 + r.y1) / 2.0 - fy, fx / ppm)
+                } else {
+                    ((r.x0 + r.x1) / 2.0 - fx, fy / ppm)
+                };
+                let line = c.abs() < (0.06 * ppm).max(0.6) && (len % 3.0) < 1.5;
+                if line {
+                    ([225.0, 215.0, 120.0], Surface::Road)
+                } else {
+                    let g = 88.0 + 10.0 * n;
+                    ([g, g, g + 4.0], Surface::Road)
+                }
+            } else if layout.patio.is_some_and(|r| inside(&r, fx, fy)) {
+                let joint = ((fx / ppm) % 0.5) < 0.03 || ((fy / (ppm * cam.sin_pitch)) % 0.5) < 0.03;
+                let c = if joint {
+                    [150.0, 140.0, 125.0]
+                } else {
+                    [205.0, 190.0, 165.0]
+                };
+                ([c[0] + 8.0 * n, c[1] + 8.0 * n, c[2] + 8.0 * n], Surface::Patio)
+            } else {
+                let stripe = if ((fx / ppm) / 0.8).floor() as i64 % 2 == 0 {
+                    1.0
+                } else {
+                    0.88
+                };
+                let blade = 22.0 * n;
+                (
+                    [
+                        (62.0 + blade * 0.5) * stripe,
+                        (128.0 + blade) * stripe,
+                        (48.0 + blade * 0.4) * stripe,
+                    ],
+                    Surface::Lawn,
+                )
+            };
+            let i = y * canvas.width + x;
+            canvas.rgb[i] = rgb;
+            canvas.disparity[i] = disparity;
+            canvas.surface[i] = surface;
+        }
+    }
+}
+
+pub(super) fn pad(layout: &Layout, canvas: &mut Canvas) {
+    let r = layout.pad;
+    let (pw, ph) = (r.x1 - r.x0, r.y1 - r.y0);
+    for y in r.y0 as i64..r.y1 as i64 {
+        for x in r.x0 as i64..r.x1 as i64 {
+            let u = (x as f64 + 0.5 - r.x0) / pw;
+            let v = (y as f64 + 0.5 - r.y0) / ph;
+            let border = !(0.06..0.94).contains(&u) || !(0.06..0.94).contains(&v);
+            let bar = (0.25..0.37).contains(&u) || (0.63..0.75).contains(&u);
+            let h_mark = (0.2..0.8).contains(&v) && (bar || ((0.25..0.75).contains(&u) && (0.45..0.55).contains(&v)));
+            let rgb = if border || h_mark {
+                [50.0, 55.0, 60.0]
+            } else {
+                [236.0, 236.0, 232.0]
+            };
+            let d = layout.camera.disparity(y as f64, 0.005);
+            canvas.put(x, y, d, rgb, Surface::Pad);
+        }
+    }
+}
+
+pub(super) fn block(layout: &Layout, b: &Block, canvas: &mut Canvas) {
+    let cam = layout.camera;
+    let f = b.footprint;
+    let lift = b.z * cam.px_per_m((f.y0 + f.y1) / 2.0) * cam.cos_pitch;
+    let (top0, top1) = (f.y0 - lift, f.y1 - lift);
+    for y in top0.floor() as i64..f.y1.ceil() as i64 {
+        let fy = y as f64 + 0.5;
+        for x in f.x0.floor() as i64..f.x1.ceil() as i64 {
+            let n = pixel_noise(x, y, layout.salt ^ 0x55);
+            if fy < top1 && fy >= top0 {
+                let d = cam.disparity(fy, b.z);
+                let ppm = cam.px_per_m(fy);
+                let plank = b.planks_m > 0.0 && ((fy - top0) / (ppm * cam.sin_pitch) % b.planks_m) < 0.02;
+                let c = if plank { shade(b.top, 0.7) } else { b.top };
+                canvas.put(x, y, d, [c[0] + 6.0 * n, c[1] + 6.0 * n, c[2] + 6.0 * n], b.surface);
+            } else if fy >= top1 {
+                // The front face: from the top face's edge down to the ground.
+                let t = ((fy - top1) / (f.y1 - top1).max(1e-6)).clamp(0.0, 1.0);
+                let d_top = cam.disparity(top1, b.z);
+                let d_ground = cam.disparity(f.y1, 0.0);
+                let d = d_top + (d_ground - d_top) * t;
+                canvas.put(
+                    x,
+                    y,
+                    d,
+                    [b.front[0] + 4.0 * n, b.front[1] + 4.0 * n, b.front[2] + 4.0 * n],
+                    b.surface,
+                );
+            }
+        }
+    }
+}
+
+pub(super) fn walker_at(layout: &Layout, w: &Walker, frames_before_end: f64) -> (f64, f64) {
+    let ppm = layout.camera.px_per_m(w.end.1);
+    (
+        w.end.0 - w.step_m.0 * ppm * frames_before_end,
+        w.end.1 - w.step_m.1 * ppm * layout.camera.sin_pitch * frames_before_end,
+    )
+}
+
+pub(super) fn person(layout: &Layout, w: &Walker, foot: (f64, f64), canvas: &mut Canvas) {
+    let cam = layout.camera;
+    let ppm = cam.px_per_m(foot.1);
+    // Seen obliquely, a standing person is a blob leaning up the image.
+    let (rx, ry) = ((0.25 * ppm).max(1.5), (0.5 * ppm).max(2.0));
+    let (cx, cy) = (foot.0, foot.1 - ry * 0.8);
+    let head = (cx, cy - ry * 0.55, (0.12 * ppm).max(1.0));
+    for y in (cy - ry).floor() as i64..=(cy + ry).ceil() as i64 {
+        for x in (cx - rx).floor() as i64..=(cx + rx).ceil() as i64 {
+            let (dx, dy) = ((x as f64 - cx) / rx, (y as f64 - cy) / ry);
+            let d2 = dx * dx + dy * dy;
+            if d2 > 1.0 {
+                continue;
+            }
+            let hx = x as f64 - head.0;
+            let hy = y as f64 - head.1;
+            let h2 = (hx * hx + hy * hy) / (head.2 * head.2);
+            // A torso sloping from 0.5 m at its rim to 1.4 m, the gaps beside the arms lower,
+            // the head a separate bump up to 1.75 m: a person is not flat.
+            let arm_gap = (0.55..0.7).contains(&dx.abs());
+            let (z, rgb) = if h2 <= 1.0 {
+                (1.55 + 0.2 * (1.0 - h2).sqrt(), w.skin)
+            } else {
+                let torso = (0.5 + 0.9 * (1.0 - d2.sqrt())) * if arm_gap { 0.8 } else { 1.0 };
+                (torso, if arm_gap { shade(w.shirt, 0.75) } else { w.shirt })
+            };
+            let disparity = cam.disparity(foot.1, z);
+            canvas.put(x, y, disparity, rgb, Surface::Person);
+        }
+    }
+}
+
+pub(super) fn ball(layout: &Layout, at: (f64, f64), canvas: &mut Canvas) {
+    let cam = layout.camera;
+    let r = (0.11 * cam.px_per_m(at.1)).max(1.5);
+    for y in (at.1 - r).floor() as i64..=(at.1 + r).ceil() as i64 {
+        for x in (at.0 - r).floor() as i64..=(at.0 + r).ceil() as i64 {
+            let (dx, dy) = ((x as f64 - at.0) / r, (y as f64 - at.1) / r);
+            let d2 = dx * dx + dy * dy;
+            if d2 > 1.0 {
+                continue;
+            }
+            let z = 0.11 + 0.11 * (1.0 - d2).sqrt();
+            let patch = pixel_noise(
+                (x as f64 / (r * 0.5)) as i64,
+                (y as f64 / (r * 0.5)) as i64,
+                layout.salt,
+            ) > 0.5;
+            let rgb = if patch {
+                [40.0, 40.0, 45.0]
+            } else {
+                [245.0, 245.0, 245.0]
+            };
+            canvas.put(x, y, cam.disparity(at.1, z), rgb, Surface::Ball);
+        }
+    }
+}
+
+pub(super) fn hose_path(h: &Hose, x: f64) -> f64 {
+    h.y + h.amplitude * (std::f64::consts::TAU * (x - h.x0) / h.wavelength).sin()
+}
+
+pub(super) fn hose(layout: &Layout, h: &Hose, canvas: &mut Canvas) {
+    let cam = layout.camera;
+    let mut x = h.x0;
+    while x < h.x1 {
+        let y = hose_path(h, x);
+        let half = (0.015 * cam.px_per_m(y)).max(0.5);
+        for yy in (y - half).round() as i64..=(y + half).round() as i64 {
+            canvas.put(x as i64, yy, cam.disparity(yy as f64, 0.03), h.colour, Surface::Hose);
+        }
+        x += 0.5;
+    }
+}
+
+pub(super) fn render_frame(layout: &Layout, frame: usize, frames: usize) -> Canvas {
+    let (width, height) = (layout.camera.width, layout.camera.height);
+    let mut canvas = Canvas {
+        width,
+        height,
+        rgb: vec![[0.0; 3]; width * height],
+        disparity: vec![0.0; width * height],
+        surface: vec![Surface::Lawn; width * height],
+    };
+    ground(layout, &mut canvas);
+    pad(layout, &mut canvas);
+    if let Some(h) = &layout.hose {
+        hose(layout, h, &mut canvas);
+    }
+    for b in &layout.blocks {
+        block(layout, b, &mut canvas);
+    }
+    if let Some(at) = layout.ball {
+        ball(layout, at, &mut canvas);
+    }
+    let before_end = (frames - 1 - frame) as f64;
+    for w in &layout.walkers {
+        let foot = walker_at(layout, w, before_end);
+        person(layout, w, foot, &mut canvas);
+    }
+    canvas
+}
