@@ -1,5 +1,7 @@
 //! The pipeline core from a decoded depth map and hazard mask to ranked zones,
-//! each step on its own, and the pictures: `cargo bench --bench pipeline`.
+//! each step on its own, the ground geometry (elevation step, ground-disk
+//! candidates, the core with a camera), and the pictures:
+//! `cargo bench --bench pipeline`.
 //!
 //! Times are the benchmark thread's CPU time (`CLOCK_THREAD_CPUTIME_ID` on
 //! Linux), not wall time: the build machines are shared, and CPU time does
@@ -9,12 +11,16 @@
 use criterion::measurement::{Measurement, ValueFormatter, WallTime};
 use criterion::{BenchmarkId, Criterion, Throughput};
 use image::{Rgb, RgbImage};
+use seesay::eval::synth::generate_batch;
+use seesay::pipeline::camera::CameraModel;
 use seesay::pipeline::candidates::{feasible_candidates, feasible_in_order, score_lattice, DEFAULT_RADIUS_PX};
 use seesay::pipeline::depth::normalize;
+use seesay::pipeline::elevation::{elevation_hazards, fit_ground, height_map};
 use seesay::pipeline::flatness::{
     close, flat_by_window, gaussian_smooth, geometric_hazards, open, remove_small_flat_components, sub_threshold_mask,
 };
-use seesay::pipeline::options::GradientParams;
+use seesay::pipeline::ground_candidates::{feasible_ground_candidates, pad_ground};
+use seesay::pipeline::options::{DepthConvention, ElevationParams, GradientParams};
 use seesay::pipeline::ranking::heuristic_zones;
 use seesay::pipeline::render::{
     candidates_overlay, encode_png, hazard_overlay, hazard_wash, mask_image, no_candidate_overlay, ranked_overlay,
@@ -233,6 +239,7 @@ fn bench_render<M: Measurement>(c: &mut Criterion<M>) {
         // The pictures for people: the hazards marked once, then each picture's text and zones.
         let caption = "method gradient · not checked: people, vehicles, objects (no detector)";
         let pad = PadVerdict {
+            ground: None,
             safe: Some(true),
             source: PadSource::Geometry,
             bbox: Some([0.45 * w as f64, 0.4 * h as f64, 0.1 * w as f64, 0.1 * h as f64]),
@@ -260,8 +267,64 @@ fn bench_render<M: Measurement>(c: &mut Criterion<M>) {
     group.finish();
 }
 
+/// A synthetic yard seen with its camera: depth as relative z-depth, the camera, the pad box.
+fn yard(w: usize, h: usize) -> (Plane, CameraModel, [f64; 4]) {
+    let batch = generate_batch(11, 2, w, h, 1, DepthConvention::LargerIsFarther);
+    let data = batch.depth[0].as_raw().iter().map(|&v| v as f32).collect();
+    let camera = batch.scene.camera.model(w, h);
+    (Plane::from_vec(w, h, data), camera, batch.scene.pad_bbox)
+}
+
+/// [`core`] with a camera: gradient and elevation hazards, ground-disk candidates of 0.4 m.
+fn core_with_camera(raw: &Plane, camera: &CameraModel, pad_bbox: [f64; 4], params: &GradientParams) -> usize {
+    let (w, h) = (raw.width, raw.height);
+    let depth = normalize(raw);
+    let gradient = geometric_hazards(&depth, params);
+    let ground = fit_ground(raw, DepthConvention::LargerIsFarther, camera);
+    let heights = height_map(raw, camera, &ground);
+    let elevation = elevation_hazards(&heights, &ElevationParams::default());
+    let fused = gradient.or(&elevation);
+    let pad = pad_ground(camera, pad_bbox);
+    let ordered = feasible_ground_candidates(&fused, camera, 0.4, 0.95, 30, pad.as_ref());
+    heuristic_zones(&ordered, 3, w, h).len()
+}
+
+fn bench_ground<M: Measurement>(c: &mut Criterion<M>) {
+    let params = GradientParams::default();
+    let mut group = c.benchmark_group("ground");
+    for (w, h) in SIZES {
+        let size = format!("{w}x{h}");
+        let (raw, camera, pad_bbox) = yard(w, h);
+        let ground = fit_ground(&raw, DepthConvention::LargerIsFarther, &camera);
+        assert!(ground.fitted(), "{:?}", ground.fit);
+        let heights = height_map(&raw, &camera, &ground);
+        let elevation = elevation_hazards(&heights, &ElevationParams::default());
+        let fused = geometric_hazards(&normalize(&raw), &params).or(&elevation);
+        group.bench_function(BenchmarkId::new("fit_ground", &size), |b| {
+            b.iter(|| fit_ground(&raw, DepthConvention::LargerIsFarther, &camera))
+        });
+        group.bench_function(BenchmarkId::new("height_map", &size), |b| {
+            b.iter(|| height_map(&raw, &camera, &ground))
+        });
+        group.bench_function(BenchmarkId::new("elevation_step", &size), |b| {
+            b.iter(|| {
+                let ground = fit_ground(&raw, DepthConvention::LargerIsFarther, &camera);
+                elevation_hazards(&height_map(&raw, &camera, &ground), &ElevationParams::default())
+            })
+        });
+        group.bench_function(BenchmarkId::new("ground_candidates_0.4m", &size), |b| {
+            b.iter(|| feasible_ground_candidates(&fused, &camera, 0.4, 0.95, 30, None))
+        });
+        group.bench_function(BenchmarkId::new("core_with_camera", &size), |b| {
+            b.iter(|| core_with_camera(&raw, &camera, pad_bbox, &params))
+        });
+    }
+    group.finish();
+}
+
 fn run<M: Measurement>(mut c: Criterion<M>) {
     bench_core(&mut c);
+    bench_ground(&mut c);
     bench_steps(&mut c);
     bench_render(&mut c);
 }

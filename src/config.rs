@@ -7,6 +7,7 @@ use std::time::Duration;
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
+use crate::pipeline::options::DepthConvention;
 use crate::secret::Secret;
 
 /// seesay: where a delivery drone can safely drop its parcel (See&Say method).
@@ -267,6 +268,14 @@ pub struct SynthArgs {
     /// Frames per batch.
     #[arg(long, env = "SEESAY_FRAMES", default_value_t = 5)]
     pub frames: usize,
+    /// How the depth maps are written: larger-is-nearer, larger-is-farther or millimetres.
+    #[arg(long, env = "SEESAY_DEPTH_CONVENTION", default_value = "larger-is-nearer", value_parser = parse_depth_convention)]
+    pub depth_convention: DepthConvention,
+}
+
+fn parse_depth_convention(text: &str) -> Result<DepthConvention, String> {
+    serde_json::from_value(serde_json::Value::String(text.to_string()))
+        .map_err(|_| format!("{text:?} is not larger-is-nearer, larger-is-farther or millimetres"))
 }
 
 /// `seesay demo`.

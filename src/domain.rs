@@ -15,6 +15,7 @@ pub enum Stage {
     Decode,
     Depth,
     Gradient,
+    Elevation,
     Detect,
     Refine,
     DetectRefined,
@@ -25,10 +26,11 @@ pub enum Stage {
 }
 
 impl Stage {
-    pub const ALL: [Stage; 10] = [
+    pub const ALL: [Stage; 11] = [
         Stage::Decode,
         Stage::Depth,
         Stage::Gradient,
+        Stage::Elevation,
         Stage::Detect,
         Stage::Refine,
         Stage::DetectRefined,
@@ -44,6 +46,7 @@ impl Stage {
             Stage::Decode => "decode",
             Stage::Depth => "depth",
             Stage::Gradient => "gradient",
+            Stage::Elevation => "elevation",
             Stage::Detect => "detect",
             Stage::Refine => "refine",
             Stage::DetectRefined => "detect_refined",

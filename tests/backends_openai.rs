@@ -234,6 +234,7 @@ fn ranking_request() -> RankingRequest {
                 r_norm_w: 0.1,
                 r_norm_h: 0.1,
                 safe_ratio: 1.0,
+                ground: None,
             },
             CandidateForRanking {
                 index: 3,
@@ -242,6 +243,7 @@ fn ranking_request() -> RankingRequest {
                 r_norm_w: 0.1,
                 r_norm_h: 0.1,
                 safe_ratio: 0.97,
+                ground: None,
             },
         ],
         preference: Some("top-right corner of the scene".to_string()),

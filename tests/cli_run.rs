@@ -73,7 +73,7 @@ fn a_five_frame_batch_gives_a_result_and_every_picture() {
     assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
 
     let result: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("result.json")).unwrap()).unwrap();
-    assert_eq!(result["method"], "gradient");
+    assert_eq!(result["method"], "geometry");
     assert_eq!(result["radius_px"], 30.0);
     assert_eq!(result["zones"].as_array().unwrap().len(), 2);
     assert_eq!(result["pad"]["source"], "unknown");

@@ -5,10 +5,15 @@ use std::path::Path;
 
 use seesay::eval::dataset::load;
 use seesay::eval::synth::{generate_batch, write_batch};
+use seesay::pipeline::options::DepthConvention;
 
 fn make_set(root: &Path, batches: usize) {
     for i in 0..batches {
-        write_batch(&generate_batch(9, i, 64, 48, 2), &root.join(format!("b{i}"))).unwrap();
+        write_batch(
+            &generate_batch(9, i, 64, 48, 2, DepthConvention::LargerIsNearer),
+            &root.join(format!("b{i}")),
+        )
+        .unwrap();
     }
 }
 

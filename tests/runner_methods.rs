@@ -287,7 +287,9 @@ async fn seesay_carries_the_refined_prompts_verdict_and_ranking_into_the_result(
     .await;
     let r = &s.out.result;
     assert_eq!(r.method, Method::Seesay);
-    assert!(r.warnings.is_empty(), "{:#?}", r.warnings);
+    // Without a camera the only thing it could not do is measure heights.
+    let codes: Vec<WarningCode> = r.warnings.iter().map(|w| w.code).collect();
+    assert_eq!(codes, [WarningCode::NoCamera], "{:#?}", r.warnings);
     assert_eq!(r.prompts.initial, VISDRONE_PROMPTS.map(String::from).to_vec());
     assert_eq!(
         r.prompts.refined,
@@ -717,16 +719,16 @@ async fn a_failed_dinox_task_is_a_warning_of_the_detector_method() {
 // ---------------------------------------------------------------- missing backends
 
 #[tokio::test]
-async fn seesay_without_a_vlm_runs_detector_and_gradient_with_the_pad_by_geometry() {
+async fn seesay_without_a_vlm_runs_detector_and_geometry_with_the_pad_by_geometry() {
     let detector = dinox_server(vec![dinox::success(vec![person(), pad()])]).await;
     let r = runner(Backends {
         depth: None,
         detector: Some(dinox_detector(&detector, GENEROUS)),
         vlm: None,
     });
-    assert_eq!(r.default_method(), Method::DetectorGradient);
+    assert_eq!(r.default_method(), Method::DetectorGeometry);
     let out = run(&r, batch(true), &options(Method::Seesay)).await;
-    assert_eq!(out.result.method, Method::DetectorGradient);
+    assert_eq!(out.result.method, Method::DetectorGeometry);
     assert_warned(&out, "needs a VLM");
     assert_eq!(out.result.pad.source, PadSource::Geometry);
     assert_eq!(out.result.pad.safe, Some(true));
@@ -739,18 +741,18 @@ async fn seesay_without_a_vlm_runs_detector_and_gradient_with_the_pad_by_geometr
 }
 
 #[tokio::test]
-async fn seesay_without_a_detector_runs_gradient_only() {
+async fn seesay_without_a_detector_runs_geometry_only() {
     let vlm = openai::server(vec![ranking(&[])]).await;
     let r = runner(Backends {
         depth: None,
         detector: None,
         vlm: Some(vlm_client(&vlm, GENEROUS)),
     });
-    assert_eq!(r.default_method(), Method::Gradient);
+    assert_eq!(r.default_method(), Method::Geometry);
     let out = run(&r, batch(true), &options(Method::Seesay)).await;
-    assert_eq!(out.result.method, Method::Gradient);
+    assert_eq!(out.result.method, Method::Geometry);
     assert_warned(&out, "needs a detector");
-    assert!(vlm.requests().is_empty(), "gradient never asks the VLM");
+    assert!(vlm.requests().is_empty(), "geometry never asks the VLM");
     assert!(out.safety_map.get(RAISED[0] as usize, 35));
     assert!(!out.safety_map.get(20, 25), "no detector: the person is not seen");
     assert_heuristic_zones(&out);

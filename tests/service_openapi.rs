@@ -42,7 +42,7 @@ async fn readiness_lists_the_backends_and_metrics_are_prometheus_text() {
     assert_eq!(ready["database"], "ok");
     assert_eq!(ready["workers"], 2);
     assert_eq!(ready["backends"]["vlm"], serde_json::Value::Null);
-    assert_eq!(ready["default_method"], "gradient");
+    assert_eq!(ready["default_method"], "geometry");
     let (status, health) = get_json(&server, "/healthz").await;
     assert_eq!((status, health["status"].as_str()), (200, Some("ok")));
     let (_, _, run) = post_batch(&server, "?wait=60", &batch_parts(1, 64, 48, &gradient_options()), None).await;

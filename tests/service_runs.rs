@@ -77,7 +77,7 @@ async fn without_a_method_the_run_echoes_the_method_chosen_for_it() {
     .await;
     assert_eq!(status, 200, "{run}");
     // No backends are configured: geometry only.
-    assert_eq!(run["options"]["method"], "gradient");
+    assert_eq!(run["options"]["method"], "geometry");
 }
 
 #[tokio::test]
@@ -335,7 +335,7 @@ async fn an_answer_says_what_it_looked_with_and_never_calls_the_unchecked_safe()
     let result = &run["result"];
     assert_eq!(
         result["coverage"]["geometry"],
-        json!({"checked": true, "depth": "client"})
+        json!({"checked": true, "elevation": false, "depth": "client"})
     );
     assert_eq!(result["coverage"]["semantic"]["checked"], false);
     let warnings = result["warnings"].to_string();

@@ -141,6 +141,10 @@ pub struct CandidateForRanking {
     pub r_norm_w: f64,
     pub r_norm_h: f64,
     pub safe_ratio: f64,
+    /// Metric figures, with a camera: distances from below the drone, to the nearest
+    /// hazard and to the pad, in metres.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub ground: Option<crate::pipeline::ground_candidates::GroundFigures>,
 }
 
 /// What VLM agent 2 sees (METHOD.md, step 7).

@@ -436,7 +436,10 @@ pub fn ranking_instructions(frames: usize) -> String {
          circle drawn and labelled with its index. The text gives the candidates as JSON: index; cx_norm and \
          cy_norm, the centre as fractions of the image width and height from the top-left corner; r_norm_w \
          and r_norm_h, the radius as fractions of the width and height; safe_ratio, the fraction of the \
-         circle judged safe. It also gives the user's preference and top_n.\n\n\
+         circle judged safe; with the drone's camera known, ground: the centre in metres to the right_m and \
+         forward_m of the point below the drone, its distance_m from there, radius_m, clearance_m to the \
+         nearest hazard, pad_distance_m to the pad and north_m/east_m when known. It also gives the user's \
+         preference and top_n.\n\n\
          Rank the candidates for the drop, best first. Where the user's preference and the safe ratio \
          conflict, the preference comes first; between candidates that serve the preference equally, the \
          higher safe_ratio wins. Give at most top_n entries, only indices from the list, each once, each \

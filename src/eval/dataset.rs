@@ -14,6 +14,8 @@
 //! Every image is decoded once while checking, so a malformed file stops the
 //! evaluation before the first run, with the batch and the file named.
 
+use crate::pipeline::camera::Camera;
+use crate::pipeline::options::DepthConvention;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
@@ -48,6 +50,12 @@ pub struct SceneInfo {
     /// The pad's box `[x, y, w, h]` in pixels of the decision frame.
     #[serde(default)]
     pub pad_bbox: Option<[f64; 4]>,
+    /// The camera and pose of the batch (the run option `camera`).
+    #[serde(default)]
+    pub camera: Option<Camera>,
+    /// How the batch's depth maps are read (the run option `depth_convention`).
+    #[serde(default)]
+    pub depth_convention: Option<DepthConvention>,
 }
 
 /// One batch's files, checked.
@@ -243,6 +251,9 @@ pub fn check_batch(name: &str, dir: &Path) -> Result<BatchFiles, DatasetError> {
                 format!("is not {{\"pad_safe\": bool, \"pad_bbox\": [x, y, w, h]}}: {e}"),
             )
         })?;
+        if let Some(problem) = scene.camera.as_ref().and_then(|c| c.check().err()) {
+            return Err(batch_error(name, "scene.json", problem));
+        }
         if let Some([x, y, w, h]) = scene.pad_bbox {
             let fits = [x, y, w, h].iter().all(|v| v.is_finite())
                 && x >= 0.0

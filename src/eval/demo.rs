@@ -9,6 +9,7 @@ use super::dataset;
 use super::synth;
 use crate::config::DemoArgs;
 use crate::pipeline::decode::DecodeLimits;
+use crate::pipeline::options::DepthConvention;
 use crate::pipeline::options::RunOptions;
 use crate::runner::stages::decode::decode;
 use crate::runner::{CpuPool, NoEvents, Runner};
@@ -31,7 +32,14 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     }
     let batch_dir = root.join("batch");
     let seed = args.seed;
-    let generated = synth::generate_batch(seed, 0, DEMO_SIZE.0 as usize, DEMO_SIZE.1 as usize, 5);
+    let generated = synth::generate_batch(
+        seed,
+        0,
+        DEMO_SIZE.0 as usize,
+        DEMO_SIZE.1 as usize,
+        5,
+        DepthConvention::LargerIsNearer,
+    );
     synth::write_batch(&generated, &batch_dir)?;
     println!("scene (seed {seed}): {}", generated.scene.description);
     println!("batch written to {}", batch_dir.display());
@@ -42,6 +50,7 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     let runner = Runner::new(backends, CpuPool::per_core(), args.backends.pad_prompt.clone());
     let options = RunOptions {
         pad_bbox: files.scene.pad_bbox,
+        camera: files.scene.camera.clone(),
         ..RunOptions::default()
     };
     let output = runner
@@ -84,17 +93,34 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
             options.eta
         );
     } else {
-        println!("zones (radius {:.0} px):", result.radius_px);
+        match result.drop_radius_m {
+            Some(r) => println!("zones (disks of {r:.2} m on the ground; metres right and ahead of below the drone):"),
+            None => println!("zones (radius {:.0} px):", result.radius_px),
+        }
         for z in &result.zones {
+            let place = match &z.ground {
+                Some(g) => format!(
+                    "{:+.2} m right, {:.2} m ahead ({:.2} m away, pixel {:.0}, {:.0})",
+                    g.right_m, g.forward_m, g.distance_m, z.cx, z.cy
+                ),
+                None => format!("circle {} at ({:.0}, {:.0})", z.index, z.cx, z.cy),
+            };
             println!(
-                "  {}. circle {} at ({:.0}, {:.0}), safe {:.1} %: {}",
+                "  {}. {place}, safe {:.1} %: {}",
                 z.rank,
-                z.index,
-                z.cx,
-                z.cy,
                 100.0 * z.safe_ratio,
                 z.reason
             );
+        }
+    }
+    if let Some(fit) = &result.ground_fit {
+        match (fit.fitted, fit.inlier_fraction) {
+            (true, Some(share)) => println!(
+                "ground: fitted to {:.0} % of the pixels below the horizon (rmse {:.3} m)",
+                100.0 * share,
+                fit.rmse_m.unwrap_or(0.0)
+            ),
+            _ => println!("ground: not fitted ({})", fit.reason.as_deref().unwrap_or("no reason")),
         }
     }
     for w in &result.warnings {

@@ -10,9 +10,12 @@
 //! - The drop-zone circles are the lattice of the decision frame at the
 //!   options' `radius_px` (default 100 px, as METHOD.md), the same for every
 //!   method, whatever radius a run chose for its own candidates.
-//! - `scene.json`'s `pad_bbox` is given to each run as its `pad_bbox`
-//!   option (it overrides one in `--options`). The pad success rate counts a
+//! - `scene.json`'s `pad_bbox`, `camera` and `depth_convention` are given to
+//!   each run as its options of those names (they override `--options`). The pad success rate counts a
 //!   null verdict as a failure; batches without `pad_safe` do not count.
+//! - Zone safety: the share of returned zones whose footprint (the ground
+//!   disk's projection with a camera, else the circle) is at least 95% safe
+//!   in the ground truth.
 //! - When the configured backends cannot run a method, the runner degrades
 //!   it; the result's `method` says what ran, and the report warns.
 //! - Pictures: `pred/<batch>/` with one method, `pred/<method>/<batch>/` with
@@ -31,8 +34,10 @@ use super::dataset::{self, BatchFiles, Dataset};
 use super::metrics::{safe_labels, SafetyMapMetrics, ZoneMetrics, ETAS};
 use super::plot::{self, Curve, CurveKind, Panel};
 use super::report::{self, FrameEval, MethodOutcome, ReportContext, SkippedMethod};
-use crate::pipeline::candidates::score_lattice;
+use crate::pipeline::camera::GroundPoint;
+use crate::pipeline::candidates::{circle_safe_ratio, score_lattice};
 use crate::pipeline::decode::DecodeLimits;
+use crate::pipeline::ground_candidates::ground_disk_safe_ratio;
 use crate::pipeline::options::{Method, RunOptions};
 use crate::pipeline::Mask;
 use crate::runner::offline::load_options;
@@ -42,8 +47,11 @@ use crate::runner::{NoEvents, Runner};
 
 /// Whether a method's output can change between runs of one batch.
 pub fn is_stochastic(method: Method) -> bool {
-    method != Method::Gradient
+    !matches!(method, Method::Gradient | Method::Geometry)
 }
+
+/// A returned zone's footprint is truly safe when at least this share of it is safe in the ground truth.
+pub const ZONE_TRULY_SAFE: f64 = 0.95;
 
 /// Parses `--method` names; unknown names list the known ones.
 pub fn parse_methods(names: &[String]) -> anyhow::Result<Vec<Method>> {
@@ -111,6 +119,9 @@ async fn evaluate_batch(
     let mut options = plan.options.clone();
     options.method = Some(method);
     options.pad_bbox = files.scene.pad_bbox.or(options.pad_bbox);
+    options.camera = files.scene.camera.clone().or(options.camera);
+    options.depth_convention = files.scene.depth_convention.unwrap_or(options.depth_convention);
+    let camera = options.camera.as_ref().map(|c| c.model(files.width, files.height));
     options
         .validate_for_frame(files.width, files.height)
         .with_context(|| format!("batch {batch_name}"))?;
@@ -133,6 +144,7 @@ async fn evaluate_batch(
     let mut zone_runs: Vec<Vec<ZoneMetrics>> = Vec::new();
     let mut pooled: Vec<(Vec<f64>, Vec<bool>)> = vec![(Vec::new(), Vec::new()); ETAS.len()];
     let mut pad_hits = Vec::new();
+    let (mut zones_returned, mut zones_truly_safe) = (0usize, 0usize);
     let mut warnings: Vec<String> = Vec::new();
     for run in 0..runs {
         let output = runner
@@ -168,6 +180,20 @@ async fn evaluate_batch(
                 Ok(())
             })
             .await??;
+        }
+        for zone in &output.result.zones {
+            let ratio = match (&zone.ground, &camera) {
+                (Some(g), Some(camera)) => {
+                    let centre = GroundPoint {
+                        right_m: g.right_m,
+                        forward_m: g.forward_m,
+                    };
+                    ground_disk_safe_ratio(&truth, camera, centre, g.radius_m)
+                }
+                _ => circle_safe_ratio(&truth, zone.cx, zone.cy, zone.r),
+            };
+            zones_returned += 1;
+            zones_truly_safe += usize::from(ratio.is_some_and(|r| r >= ZONE_TRULY_SAFE));
         }
         let truth = truth.clone();
         let ratios_of_truth = true_ratios.clone();
@@ -223,6 +249,8 @@ async fn evaluate_batch(
         zones,
         pooled,
         pad_success: super::metrics::MeanStd::of(&pad_hits).map(|m| m.mean),
+        zones_returned,
+        zones_truly_safe,
         runs,
         warnings,
     })

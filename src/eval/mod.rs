@@ -24,7 +24,14 @@ pub async fn eval_command(args: EvalArgs) -> anyhow::Result<()> {
 
 /// `seesay synth`: writes `--scenes` labelled batches into `--out`.
 pub fn synth_command(args: SynthArgs) -> anyhow::Result<()> {
-    let dirs = synth::write_dataset(&args.out, args.scenes, args.seed, args.size, args.frames)?;
+    let dirs = synth::write_dataset(
+        &args.out,
+        args.scenes,
+        args.seed,
+        args.size,
+        args.frames,
+        args.depth_convention,
+    )?;
     println!(
         "wrote {} of {} at {}x{} to {}",
         plural(dirs.len(), "batch", "batches"),

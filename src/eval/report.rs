@@ -20,6 +20,9 @@ pub struct FrameEval {
     pub pooled: Vec<(Vec<f64>, Vec<bool>)>,
     /// Share of runs whose pad verdict matched `scene.json`; `None` without a label.
     pub pad_success: Option<f64>,
+    /// Zones returned over all runs, and those whose footprint is truly at least 95% safe.
+    pub zones_returned: usize,
+    pub zones_truly_safe: usize,
     /// Runs made (1 for deterministic methods).
     pub runs: u32,
     /// Problems seen in the runs (degraded method, backend warnings), deduplicated.
@@ -63,6 +66,16 @@ pub struct PadSummary {
     pub frames: usize,
 }
 
+/// The zones a method returned, and how many of them are truly safe.
+#[derive(Debug, Clone, Serialize)]
+pub struct ZoneSafety {
+    pub returned: usize,
+    /// Zones whose footprint is at least 95% safe in the ground truth.
+    pub truly_safe: usize,
+    /// `truly_safe / returned`; null when no zone was returned.
+    pub share: Option<f64>,
+}
+
 /// One method's entry of `metrics.json`.
 #[derive(Debug, Clone, Serialize)]
 pub struct MethodSummary {
@@ -73,6 +86,8 @@ pub struct MethodSummary {
     pub zones: BTreeMap<String, ZoneSummary>,
     pub pooled: BTreeMap<String, PooledSummary>,
     pub pad: PadSummary,
+    /// The returned zones against the ground truth.
+    pub zone_safety: ZoneSafety,
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub warnings: Vec<String>,
 }
@@ -159,6 +174,15 @@ pub fn summarise(method: &str, frames: &[FrameEval]) -> MethodOutcome {
             pad: PadSummary {
                 success_rate: MeanStd::of(&pad).map(|m| m.mean),
                 frames: pad.len(),
+            },
+            zone_safety: {
+                let returned: usize = frames.iter().map(|e| e.zones_returned).sum();
+                let truly_safe: usize = frames.iter().map(|e| e.zones_truly_safe).sum();
+                ZoneSafety {
+                    returned,
+                    truly_safe,
+                    share: (returned > 0).then(|| truly_safe as f64 / returned as f64),
+                }
             },
             warnings,
         },
@@ -351,6 +375,23 @@ pub fn report_markdown(outcomes: &[MethodOutcome], ctx: &ReportContext<'_>) -> S
     }
     let _ = writeln!(
         md,
+        "\n## Returned zones (truly safe: at least 95% of the footprint safe in the ground truth)\n"
+    );
+    let _ = writeln!(md, "| method | zones returned | truly safe | share |");
+    let _ = writeln!(md, "|---|---|---|---|");
+    for o in outcomes {
+        let z = &o.summary.zone_safety;
+        let _ = writeln!(
+            md,
+            "| {} | {} | {} | {} |",
+            o.summary.method,
+            z.returned,
+            z.truly_safe,
+            num_opt(z.share)
+        );
+    }
+    let _ = writeln!(
+        md,
         "\nPaper rows: METHOD.md's headline numbers (24 batches, 3 suburban scenes); \
          \"–\" where METHOD.md gives no published figure. Pooled curves: `roc.png`, `pr.png`."
     );
@@ -380,6 +421,8 @@ mod tests {
             zones: vec![[ap, ap, Some(0.1)]; ETAS.len()],
             pooled: vec![(vec![0.9, 0.2], vec![true, false]); ETAS.len()],
             pad_success: pad,
+            zones_returned: 3,
+            zones_truly_safe: 2,
             runs: 1,
             warnings: vec![],
         }

@@ -6,6 +6,7 @@ use std::cmp::Ordering;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
+use super::ground_candidates::GroundFigures;
 use super::Mask;
 
 /// The candidate radius when no pad is found.
@@ -24,6 +25,10 @@ pub struct Candidate {
     pub safe_ratio: f64,
     /// Number of integer pixels in the disk.
     pub area_px: usize,
+    /// Where the disk lies on the ground (with a camera): `cx, cy` are the image point of
+    /// its centre and `r` its projected radius across the image there.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ground: Option<GroundFigures>,
 }
 
 /// The smallest and largest candidate radius, whatever sets it (`radius_px`,
@@ -134,6 +139,12 @@ fn disk_counts(unsafe_mask: &Mask, cx: f64, cy: f64, r: f64) -> (usize, usize) {
     (area, unsafe_px)
 }
 
+/// Share of safe pixels of the disk of centre `(cx, cy)` and radius `r` (clipped to the mask).
+pub fn circle_safe_ratio(unsafe_mask: &Mask, cx: f64, cy: f64, r: f64) -> Option<f64> {
+    let (area, unsafe_px) = disk_counts(unsafe_mask, cx, cy, r);
+    (area > 0).then(|| (area - unsafe_px) as f64 / area as f64)
+}
+
 /// Every lattice circle wholly inside a `width × height` frame, scored against `unsafe_mask`.
 pub fn score_lattice(unsafe_mask: &Mask, r: f64) -> Vec<Candidate> {
     scored_lattice(unsafe_mask, r).collect()
@@ -157,6 +168,7 @@ fn scored_lattice(unsafe_mask: &Mask, r: f64) -> impl Iterator<Item = Candidate>
                 r,
                 safe_ratio,
                 area_px,
+                ground: None,
             }
         })
 }
@@ -242,6 +254,7 @@ mod tests {
             r: 100.0,
             safe_ratio,
             area_px,
+            ground: None,
         }
     }
 

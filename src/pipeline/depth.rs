@@ -88,10 +88,7 @@ fn finite_range(values: &[f32]) -> (f32, f32) {
 pub fn depth_view(normalized: &Plane, convention: DepthConvention) -> GrayImage {
     let level = |v: f32| -> u8 {
         let v = if v.is_finite() { v.clamp(0.0, 1.0) } else { 0.0 };
-        let v = match convention {
-            DepthConvention::LargerIsNearer => v,
-            DepthConvention::LargerIsFarther => 1.0 - v,
-        };
+        let v = if convention.larger_is_farther() { 1.0 - v } else { v };
         (v * 255.0).round() as u8
     };
     let data = normalized.data.iter().map(|&v| level(v)).collect();

@@ -5,6 +5,7 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
+use super::camera::Camera;
 use super::candidates::{MAX_RADIUS_PX, MIN_RADIUS_PX};
 use super::PipelineError;
 
@@ -46,6 +47,12 @@ pub enum Method {
     /// Detector OR gradient, no VLM.
     #[serde(rename = "detector+gradient")]
     DetectorGradient,
+    /// Geometric hazards from depth with no model: gradient, and elevation with a camera.
+    #[serde(rename = "geometry")]
+    Geometry,
+    /// Detector OR geometry (gradient, and elevation with a camera), no VLM.
+    #[serde(rename = "detector+geometry")]
+    DetectorGeometry,
     /// The detector prompted with "flat_ground": its mask is the safe area.
     #[serde(rename = "flat-ground")]
     FlatGround,
@@ -55,11 +62,13 @@ pub enum Method {
 }
 
 impl Method {
-    pub const ALL: [Method; 6] = [
+    pub const ALL: [Method; 8] = [
         Method::Seesay,
         Method::Gradient,
         Method::Detector,
         Method::DetectorGradient,
+        Method::Geometry,
+        Method::DetectorGeometry,
         Method::FlatGround,
         Method::VlmBoxes,
     ];
@@ -71,9 +80,17 @@ impl Method {
             Method::Gradient => "gradient",
             Method::Detector => "detector",
             Method::DetectorGradient => "detector+gradient",
+            Method::Geometry => "geometry",
+            Method::DetectorGeometry => "detector+geometry",
             Method::FlatGround => "flat-ground",
             Method::VlmBoxes => "vlm-boxes",
         }
+    }
+
+    /// True for the methods that measure heights above the ground when a camera is given
+    /// (the paper's baselines keep its gradient step alone).
+    pub fn measures_elevation(self) -> bool {
+        matches!(self, Method::Seesay | Method::Geometry | Method::DetectorGeometry)
     }
 
     /// Parses a method name as written in options.
@@ -95,8 +112,56 @@ pub enum DepthConvention {
     /// Larger values are nearer the camera (Depth-Anything's relative inverse depth).
     #[default]
     LargerIsNearer,
-    /// Larger values are farther away (metric depth, range sensors).
+    /// Larger values are farther away: relative depth, affine to the z-depth.
     LargerIsFarther,
+    /// 16-bit metric z-depth in millimetres (the RGB-D sensor convention); 0 = no reading.
+    Millimetres,
+}
+
+impl DepthConvention {
+    /// True when larger values are farther from the camera.
+    pub fn larger_is_farther(self) -> bool {
+        !matches!(self, DepthConvention::LargerIsNearer)
+    }
+}
+
+/// The smallest and largest `drop_radius_m`, and the radius with a camera but neither
+/// `drop_radius_m` nor a pad.
+pub const MIN_DROP_RADIUS_M: f64 = 0.05;
+pub const MAX_DROP_RADIUS_M: f64 = 50.0;
+pub const DEFAULT_DROP_RADIUS_M: f64 = 0.5;
+
+/// Parameters of the elevation step: which heights above or below the ground are hazards.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct ElevationParams {
+    /// Look for elevation hazards when a camera is given (false: the paper's gradient step alone).
+    pub enabled: bool,
+    /// A pixel standing more than this above the ground is a hazard, metres.
+    pub max_height_m: f64,
+    /// A pixel lying more than this below the ground is a hazard, metres.
+    pub max_depth_m: f64,
+}
+
+impl Default for ElevationParams {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            max_height_m: 0.10,
+            max_depth_m: 0.15,
+        }
+    }
+}
+
+impl ElevationParams {
+    fn validate(&self) -> Result<(), String> {
+        for (key, value) in [("max_height_m", self.max_height_m), ("max_depth_m", self.max_depth_m)] {
+            if !(value.is_finite() && (0.01..=100.0).contains(&value)) {
+                return Err(format!("elevation.{key} must be in [0.01, 100] metres, got {value}"));
+            }
+        }
+        Ok(())
+    }
 }
 
 /// Parameters of the geometric-hazard step (METHOD.md, step 2).
@@ -201,10 +266,17 @@ pub struct RunOptions {
     pub gradient: GradientParams,
     /// Free labels, e.g. `drone_id`, `mission_id` (at most 16).
     pub labels: BTreeMap<String, String>,
-    /// How depth values are read; only pictures and the VLM's depth images depend on it.
+    /// How depth values are read: the pictures, the VLM's depth images and the ground fit depend on it.
     pub depth_convention: DepthConvention,
     /// How many times agent 1 is asked (1-5); the majority verdict wins.
     pub vlm_samples: u32,
+    /// The drone's camera and pose; with it, heights above the ground and zones in metres.
+    pub camera: Option<Camera>,
+    /// The parcel's footprint plus margin, metres: candidates are ground disks of this radius
+    /// (needs `camera`); default the pad's, else 0.5.
+    pub drop_radius_m: Option<f64>,
+    /// Which heights above or below the ground are hazards (needs `camera`).
+    pub elevation: ElevationParams,
 }
 
 impl Default for RunOptions {
@@ -223,6 +295,9 @@ impl Default for RunOptions {
             labels: BTreeMap::new(),
             depth_convention: DepthConvention::default(),
             vlm_samples: 1,
+            camera: None,
+            drop_radius_m: None,
+            elevation: ElevationParams::default(),
         }
     }
 }
@@ -331,6 +406,17 @@ impl RunOptions {
         if !(1..=5).contains(&self.vlm_samples) {
             return Err(format!("vlm_samples must be from 1 to 5, got {}", self.vlm_samples));
         }
+        if let Some(camera) = &self.camera {
+            camera.check()?;
+        }
+        if let Some(r) = self.drop_radius_m {
+            if !(r.is_finite() && (MIN_DROP_RADIUS_M..=MAX_DROP_RADIUS_M).contains(&r)) {
+                return Err(format!(
+                    "drop_radius_m must be in [{MIN_DROP_RADIUS_M}, {MAX_DROP_RADIUS_M}] metres, got {r}"
+                ));
+            }
+        }
+        self.elevation.validate()?;
         Ok(())
     }
 
@@ -348,6 +434,29 @@ impl RunOptions {
     }
 }
 
+/// The first key of `inner` that, set alone on `base`, does not parse as a `T`.
+fn nested_key<T: serde::de::DeserializeOwned>(
+    name: &str,
+    inner: &serde_json::Map<String, serde_json::Value>,
+    base: serde_json::Map<String, serde_json::Value>,
+) -> Option<String> {
+    inner
+        .iter()
+        .find(|(k, x)| {
+            let mut alone = base.clone();
+            alone.insert(k.to_string(), (*x).clone());
+            serde_json::from_value::<T>(serde_json::Value::Object(alone)).is_err()
+        })
+        .map(|(k, _)| format!("{name}.{k}"))
+}
+
+fn minimal_camera() -> serde_json::Map<String, serde_json::Value> {
+    match serde_json::json!({"altitude_m": 1.0, "pitch_deg": 90.0}) {
+        serde_json::Value::Object(map) => map,
+        _ => unreachable!("an object literal"),
+    }
+}
+
 /// serde's message names the wrong type but not where it is: find the key whose value alone
 /// fails to parse (`gradient.x` for nested ones), so the caller knows which option to fix.
 fn describe_error(value: Option<&serde_json::Value>, error: &serde_json::Error) -> String {
@@ -356,12 +465,10 @@ fn describe_error(value: Option<&serde_json::Value>, error: &serde_json::Error) 
             let alone = serde_json::json!({ key: v });
             serde_json::from_value::<RunOptions>(alone).err()?;
             let nested = match (key.as_str(), v.as_object()) {
-                ("gradient", Some(inner)) => inner
-                    .iter()
-                    .find(|(k, x)| {
-                        serde_json::from_value::<GradientParams>(serde_json::json!({ k.as_str(): x })).is_err()
-                    })
-                    .map(|(k, _)| format!("gradient.{k}")),
+                ("gradient", Some(inner)) => nested_key::<GradientParams>("gradient", inner, serde_json::Map::new()),
+                ("elevation", Some(inner)) => nested_key::<ElevationParams>("elevation", inner, serde_json::Map::new()),
+                // A camera needs its pose: a key is to blame when it alone breaks a valid camera.
+                ("camera", Some(inner)) => nested_key::<Camera>("camera", inner, minimal_camera()),
                 _ => None,
             };
             Some(nested.unwrap_or_else(|| key.clone()))
@@ -431,10 +538,44 @@ mod tests {
             (r#"{"pad_bbox": [1, 2, -3, 4]}"#, "pad_bbox"),
             (r#"{"pad_bbox": [0, 0, 0.001, 0.001]}"#, "pad_bbox"),
             (r#"{"radius_px": 0.5}"#, "radius_px"),
+            (r#"{"drop_radius_m": 0}"#, "drop_radius_m"),
+            (r#"{"elevation": {"max_height_m": -1}}"#, "elevation.max_height_m"),
+            (
+                r#"{"camera": {"altitude_m": -4, "pitch_deg": 60, "hfov_deg": 80}}"#,
+                "camera.altitude_m",
+            ),
+            (
+                r#"{"camera": {"altitude_m": 4, "pitch_deg": 60}}"#,
+                "hfov_deg or focal_px",
+            ),
+            (
+                r#"{"camera": {"altitude_m": 4, "pitch_deg": 60, "hfov_deg": "wide"}}"#,
+                "camera.hfov_deg",
+            ),
+            (
+                r#"{"camera": {"altitude_m": 4, "pitch_deg": 60, "hfov_deg": 80, "fov": 1}}"#,
+                "camera.fov",
+            ),
+            (r#"{"camera": {"pitch_deg": 60, "hfov_deg": 80}}"#, "altitude_m"),
         ] {
             let err = RunOptions::from_json(json).unwrap_err().to_string();
             assert!(err.contains(key), "{json}: {err}");
         }
+    }
+
+    #[test]
+    fn a_camera_with_its_pose_and_the_millimetre_convention_parse() {
+        let o = RunOptions::from_json(
+            r#"{"camera": {"altitude_m": 4, "pitch_deg": 60, "hfov_deg": 80, "yaw_deg": 10,
+                "position": {"lat_deg": 48.1, "lon_deg": 11.5}}, "drop_radius_m": 0.4,
+                "depth_convention": "millimetres", "elevation": {"max_height_m": 0.2}}"#,
+        )
+        .unwrap();
+        let camera = o.camera.unwrap();
+        assert_eq!((camera.altitude_m, camera.yaw_deg), (4.0, Some(10.0)));
+        assert_eq!(o.depth_convention, DepthConvention::Millimetres);
+        assert_eq!(o.elevation.max_height_m, 0.2);
+        assert!(o.elevation.enabled);
     }
 
     #[test]

@@ -5,6 +5,7 @@ use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
 use super::candidates::{centre_distance, Candidate};
+use super::ground_candidates::GroundFigures;
 
 /// Who put a zone at its rank.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
@@ -28,16 +29,31 @@ pub struct RankedZone {
     /// Why it is at this rank, 1-2 sentences.
     pub reason: String,
     pub source: ZoneSource,
+    /// Where the zone lies on the ground (with a camera).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ground: Option<GroundFigures>,
 }
 
 /// The heuristic's reason for a candidate, e.g. "safe ratio 0.99, 120 px
 /// from the frame centre". The ratio is rounded down, so 1.00 means wholly safe.
 pub fn heuristic_reason(candidate: &Candidate, width: usize, height: usize) -> String {
-    format!(
-        "safe ratio {:.2}, {:.0} px from the frame centre",
-        (candidate.safe_ratio * 100.0).floor() / 100.0,
-        centre_distance(candidate, width, height)
-    )
+    let ratio = (candidate.safe_ratio * 100.0).floor() / 100.0;
+    match &candidate.ground {
+        Some(g) => {
+            let clear = g.clearance_m.map_or_else(
+                || "no hazard in view".to_string(),
+                |c| format!("{c:.1} m from the nearest hazard"),
+            );
+            format!(
+                "safe ratio {ratio:.2}, {clear}, {:.1} m from below the drone",
+                g.distance_m
+            )
+        }
+        None => format!(
+            "safe ratio {ratio:.2}, {:.0} px from the frame centre",
+            centre_distance(candidate, width, height)
+        ),
+    }
 }
 
 fn zone(rank: usize, candidate: &Candidate, reason: String, source: ZoneSource) -> RankedZone {
@@ -50,6 +66,7 @@ fn zone(rank: usize, candidate: &Candidate, reason: String, source: ZoneSource) 
         safe_ratio: candidate.safe_ratio,
         reason,
         source,
+        ground: candidate.ground.clone(),
     }
 }
 
@@ -113,6 +130,7 @@ mod tests {
             r: 100.0,
             safe_ratio,
             area_px: 31417,
+            ground: None,
         }
     }
 

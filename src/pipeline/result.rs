@@ -6,6 +6,8 @@ use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
 use super::candidates::Candidate;
+use super::elevation::GroundFit;
+use super::ground_candidates::PadGround;
 use super::options::Method;
 use super::ranking::RankedZone;
 
@@ -32,6 +34,9 @@ pub struct PadVerdict {
     /// Share of VLM samples agreeing with the verdict (VLM verdicts only).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub confidence: Option<f64>,
+    /// Where the pad lies on the ground (with a camera and a pad box).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ground: Option<PadGround>,
 }
 
 /// The prompt lists before and after refinement.
@@ -63,8 +68,16 @@ pub struct RunResult {
     /// Share of the decision frame's pixels that are unsafe in the final map; null when
     /// no hazard source ran (nothing was measured).
     pub unsafe_fraction: Option<f64>,
-    /// Radius of the candidate circles, in pixels.
+    /// Radius of the candidate circles, in pixels (with a camera: of a ground disk seen at
+    /// the principal point).
     pub radius_px: f64,
+    /// Radius of the candidate disks on the ground, metres (with a camera).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub drop_radius_m: Option<f64>,
+    /// How the depth was tied to the ground (with a camera and depth, for the methods that
+    /// measure elevation).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ground_fit: Option<GroundFit>,
     /// Feasible circles (safe ratio >= eta) in heuristic order, at most `top_k`.
     pub candidates: Vec<Candidate>,
     /// Ranked drop zones, at most `top_n`; empty when nothing is feasible.
@@ -104,6 +117,9 @@ impl Coverage {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct GeometryCoverage {
     pub checked: bool,
+    /// Heights above the ground were measured too (a camera and a trusted ground fit),
+    /// else only depth gradients.
+    pub elevation: bool,
     /// `client` (depth maps posted with the frames) or `model` (the depth model); null when not checked.
     pub depth: Option<DepthSource>,
 }
@@ -194,4 +210,10 @@ pub enum WarningCode {
     NothingChecked,
     /// The run's `preference` was not used (ranking by preference needs agent 2).
     PreferenceIgnored,
+    /// Elevation hazards need the `camera` option: only depth gradients judged the ground.
+    NoCamera,
+    /// The depth could not be tied to the ground with confidence: elevation hazards were skipped.
+    GroundFitWeak,
+    /// An option that needs `camera` (`drop_radius_m`) was given without one and not used.
+    CameraOptionIgnored,
 }

@@ -10,6 +10,8 @@ use crate::pipeline::result::{
 
 /// What raised ground is, in the words of `unseen`.
 const GEOMETRIC_KINDS: &str = "raised or uneven ground (steps, decks, roofs, walls)";
+/// What depth gradients alone miss, in the words of `unseen`.
+const RAISED_FLAT_KINDS: &str = "raised flat surfaces (deck and roof tops, car roofs): heights need a camera";
 /// What objects are.
 const SEMANTIC_KINDS: &str = "people, vehicles, animals and objects on the ground";
 
@@ -17,6 +19,8 @@ const SEMANTIC_KINDS: &str = "people, vehicles, animals and objects on the groun
 pub struct Looked {
     /// The gradient step ran on the decision frame's depth.
     pub geometry: bool,
+    /// Heights above the ground were measured (a camera and a trusted ground fit).
+    pub elevation: bool,
     /// The depth came from the client (else from the model).
     pub client_depth: bool,
     pub semantic: Option<SemanticSource>,
@@ -30,6 +34,8 @@ pub fn of_run(looked: Looked) -> Coverage {
     let mut unseen = Vec::new();
     if !looked.geometry {
         unseen.push(GEOMETRIC_KINDS.to_string());
+    } else if !looked.elevation {
+        unseen.push(RAISED_FLAT_KINDS.to_string());
     }
     if looked.semantic.is_none() {
         unseen.push(SEMANTIC_KINDS.to_string());
@@ -37,6 +43,7 @@ pub fn of_run(looked: Looked) -> Coverage {
     Coverage {
         geometry: GeometryCoverage {
             checked: looked.geometry,
+            elevation: looked.geometry && looked.elevation,
             depth: looked.geometry.then_some(if looked.client_depth {
                 DepthSource::Client
             } else {
@@ -153,6 +160,7 @@ mod tests {
     fn looked(geometry: bool, semantic: Option<SemanticSource>) -> Looked {
         Looked {
             geometry,
+            elevation: geometry,
             client_depth: true,
             semantic,
             vocabulary: Some(vec!["person".into()]),

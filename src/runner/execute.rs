@@ -10,20 +10,23 @@ use super::plan::Plan;
 use super::stages::decode::{self, Decoded};
 use super::stages::pictures::Pictures;
 use super::stages::refine::RefineInput;
-use super::stages::{self, depth, geometry, rank, refine, semantic, zones};
+use super::stages::zones::ZoneInput;
+use super::stages::{self, depth, elevation, geometry, rank, refine, semantic, zones};
 use super::state::RunState;
 use super::{CpuError, CpuPool, EventSink, Stage};
 use crate::backends::Backends;
 use crate::pipeline::decode::{Batch, DecodeLimits, EncodedBatch};
+use crate::pipeline::ground_candidates;
 use crate::pipeline::options::{Method, RunOptions};
-use crate::pipeline::result::{ArtifactRef, Prompts, RunResult};
+use crate::pipeline::result::{ArtifactRef, Prompts, RunResult, WarningCode};
 use crate::pipeline::{Mask, PipelineError};
 
 /// The pictures a run may make (API.md, plus the numbered candidates the
 /// ranking agent sees); the only names that reach the file system.
-pub const ARTIFACT_NAMES: [&str; 10] = [
+pub const ARTIFACT_NAMES: [&str; 11] = [
     "safety_map",
     "depth",
+    "height_map",
     "gradient_mask",
     "detector_mask",
     "detector_mask_refined",
@@ -131,9 +134,20 @@ impl Runner {
         let initial_prompts = options.initial_prompts();
         let client_hazards = batch.hazard_mask.clone().map(Arc::new);
 
-        // 1-3. Depth and geometric hazards.
+        // 1-3. Depth and geometric hazards: gradients, and heights above the ground with a camera.
+        let camera = options.camera.as_ref().map(|c| c.model(width, height));
+        let measure_elevation = plan.geometry && plan.elevation;
         let (depth, depth_warnings) = run
-            .timed(Stage::Depth, depth::estimate(self, &batch, &plan.depth_frames))
+            .timed(
+                Stage::Depth,
+                depth::estimate(
+                    self,
+                    &batch,
+                    &plan.depth_frames,
+                    measure_elevation && camera.is_some(),
+                    options.depth_convention,
+                ),
+            )
             .await;
         run.warnings.extend(depth_warnings);
         let gradient_unsafe = match (&depth.decision, plan.geometry) {
@@ -145,6 +159,40 @@ impl Runner {
                 .await?,
             ),
             _ => None,
+        };
+        let elevation = match (&depth.decision_raw, camera) {
+            (Some((raw, convention)), Some(camera)) if measure_elevation => Some(
+                elevation::hazards(
+                    self,
+                    raw.clone(),
+                    *convention,
+                    camera,
+                    options.elevation.clone(),
+                    &mut run,
+                )
+                .await?,
+            ),
+            _ => None,
+        };
+        if measure_elevation && camera.is_none() && gradient_unsafe.is_some() {
+            run.warn(
+                WarningCode::NoCamera,
+                "no camera was given, so heights above the ground were not measured: raised flat surfaces (deck \
+                 and roof tops, car roofs) can pass as safe; send the camera option (altitude_m, pitch_deg, \
+                 hfov_deg or focal_px)",
+            );
+        }
+        let geometric_unsafe = match (&gradient_unsafe, &elevation) {
+            (Some(gradient), Some(elevation)) => Some(
+                self.cpu(stages::fusing(
+                    Some(gradient.clone()),
+                    Some(elevation.unsafe_mask.clone()),
+                    width,
+                    height,
+                ))
+                .await?,
+            ),
+            _ => gradient_unsafe.clone(),
         };
 
         // 4. Semantic hazards and the initial fusion.
@@ -160,7 +208,7 @@ impl Runner {
         .await?;
         let initial_unsafe = self
             .cpu(stages::fusing(
-                gradient_unsafe.clone(),
+                geometric_unsafe.clone(),
                 semantic.unsafe_mask.clone(),
                 width,
                 height,
@@ -175,7 +223,7 @@ impl Runner {
                 depth: &depth.maps,
                 prompts: initial_prompts.clone(),
                 pad_bbox: semantic.pad_bbox,
-                gradient_unsafe: gradient_unsafe.clone(),
+                gradient_unsafe: geometric_unsafe.clone(),
                 client_hazards,
                 initial_unsafe: initial_unsafe.clone(),
             },
@@ -188,6 +236,7 @@ impl Runner {
         // What was looked at decides what may be answered.
         let coverage = coverage::of_run(Looked {
             geometry: gradient_unsafe.is_some(),
+            elevation: elevation.as_ref().is_some_and(|e| e.heights.is_some()),
             client_depth: batch.depth.is_some(),
             semantic: semantic.source,
             vocabulary: refined.vocabulary.clone().or(semantic.vocabulary.clone()),
@@ -201,30 +250,40 @@ impl Runner {
         ));
         let checked = coverage.checked_anything();
 
-        // 6. Final fusion, candidates and the pad verdict; none where nothing was looked at.
-        let final_unsafe = match &refined.unsafe_mask {
+        // 6. Final fusion, the pad verdict (an unsafe pad joins the hazards), and the
+        // candidates; none where nothing was looked at.
+        let fused = match &refined.unsafe_mask {
             Some(refined_unsafe) => {
-                let fuse = stages::fusing(gradient_unsafe.clone(), Some(refined_unsafe.clone()), width, height);
+                let fuse = stages::fusing(geometric_unsafe.clone(), Some(refined_unsafe.clone()), width, height);
                 run.timed(Stage::Fuse, self.cpu(fuse)).await?
             }
             None => run.timed(Stage::Fuse, async { initial_unsafe.clone() }).await,
         };
+        let pad_bbox = refined.pad_bbox.filter(|_| checked);
+        let pad_ground = camera
+            .zip(pad_bbox)
+            .and_then(|(camera, bbox)| ground_candidates::pad_ground(&camera, bbox));
+        let pad = zones::pad_verdict(
+            pad_bbox,
+            refined.assessment.as_ref(),
+            &fused,
+            options.eta,
+            pad_ground.clone(),
+        );
+        let final_unsafe = zones::with_unsafe_pad(&fused, &pad);
         let zones = zones::feasible(
             self,
-            &final_unsafe,
-            refined.pad_bbox,
-            options.radius_px,
-            options.eta,
-            if checked { options.top_k } else { 0 },
+            ZoneInput {
+                final_unsafe: &final_unsafe,
+                pad_bbox: refined.pad_bbox,
+                camera,
+                pad_ground: pad_ground.as_ref(),
+                top_k: if checked { options.top_k } else { 0 },
+            },
+            options,
             &mut run,
         )
         .await?;
-        let pad = zones::pad_verdict(
-            refined.pad_bbox.filter(|_| checked),
-            refined.assessment.as_ref(),
-            &final_unsafe,
-            options.eta,
-        );
 
         // 7. Ranking, then the pictures.
         let ranked = rank::rank(
@@ -241,6 +300,10 @@ impl Runner {
             decision,
             depth: depth.decision.clone(),
             depth_convention: options.depth_convention,
+            heights: elevation
+                .as_ref()
+                .and_then(|e| e.heights.clone())
+                .map(|h| (h, options.elevation.clone())),
             gradient_unsafe,
             detector_unsafe: semantic.unsafe_mask,
             refined_unsafe: refined.unsafe_mask,
@@ -275,6 +338,8 @@ impl Runner {
             },
             unsafe_fraction: checked.then(|| final_unsafe.fraction()),
             radius_px: zones.radius,
+            drop_radius_m: zones.radius_m,
+            ground_fit: elevation.map(|e| e.fit),
             candidates: zones.feasible,
             zones: ranked.zones,
             artifacts: artifacts

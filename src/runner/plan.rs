@@ -28,6 +28,8 @@ pub struct Plan {
     pub depth_frames: Vec<usize>,
     /// Whether the gradient step looks for geometric hazards.
     pub geometry: bool,
+    /// Whether heights above the ground join them (with a camera).
+    pub elevation: bool,
     pub semantic: Semantic,
     /// Rounds of agent 1 and refined detection; 0 without the agents.
     pub refine_rounds: u32,
@@ -40,8 +42,8 @@ impl Plan {
     pub fn default_method(backends: &Backends) -> Method {
         match (&backends.detector, &backends.vlm) {
             (Some(_), Some(_)) => Method::Seesay,
-            (Some(_), None) => Method::DetectorGradient,
-            _ => Method::Gradient,
+            (Some(_), None) => Method::DetectorGeometry,
+            _ => Method::Geometry,
         }
     }
 
@@ -51,22 +53,28 @@ impl Plan {
         let asked = options.method.unwrap_or_else(|| Plan::default_method(backends));
         let (method, fallback) = runnable(asked, backends);
         let agents = method == Method::Seesay;
-        let geometry = matches!(method, Method::Gradient | Method::DetectorGradient | Method::Seesay);
+        let geometry = matches!(
+            method,
+            Method::Gradient | Method::DetectorGradient | Method::Seesay | Method::Geometry | Method::DetectorGeometry
+        );
         let depth_frames = match (geometry || agents, agents) {
             (false, _) => Vec::new(),
             (true, true) => (0..frame_count).collect(),
             (true, false) => vec![frame_count - 1],
         };
         let semantic = match method {
-            Method::Detector | Method::DetectorGradient | Method::Seesay => Semantic::Detector,
+            Method::Detector | Method::DetectorGradient | Method::DetectorGeometry | Method::Seesay => {
+                Semantic::Detector
+            }
             Method::FlatGround => Semantic::FlatGround,
             Method::VlmBoxes => Semantic::VlmBoxes,
-            Method::Gradient => Semantic::None,
+            Method::Gradient | Method::Geometry => Semantic::None,
         };
         let plan = Plan {
             method,
             depth_frames,
             geometry,
+            elevation: method.measures_elevation() && options.elevation.enabled,
             semantic,
             refine_rounds: if agents { options.refine_rounds } else { 0 },
             agent_ranking: agents,
@@ -84,8 +92,11 @@ fn runnable(asked: Method, backends: &Backends) -> (Method, Option<Warning>) {
         (to, Some(Warning::new(WarningCode::MethodFallback, message)))
     };
     match asked {
-        Method::Seesay if !detector => fallback(Method::Gradient, "a detector"),
-        Method::Seesay if !vlm => fallback(Method::DetectorGradient, "a VLM"),
+        // Each falls back to the method that looks with what is left: the paper's baselines to
+        // its gradient step, the others to geometry.
+        Method::Seesay if !detector => fallback(Method::Geometry, "a detector"),
+        Method::Seesay if !vlm => fallback(Method::DetectorGeometry, "a VLM"),
+        Method::DetectorGeometry if !detector => fallback(Method::Geometry, "a detector"),
         Method::Detector | Method::DetectorGradient | Method::FlatGround if !detector => {
             fallback(Method::Gradient, "a detector")
         }
@@ -119,9 +130,10 @@ mod tests {
     }
 
     #[test]
-    fn seesay_without_backends_runs_gradient_and_says_why() {
+    fn seesay_without_backends_runs_geometry_and_says_why() {
         let (plan, fallback) = plan(Method::Seesay, 5);
-        assert_eq!(plan.method, Method::Gradient);
+        assert_eq!(plan.method, Method::Geometry);
+        assert!(plan.elevation);
         assert_eq!(plan.depth_frames, vec![4], "no agent sees the other frames");
         let fallback = fallback.unwrap();
         assert_eq!(fallback.code, WarningCode::MethodFallback);
@@ -129,7 +141,23 @@ mod tests {
     }
 
     #[test]
-    fn without_backends_the_default_is_the_gradient_method() {
-        assert_eq!(Plan::default_method(&Backends::default()), Method::Gradient);
+    fn without_backends_the_default_is_the_geometry_method() {
+        assert_eq!(Plan::default_method(&Backends::default()), Method::Geometry);
+    }
+
+    #[test]
+    fn the_papers_baselines_keep_the_gradient_step_alone() {
+        for method in [Method::Gradient, Method::DetectorGradient] {
+            assert!(!plan(method, 5).0.elevation, "{method}");
+        }
+        let options = RunOptions {
+            method: Some(Method::Geometry),
+            elevation: crate::pipeline::options::ElevationParams {
+                enabled: false,
+                ..Default::default()
+            },
+            ..RunOptions::default()
+        };
+        assert!(!Plan::resolve(&options, &Backends::default(), 5).0.elevation);
     }
 }

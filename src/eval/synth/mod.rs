@@ -47,6 +47,7 @@
 //! and pixel textures from a hash of `(x, y, scene seed)`: the same seed
 //! gives byte-identical files.
 
+use crate::pipeline::options::DepthConvention;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
@@ -111,6 +112,10 @@ pub struct SceneLabel {
     pub description: String,
     /// The objects placed, by kind.
     pub objects: Vec<String>,
+    /// The camera and pose the frames were drawn with (the run option `camera`).
+    pub camera: crate::pipeline::camera::Camera,
+    /// How the depth maps are written (the run option `depth_convention`).
+    pub depth_convention: DepthConvention,
 }
 
 /// One generated batch, in memory.
@@ -130,8 +135,17 @@ mod scene;
 use draw::render_frame;
 use scene::{layout_scene, Canvas, Surface};
 
-/// Generates scene number `index` of the set seeded by `seed`.
-pub fn generate_batch(seed: u64, index: usize, width: usize, height: usize, frames: usize) -> SyntheticBatch {
+/// Generates scene number `index` of the set seeded by `seed`, its depth written in `convention`:
+/// inverse depth scaled to 16 bits (larger is nearer), z-depth scaled to 16 bits (larger is
+/// farther), or z-depth in millimetres.
+pub fn generate_batch(
+    seed: u64,
+    index: usize,
+    width: usize,
+    height: usize,
+    frames: usize,
+    convention: DepthConvention,
+) -> SyntheticBatch {
     let scene_seed = mix64(seed ^ mix64(index as u64 + 1));
     let layout = layout_scene(width, height, scene_seed);
     let canvases: Vec<Canvas> = (0..frames).map(|f| render_frame(&layout, f, frames)).collect();
@@ -140,7 +154,18 @@ pub fn generate_batch(seed: u64, index: usize, width: usize, height: usize, fram
         .iter()
         .flat_map(|c| c.disparity.iter().copied())
         .fold(f64::MIN_POSITIVE, f64::max);
-    let scale = 60_000.0 / max_disparity;
+    let min_disparity = canvases
+        .iter()
+        .flat_map(|c| c.disparity.iter().copied())
+        .filter(|&d| d > 0.0)
+        .fold(f64::INFINITY, f64::min);
+    let depth_value = |disparity: f64| -> f64 {
+        match convention {
+            DepthConvention::LargerIsNearer => disparity * 60_000.0 / max_disparity,
+            DepthConvention::LargerIsFarther => min_disparity / disparity.max(min_disparity) * 60_000.0,
+            DepthConvention::Millimetres => 1000.0 / disparity.max(1e-3),
+        }
+    };
     let mut rgb_frames = Vec::with_capacity(frames);
     let mut depth = Vec::with_capacity(frames);
     for (f, canvas) in canvases.iter().enumerate() {
@@ -162,7 +187,7 @@ pub fn generate_batch(seed: u64, index: usize, width: usize, height: usize, fram
                     ]),
                 );
                 let noise = 1.0 + 0.0004 * pixel_noise(x as i64, y as i64, frame_salt ^ 0xD1);
-                let v = (canvas.disparity[i] * noise * scale).round().clamp(0.0, 65_535.0) as u16;
+                let v = depth_value(canvas.disparity[i] * noise).round().clamp(0.0, 65_535.0) as u16;
                 dep.put_pixel(x as u32, y as u32, Luma([v]));
             }
         }
@@ -207,6 +232,8 @@ pub fn generate_batch(seed: u64, index: usize, width: usize, height: usize, fram
             pad_bbox: [p.x0, p.y0, p.x1 - p.x0, p.y1 - p.y0],
             description: layout.description,
             objects: layout.objects,
+            camera: layout.camera.option(),
+            depth_convention: convention,
         },
     }
 }
@@ -244,6 +271,7 @@ pub fn write_dataset(
     seed: u64,
     size: (u32, u32),
     frames: usize,
+    convention: DepthConvention,
 ) -> anyhow::Result<Vec<PathBuf>> {
     if frames == 0 || frames > crate::pipeline::decode::MAX_FRAMES {
         anyhow::bail!(
@@ -256,7 +284,7 @@ pub fn write_dataset(
     }
     let mut dirs = Vec::with_capacity(scenes);
     for index in 0..scenes {
-        let batch = generate_batch(seed, index, size.0 as usize, size.1 as usize, frames);
+        let batch = generate_batch(seed, index, size.0 as usize, size.1 as usize, frames, convention);
         let dir = out.join(format!("scene_{index:03}"));
         write_batch(&batch, &dir)?;
         dirs.push(dir);
@@ -282,7 +310,7 @@ mod tests {
 
     #[test]
     fn ground_is_nearer_at_the_bottom_of_the_frame() {
-        let batch = generate_batch(3, 0, 160, 96, 2);
+        let batch = generate_batch(3, 0, 160, 96, 2, DepthConvention::LargerIsNearer);
         let d = &batch.depth[1];
         // Column 0 may hold a road but is ground all the way down.
         let top = d.get_pixel(0, 1).0[0];
@@ -293,7 +321,7 @@ mod tests {
     #[test]
     fn an_unsafe_pad_is_unsafe_in_the_ground_truth() {
         for index in 0..16 {
-            let batch = generate_batch(5, index, 160, 96, 5);
+            let batch = generate_batch(5, index, 160, 96, 5, DepthConvention::LargerIsNearer);
             let [x, y, w, h] = batch.scene.pad_bbox;
             let (cx, cy) = ((x + w / 2.0) as u32, (y + h / 2.0) as u32);
             let centre_unsafe = batch.gt_unsafe.get_pixel(cx, cy).0[0] == 255;
@@ -306,7 +334,11 @@ mod tests {
     #[test]
     fn scenes_vary_in_pad_verdict() {
         let verdicts: Vec<bool> = (0..24)
-            .map(|i| generate_batch(1, i, 96, 64, 2).scene.pad_safe)
+            .map(|i| {
+                generate_batch(1, i, 96, 64, 2, DepthConvention::LargerIsNearer)
+                    .scene
+                    .pad_safe
+            })
             .collect();
         assert!(verdicts.iter().any(|&v| v) && verdicts.iter().any(|&v| !v));
     }

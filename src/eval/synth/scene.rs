@@ -43,6 +43,21 @@ impl Camera {
         ray.max(0.05) / (self.height_m - z).max(0.3)
     }
 
+    /// The run option that states this camera: the principal point is the image's
+    /// centre as `disparity` takes it, `(W/2, H/2)`.
+    pub(super) fn option(&self) -> crate::pipeline::camera::Camera {
+        crate::pipeline::camera::Camera {
+            altitude_m: self.height_m,
+            pitch_deg: self.sin_pitch.atan2(self.cos_pitch).to_degrees(),
+            hfov_deg: None,
+            focal_px: Some(self.focal),
+            principal_px: Some([self.width as f64 / 2.0, self.height as f64 / 2.0]),
+            roll_deg: 0.0,
+            yaw_deg: None,
+            position: None,
+        }
+    }
+
     /// Pixels per metre across the image at row `y` on the ground.
     pub(super) fn px_per_m(&self, y: f64) -> f64 {
         self.focal * self.disparity(y, 0.0)

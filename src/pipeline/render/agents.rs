@@ -78,6 +78,7 @@ mod tests {
             r: 100.0,
             safe_ratio: 1.0,
             area_px: 31417,
+            ground: None,
         }
     }
 

@@ -186,6 +186,8 @@ enum Swatch {
     Clear,
     /// A zone's ring.
     Ring(Rgb<u8>),
+    /// A flat patch of one colour (the height map's scale).
+    Colour(Rgb<u8>),
     /// Words only.
     None,
 }
@@ -249,6 +251,10 @@ fn draw_swatch(img: &mut RgbImage, swatch: &Swatch, rect: Rect, style: &HazardSt
             let (cx, cy) = ((rect.x0 + rect.x1) as f64 / 2.0, (rect.y0 + rect.y1) as f64 / 2.0);
             let r = rect.height() as f64 / 2.0;
             draw_ring(img, cx, cy, r, (line + 1) as f64, *colour);
+        }
+        Swatch::Colour(colour) => {
+            shade_rect(img, rect, *colour, 256);
+            stroke_rect(img, rect, 1, TEXT_COLOUR);
         }
         Swatch::None => {}
     }
@@ -457,7 +463,34 @@ fn zone_box(z: &RankedZone) -> Rect {
 /// circle in its rank's colour and its rank in large numbers, the pad's box
 /// and verdict, a legend with the rank key, and `caption`.
 pub fn ranked_overlay(wash: &RgbImage, zones: &[RankedZone], pad: &PadVerdict, caption: &str) -> RgbImage {
-    let mut out = wash.clone();
+    zones_over(wash, zones, pad, caption, hazard_rows())
+}
+
+/// The height map for people: `coloured` (heights in colour) with the zones, the pad,
+/// a legend of the colour scale `scale` (colour, words) and `caption`.
+pub fn height_overlay(
+    coloured: &RgbImage,
+    scale: &[(Rgb<u8>, String)],
+    zones: &[RankedZone],
+    pad: &PadVerdict,
+    caption: &str,
+) -> RgbImage {
+    let rows = scale
+        .iter()
+        .map(|(colour, text)| LegendRow::new(Swatch::Colour(*colour), text.clone()))
+        .collect();
+    zones_over(coloured, zones, pad, caption, rows)
+}
+
+/// `picture` with each zone's ring and rank, the pad, and a legend of `rows` and the rank key.
+fn zones_over(
+    picture: &RgbImage,
+    zones: &[RankedZone],
+    pad: &PadVerdict,
+    caption: &str,
+    mut rows: Vec<LegendRow>,
+) -> RgbImage {
+    let mut out = picture.clone();
     let sizes = TextSizes::of(&out);
     let t = 2.0 * line_width(&out);
     // Worst first, so the best zone's ring and number are on top where circles touch.
@@ -481,8 +514,9 @@ pub fn ranked_overlay(wash: &RgbImage, zones: &[RankedZone], pad: &PadVerdict, c
     if let Some(mark) = &mark {
         avoid.extend([mark.bbox, mark.label_at]);
     }
-    let mut rows = hazard_rows();
-    rows.extend(rank_rows(zones));
+    if !zones.is_empty() {
+        rows.extend(rank_rows(zones));
+    }
     finish_with_pad(&mut out, rows, &avoid, mark.as_ref(), pad, caption, &sizes);
     out
 }
@@ -556,6 +590,7 @@ mod tests {
             safe_ratio: 1.0,
             reason: String::new(),
             source: ZoneSource::Heuristic,
+            ground: None,
         }
     }
 
@@ -565,6 +600,7 @@ mod tests {
             source,
             bbox,
             confidence: None,
+            ground: None,
         }
     }
 

@@ -5,6 +5,7 @@ use std::collections::BTreeMap;
 use std::sync::Arc;
 
 use crate::pipeline::decode::Batch;
+use crate::pipeline::options::DepthConvention;
 use crate::pipeline::result::{Warning, WarningCode};
 use crate::pipeline::{depth, Plane};
 use crate::runner::Runner;
@@ -14,11 +15,24 @@ pub struct DepthMaps {
     pub maps: BTreeMap<usize, Arc<Plane>>,
     /// The decision frame's map, when it has one (shared with the gradient stage and pictures).
     pub decision: Option<Arc<Plane>>,
+    /// The decision frame's depth as given or estimated, before normalising, when asked for
+    /// (the ground fit reads the values themselves), and how its values are read.
+    pub decision_raw: Option<(Arc<Plane>, DepthConvention)>,
 }
 
 /// The depth of `frames`, with the warnings: a frame whose depth failed is left out, and
-/// a missing decision-frame depth is named when `frames` is not empty.
-pub async fn estimate(runner: &Runner, batch: &Arc<Batch>, frames: &[usize]) -> (DepthMaps, Vec<Warning>) {
+/// a missing decision-frame depth is named when `frames` is not empty. With `keep_raw`,
+/// the decision frame's values before normalising are kept too: a client's in
+/// `convention`, the model's as Depth-Anything gives them (larger is nearer).
+pub async fn estimate(
+    runner: &Runner,
+    batch: &Arc<Batch>,
+    frames: &[usize],
+    keep_raw: bool,
+    convention: DepthConvention,
+) -> (DepthMaps, Vec<Warning>) {
+    let decision_frame = batch.frames.len() - 1;
+    let mut decision_raw = None;
     let mut maps = BTreeMap::new();
     let mut warnings = Vec::new();
     let mut warn = |code, message: String| warnings.push(Warning::new(code, message));
@@ -26,14 +40,24 @@ pub async fn estimate(runner: &Runner, batch: &Arc<Batch>, frames: &[usize]) -> 
     if batch.depth.is_some() || model.is_some() {
         for &i in frames {
             let (batch, model) = (batch.clone(), model.clone());
+            let keep = keep_raw && i == decision_frame;
             let work = move || match (&batch.depth, model) {
-                (Some(given), _) => Ok(depth::normalize(&given[i])),
-                (None, Some(model)) => model.estimate(&batch.frames[i]).map(|raw| depth::normalize(&raw)),
+                (Some(given), _) => {
+                    let raw = keep.then(|| (Arc::new(given[i].clone()), convention));
+                    Ok((depth::normalize(&given[i]), raw))
+                }
+                (None, Some(model)) => model.estimate(&batch.frames[i]).map(|raw| {
+                    let map = depth::normalize(&raw);
+                    (map, keep.then(|| (Arc::new(raw), DepthConvention::LargerIsNearer)))
+                }),
                 (None, None) => unreachable!("checked above"),
             };
             match runner.cpu(work).await {
-                Ok(Ok(map)) => {
+                Ok(Ok((map, raw))) => {
                     maps.insert(i, Arc::new(map));
+                    if raw.is_some() {
+                        decision_raw = raw;
+                    }
                 }
                 Ok(Err(error)) => warn(
                     WarningCode::DepthFailed,
@@ -53,5 +77,12 @@ pub async fn estimate(runner: &Runner, batch: &Arc<Batch>, frames: &[usize]) -> 
         };
         warn(WarningCode::NoDepth, message.to_string());
     }
-    (DepthMaps { maps, decision }, warnings)
+    (
+        DepthMaps {
+            maps,
+            decision,
+            decision_raw,
+        },
+        warnings,
+    )
 }

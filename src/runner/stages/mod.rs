@@ -5,6 +5,7 @@
 
 pub mod decode;
 pub mod depth;
+pub mod elevation;
 pub mod geometry;
 pub mod pictures;
 pub mod rank;

@@ -11,7 +11,7 @@ use std::sync::Arc;
 
 use image::RgbImage;
 
-use crate::pipeline::options::DepthConvention;
+use crate::pipeline::options::{DepthConvention, ElevationParams};
 use crate::pipeline::parallel::parallel_map;
 use crate::pipeline::ranking::RankedZone;
 use crate::pipeline::{depth, render, Mask, Plane};
@@ -22,6 +22,8 @@ pub struct Pictures {
     pub decision: Arc<RgbImage>,
     pub depth: Option<Arc<Plane>>,
     pub depth_convention: DepthConvention,
+    /// Heights above the ground (with a camera and a trusted ground fit), and what is too high or deep.
+    pub heights: Option<(Arc<Plane>, ElevationParams)>,
     pub gradient_unsafe: Option<Arc<Mask>>,
     pub detector_unsafe: Option<Arc<Mask>>,
     pub refined_unsafe: Option<Arc<Mask>>,
@@ -39,6 +41,7 @@ pub struct Pictures {
 enum Picture<'a> {
     Mask(&'a Mask),
     Depth(&'a Plane),
+    Heights(&'a Plane, &'a ElevationParams),
     /// The hazards of a mask other than the final one, for people.
     Hazards(&'a Mask),
     /// The final hazards for people (`overlay`).
@@ -66,6 +69,9 @@ impl Pictures {
         if let Some(d) = &self.depth {
             pictures.push(("depth", Picture::Depth(d)));
         }
+        if let Some((heights, params)) = &self.heights {
+            pictures.push(("height_map", Picture::Heights(heights, params)));
+        }
         // Without a refinement the first overlay is the final one: drawn and encoded once.
         let initial_is_final = self.initial_unsafe == self.final_unsafe;
         let initial_at = pictures.len();
@@ -87,6 +93,14 @@ impl Pictures {
             png: match picture {
                 Picture::Mask(mask) => render::encode_png(&render::mask_image(mask)),
                 Picture::Depth(d) => render::encode_png(&depth::depth_view(d, self.depth_convention)),
+                Picture::Heights(heights, params) => render::encode_png(&render::height_picture(
+                    &self.decision,
+                    heights,
+                    params,
+                    &self.zones,
+                    &self.pad,
+                    caption,
+                )),
                 Picture::Hazards(mask) => render::encode_png(&render::hazard_overlay(
                     &render::hazard_wash(&self.decision, mask),
                     caption,
@@ -124,6 +138,7 @@ mod tests {
             source: PadSource::Unknown,
             bbox: None,
             confidence: None,
+            ground: None,
         }
     }
 
@@ -136,6 +151,7 @@ mod tests {
             decision: Arc::new(RgbImage::new(40, 30)),
             depth: Some(Arc::new(Plane::filled(40, 30, 0.5))),
             depth_convention: Default::default(),
+            heights: None,
             gradient_unsafe: Some(mask.clone()),
             detector_unsafe: Some(mask.clone()),
             refined_unsafe: Some(mask.clone()),
@@ -161,6 +177,7 @@ mod tests {
             decision: Arc::new(decision.clone()),
             depth: None,
             depth_convention: Default::default(),
+            heights: None,
             gradient_unsafe: Some(hazards.clone()),
             detector_unsafe: None,
             refined_unsafe: None,
@@ -217,11 +234,13 @@ mod tests {
             safe_ratio: 1.0,
             reason: String::new(),
             source: crate::pipeline::ranking::ZoneSource::Heuristic,
+            ground: None,
         };
         let pictures = |zones: Vec<RankedZone>| Pictures {
             decision: Arc::new(decision.clone()),
             depth: None,
             depth_convention: Default::default(),
+            heights: None,
             gradient_unsafe: Some(hazards.clone()),
             detector_unsafe: None,
             refined_unsafe: None,

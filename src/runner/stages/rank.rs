@@ -86,6 +86,7 @@ async fn order(
                 r_norm_w: c.r / width as f64,
                 r_norm_h: c.r / height as f64,
                 safe_ratio: c.safe_ratio,
+                ground: c.ground.clone(),
             })
             .collect(),
         preference: options.preference.clone(),

@@ -1,0 +1,557 @@
+//! Candidate drop zones in metres: with a camera, a candidate is a disk of
+//! the drop radius on the ground, on a hexagonal lattice of the ground
+//! plane, scored by the safe pixels its projection covers in the decision
+//! frame. Every candidate carries its place on the ground.
+
+use std::cmp::Ordering;
+use std::collections::HashMap;
+
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use super::camera::{CameraModel, GroundPoint};
+use super::candidates::Candidate;
+use super::Mask;
+
+/// Boundary points checked to tell that a disk's projection lies wholly inside the frame.
+const BOUNDARY_POINTS: usize = 48;
+/// Disks whose projection is narrower than this many pixels across are not scored.
+const MIN_PROJECTED_RADIUS_PX: f64 = 2.0;
+/// The lattice covers at most this much ground ahead and to the sides, metres.
+const MAX_RANGE_M: f64 = 1000.0;
+
+/// Where a candidate, zone or pad lies on the ground (GEOMETRY.md's ground frame).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct GroundFigures {
+    /// Centre in the ground frame: metres to the right of and ahead of the point below the camera.
+    pub right_m: f64,
+    pub forward_m: f64,
+    /// Horizontal distance of the centre from the point below the camera.
+    pub distance_m: f64,
+    /// Radius of the disk on the ground.
+    pub radius_m: f64,
+    /// Horizontal distance from the centre to the nearest unsafe ground point the frame
+    /// shows; null when the frame shows none.
+    pub clearance_m: Option<f64>,
+    /// North and east of the point below the camera, with the camera's `yaw_deg`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub north_m: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub east_m: Option<f64>,
+    /// WGS-84 position, with the camera's `yaw_deg` and `position`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub lat_deg: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub lon_deg: Option<f64>,
+    /// Horizontal distance from the pad's centre, when the pad is known.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub pad_distance_m: Option<f64>,
+}
+
+/// Where the pad lies on the ground (`result.pad.ground`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct PadGround {
+    pub right_m: f64,
+    pub forward_m: f64,
+    pub distance_m: f64,
+    /// The pad's side on the ground: the mean of its box's width and depth measured there, metres.
+    pub size_m: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub north_m: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub east_m: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub lat_deg: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub lon_deg: Option<f64>,
+}
+
+impl PadGround {
+    pub fn centre(&self) -> GroundPoint {
+        GroundPoint {
+            right_m: self.right_m,
+            forward_m: self.forward_m,
+        }
+    }
+
+    /// Half the pad's diagonal on the ground: the drop radius the pad sets.
+    pub fn radius_m(&self) -> f64 {
+        self.size_m / std::f64::consts::SQRT_2
+    }
+}
+
+/// The pad box `[x, y, w, h]` on the ground; None when its centre or edges are not on the ground.
+pub fn pad_ground(camera: &CameraModel, [x, y, w, h]: [f64; 4]) -> Option<PadGround> {
+    let (cx, cy) = (x + w / 2.0, y + h / 2.0);
+    let centre = camera.ground_point(cx, cy)?;
+    let span = |a: (f64, f64), b: (f64, f64)| -> Option<f64> {
+        let (p, q) = (camera.ground_point(a.0, a.1)?, camera.ground_point(b.0, b.1)?);
+        Some((p.right_m - q.right_m).hypot(p.forward_m - q.forward_m))
+    };
+    let width_m = span((x, cy), (x + w, cy))?;
+    let depth_m = span((cx, y), (cx, y + h))?;
+    let (north_m, east_m) = camera.north_east(centre).unzip();
+    let (lat_deg, lon_deg) = camera.geographic(centre).map(|g| (g.lat_deg, g.lon_deg)).unzip();
+    Some(PadGround {
+        right_m: centre.right_m,
+        forward_m: centre.forward_m,
+        distance_m: centre.distance_m(),
+        size_m: (width_m + depth_m) / 2.0,
+        north_m,
+        east_m,
+        lat_deg,
+        lon_deg,
+    })
+}
+
+/// The ground points of the unsafe pixels that border safe ones, bucketed on
+/// a square grid, so the nearest to any point is found by a few cells.
+pub struct Hazards {
+    cell_m: f64,
+    cells: HashMap<(i64, i64), Vec<GroundPoint>>,
+    /// The smallest and largest cell keys holding points.
+    lo: (i64, i64),
+    hi: (i64, i64),
+}
+
+impl Hazards {
+    /// The borders of `unsafe_mask` on the ground; `cell_m` sets the grid (about the drop radius).
+    pub fn new(unsafe_mask: &Mask, camera: &CameraModel, cell_m: f64) -> Self {
+        let (w, h) = (unsafe_mask.width(), unsafe_mask.height());
+        let data = unsafe_mask.data();
+        let mut cells: HashMap<(i64, i64), Vec<GroundPoint>> = HashMap::new();
+        let (mut lo, mut hi) = ((i64::MAX, i64::MAX), (i64::MIN, i64::MIN));
+        for y in 0..h {
+            let row = &data[y * w..(y + 1) * w];
+            let above = (y > 0).then(|| &data[(y - 1) * w..y * w]);
+            let below = (y + 1 < h).then(|| &data[(y + 1) * w..(y + 2) * w]);
+            for x in 0..w {
+                if row[x] == 0 {
+                    continue;
+                }
+                let border = (x > 0 && row[x - 1] == 0)
+                    || (x + 1 < w && row[x + 1] == 0)
+                    || above.is_some_and(|r| r[x] == 0)
+                    || below.is_some_and(|r| r[x] == 0);
+                let Some(p) = border.then(|| camera.ground_point(x as f64, y as f64)).flatten() else {
+                    continue;
+                };
+                let key = cell_of(p, cell_m);
+                lo = (lo.0.min(key.0), lo.1.min(key.1));
+                hi = (hi.0.max(key.0), hi.1.max(key.1));
+                cells.entry(key).or_default().push(p);
+            }
+        }
+        Self { cell_m, cells, lo, hi }
+    }
+
+    /// Horizontal distance from `p` to the nearest hazard border; None when there is none.
+    pub fn clearance(&self, p: GroundPoint) -> Option<f64> {
+        if self.cells.is_empty() {
+            return None;
+        }
+        let key = cell_of(p, self.cell_m);
+        let mut best = f64::INFINITY;
+        // Rings of cells around p's: a point in ring k lies at least (k - 1) cells away.
+        for ring in 0i64.. {
+            if (ring - 1) as f64 * self.cell_m > best {
+                break;
+            }
+            for dx in -ring..=ring {
+                for dy in -ring..=ring {
+                    if dx.abs() != ring && dy.abs() != ring {
+                        continue;
+                    }
+                    for q in self.cells.get(&(key.0 + dx, key.1 + dy)).into_iter().flatten() {
+                        best = best.min((q.right_m - p.right_m).hypot(q.forward_m - p.forward_m));
+                    }
+                }
+            }
+            let covered = key.0 - ring <= self.lo.0
+                && key.0 + ring >= self.hi.0
+                && key.1 - ring <= self.lo.1
+                && key.1 + ring >= self.hi.1;
+            if covered {
+                break;
+            }
+        }
+        best.is_finite().then_some(best)
+    }
+}
+
+fn cell_of(p: GroundPoint, cell_m: f64) -> (i64, i64) {
+    (
+        (p.right_m / cell_m).floor() as i64,
+        (p.forward_m / cell_m).floor() as i64,
+    )
+}
+
+/// A scored ground disk before it is a [`Candidate`].
+struct Disk {
+    index: usize,
+    centre: GroundPoint,
+    pixel: (f64, f64),
+    r_px: f64,
+    safe_ratio: f64,
+    area_px: usize,
+}
+
+/// The first `top_k` feasible ground disks of radius `radius_m` over
+/// `unsafe_mask`, in the metric heuristic order (safe ratio, then clearance,
+/// then nearness to the frame centre, then lattice index), each with its `ground`.
+pub fn feasible_ground_candidates(
+    unsafe_mask: &Mask,
+    camera: &CameraModel,
+    radius_m: f64,
+    eta: f64,
+    top_k: usize,
+    pad: Option<&PadGround>,
+) -> Vec<Candidate> {
+    let hazards = Hazards::new(unsafe_mask, camera, radius_m.max(0.05));
+    let (width, height) = (unsafe_mask.width(), unsafe_mask.height());
+    let frame_distance = |c: &Candidate| {
+        let dx = c.cx - (width as f64 - 1.0) / 2.0;
+        let dy = c.cy - (height as f64 - 1.0) / 2.0;
+        dx.hypot(dy)
+    };
+    let order = |a: &Candidate, b: &Candidate| -> Ordering {
+        let clearance = |c: &Candidate| c.ground.as_ref().and_then(|g| g.clearance_m).unwrap_or(f64::INFINITY);
+        b.safe_ratio
+            .total_cmp(&a.safe_ratio)
+            .then(clearance(b).total_cmp(&clearance(a)))
+            .then(frame_distance(a).total_cmp(&frame_distance(b)))
+            .then(a.index.cmp(&b.index))
+    };
+    let mut kept: Vec<Candidate> = Vec::new();
+    for disk in ground_lattice(unsafe_mask, camera, radius_m) {
+        if disk.area_px == 0 || disk.safe_ratio.is_nan() || disk.safe_ratio < eta {
+            continue;
+        }
+        kept.push(candidate(&disk, camera, radius_m, &hazards, pad));
+        if kept.len() >= 2 * top_k.max(1) {
+            kept.sort_by(order);
+            kept.truncate(top_k);
+        }
+    }
+    kept.sort_by(order);
+    kept.truncate(top_k);
+    kept
+}
+
+fn candidate(
+    disk: &Disk,
+    camera: &CameraModel,
+    radius_m: f64,
+    hazards: &Hazards,
+    pad: Option<&PadGround>,
+) -> Candidate {
+    Candidate {
+        index: disk.index,
+        cx: disk.pixel.0,
+        cy: disk.pixel.1,
+        r: disk.r_px,
+        safe_ratio: disk.safe_ratio,
+        area_px: disk.area_px,
+        ground: Some(figures(
+            camera,
+            disk.centre,
+            radius_m,
+            hazards.clearance(disk.centre),
+            pad,
+        )),
+    }
+}
+
+/// The ground figures of a disk centred at `centre`.
+pub fn figures(
+    camera: &CameraModel,
+    centre: GroundPoint,
+    radius_m: f64,
+    clearance_m: Option<f64>,
+    pad: Option<&PadGround>,
+) -> GroundFigures {
+    let (north_m, east_m) = camera.north_east(centre).unzip();
+    let (lat_deg, lon_deg) = camera.geographic(centre).map(|g| (g.lat_deg, g.lon_deg)).unzip();
+    GroundFigures {
+        right_m: centre.right_m,
+        forward_m: centre.forward_m,
+        distance_m: centre.distance_m(),
+        radius_m,
+        clearance_m,
+        north_m,
+        east_m,
+        lat_deg,
+        lon_deg,
+        pad_distance_m: pad.map(|p| (p.right_m - centre.right_m).hypot(p.forward_m - centre.forward_m)),
+    }
+}
+
+/// The ground region the frame shows, as `(right_lo, right_hi, forward_lo, forward_hi)`,
+/// cut at the range where a disk of `radius_m` is still [`MIN_PROJECTED_RADIUS_PX`] wide.
+fn visible_ground(camera: &CameraModel, width: usize, height: usize, radius_m: f64) -> Option<(f64, f64, f64, f64)> {
+    let reach = (camera.focal * radius_m / MIN_PROJECTED_RADIUS_PX).min(MAX_RANGE_M);
+    let (mut rl, mut rh, mut fl, mut fh) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+    let (w, h) = ((width as f64 - 1.0).max(0.0), (height as f64 - 1.0).max(0.0));
+    const STEPS: usize = 64;
+    for i in 0..=STEPS {
+        let t = i as f64 / STEPS as f64;
+        for (u, v) in [(t * w, 0.0), (t * w, h), (0.0, t * h), (w, t * h)] {
+            // Along a border that crosses the horizon, the ground runs out at the reach.
+            if let Some(p) = camera.ground_point(u, v) {
+                let scale = (reach / p.distance_m().max(1e-9)).min(1.0);
+                let (r, f) = (p.right_m * scale, p.forward_m * scale);
+                rl = rl.min(r);
+                rh = rh.max(r);
+                fl = fl.min(f);
+                fh = fh.max(f);
+            }
+        }
+    }
+    (rl <= rh && fl <= fh).then_some((rl.max(-reach), rh.min(reach), fl.max(-reach), fh.min(reach)))
+}
+
+/// Every disk of the ground lattice wholly inside the frame, scored against `unsafe_mask`,
+/// in enumeration order: rows of constant `forward_m` from near to far, `right_m` ascending,
+/// odd rows shifted by one radius.
+fn ground_lattice<'a>(
+    unsafe_mask: &'a Mask,
+    camera: &'a CameraModel,
+    radius_m: f64,
+) -> impl Iterator<Item = Disk> + 'a {
+    let (width, height) = (unsafe_mask.width(), unsafe_mask.height());
+    let region = visible_ground(camera, width, height, radius_m).filter(|_| radius_m > 0.0 && radius_m.is_finite());
+    let (rl, rh, fl, fh) = region.unwrap_or((0.0, -1.0, 0.0, -1.0));
+    let row_step = 3f64.sqrt() * radius_m;
+    let rows = if region.is_some() {
+        ((fh - fl) / row_step).floor().max(-1.0) as i64 + 1
+    } else {
+        0
+    };
+    (0..rows)
+        .flat_map(move |j| {
+            let forward = fl + radius_m + row_step * j as f64;
+            let shift = if j % 2 == 1 { radius_m } else { 0.0 };
+            let columns = ((rh - rl - shift) / (2.0 * radius_m)).floor().max(-1.0) as i64 + 1;
+            (0..columns).map(move |i| GroundPoint {
+                right_m: rl + radius_m + shift + 2.0 * radius_m * i as f64,
+                forward_m: forward,
+            })
+        })
+        .enumerate()
+        .filter_map(move |(index, centre)| score_disk(unsafe_mask, camera, centre, radius_m, index))
+}
+
+/// The disk's safe ratio when its projection lies wholly inside the frame, else None.
+fn score_disk(
+    unsafe_mask: &Mask,
+    camera: &CameraModel,
+    centre: GroundPoint,
+    radius_m: f64,
+    index: usize,
+) -> Option<Disk> {
+    let (width, height) = (unsafe_mask.width(), unsafe_mask.height());
+    let (right, bottom) = (width as f64 - 1.0, height as f64 - 1.0);
+    let pixel = camera.project(centre)?;
+    let (mut x_lo, mut x_hi, mut y_lo, mut y_hi) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+    for k in 0..BOUNDARY_POINTS {
+        let (s, c) = (k as f64 * std::f64::consts::TAU / BOUNDARY_POINTS as f64).sin_cos();
+        let edge = GroundPoint {
+            right_m: centre.right_m + radius_m * c,
+            forward_m: centre.forward_m + radius_m * s,
+        };
+        let (u, v) = camera.project(edge)?;
+        if !(u >= 0.0 && u <= right && v >= 0.0 && v <= bottom) {
+            return None;
+        }
+        x_lo = x_lo.min(u);
+        x_hi = x_hi.max(u);
+        y_lo = y_lo.min(v);
+        y_hi = y_hi.max(v);
+    }
+    // The projected radius across the image at the centre: what `r` says in pixels.
+    let r_px = (x_hi - x_lo) / 2.0;
+    if r_px < MIN_PROJECTED_RADIUS_PX {
+        return None;
+    }
+    let data = unsafe_mask.data();
+    let r2 = radius_m * radius_m;
+    let (mut area, mut unsafe_px) = (0usize, 0usize);
+    let (x0, x1) = (
+        (x_lo.floor() - 1.0).max(0.0) as usize,
+        ((x_hi.ceil() + 1.0).min(right)) as usize,
+    );
+    for y in (y_lo.floor() - 1.0).max(0.0) as usize..=((y_hi.ceil() + 1.0).min(bottom)) as usize {
+        let Some((lo, hi)) = row_span(camera, centre, r2, y as f64, x0 as f64, x1 as f64) else {
+            continue;
+        };
+        let lo = (lo.ceil().max(x0 as f64)) as usize;
+        let hi = (hi.floor().min(x1 as f64)) as usize;
+        if lo > hi {
+            continue;
+        }
+        area += hi - lo + 1;
+        let row = &data[y * width + lo..=y * width + hi];
+        unsafe_px += row.iter().map(|&v| u32::from(v != 0)).sum::<u32>() as usize;
+    }
+    let safe_ratio = if area == 0 {
+        0.0
+    } else {
+        (area - unsafe_px) as f64 / area as f64
+    };
+    Some(Disk {
+        index,
+        centre,
+        pixel,
+        r_px,
+        safe_ratio,
+        area_px: area,
+    })
+}
+
+/// Share of safe pixels of the projection of the ground disk at `centre` (None when it
+/// does not lie wholly inside the frame or covers no pixel).
+pub fn ground_disk_safe_ratio(
+    unsafe_mask: &Mask,
+    camera: &CameraModel,
+    centre: GroundPoint,
+    radius_m: f64,
+) -> Option<f64> {
+    score_disk(unsafe_mask, camera, centre, radius_m, 0)
+        .filter(|d| d.area_px > 0)
+        .map(|d| d.safe_ratio)
+}
+
+/// Where row `y` of the image crosses the disk: the pixels of the row map to
+/// a line on the ground, the line meets the circle in two points, and those
+/// project back to the row's `[u_lo, u_hi]`. None when the row misses it.
+fn row_span(camera: &CameraModel, centre: GroundPoint, r2: f64, y: f64, x0: f64, x1: f64) -> Option<(f64, f64)> {
+    let (p, q) = (camera.ground_point(x0, y)?, camera.ground_point(x1.max(x0 + 1.0), y)?);
+    let (dx, dy) = (q.right_m - p.right_m, q.forward_m - p.forward_m);
+    let (ox, oy) = (p.right_m - centre.right_m, p.forward_m - centre.forward_m);
+    let a = dx * dx + dy * dy;
+    let b = 2.0 * (ox * dx + oy * dy);
+    let c = ox * ox + oy * oy - r2;
+    let disc = b * b - 4.0 * a * c;
+    if a <= 0.0 || disc < 0.0 {
+        return None;
+    }
+    let root = disc.sqrt();
+    let at = |l: f64| GroundPoint {
+        right_m: p.right_m + l * dx,
+        forward_m: p.forward_m + l * dy,
+    };
+    let (u1, _) = camera.project(at((-b - root) / (2.0 * a)))?;
+    let (u2, _) = camera.project(at((-b + root) / (2.0 * a)))?;
+    Some((u1.min(u2), u1.max(u2)))
+}
+
+/// The candidate radius in pixels a run reports with a camera: the projected
+/// radius of a disk of `radius_m` at the principal point's ground (else the frame's bottom centre).
+pub fn radius_px_at_centre(camera: &CameraModel, width: usize, height: usize, radius_m: f64) -> f64 {
+    let depth = camera
+        .ground_depth(camera.cx, camera.cy)
+        .or_else(|| camera.ground_depth((width as f64 - 1.0) / 2.0, height as f64 - 1.0));
+    depth.map_or(0.0, |t| camera.focal * radius_m / t)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::pipeline::camera::Camera;
+
+    fn camera(pitch_deg: f64, roll_deg: f64) -> CameraModel {
+        Camera {
+            altitude_m: 4.0,
+            pitch_deg,
+            hfov_deg: Some(80.0),
+            focal_px: None,
+            principal_px: None,
+            roll_deg,
+            yaw_deg: None,
+            position: None,
+        }
+        .model(640, 360)
+    }
+
+    /// The pixels whose ground point lies within `r` of `c`, one by one.
+    fn reference_area(camera: &CameraModel, w: usize, h: usize, c: GroundPoint, r: f64) -> usize {
+        let mut n = 0;
+        for y in 0..h {
+            for x in 0..w {
+                if let Some(p) = camera.ground_point(x as f64, y as f64) {
+                    if (p.right_m - c.right_m).hypot(p.forward_m - c.forward_m) <= r {
+                        n += 1;
+                    }
+                }
+            }
+        }
+        n
+    }
+
+    #[test]
+    fn a_disk_covers_the_pixels_whose_ground_points_lie_within_its_radius() {
+        for (pitch, roll) in [(90.0, 0.0), (55.0, 0.0), (60.0, 8.0)] {
+            let cam = camera(pitch, roll);
+            let mask = Mask::empty(640, 360);
+            let centre = cam.ground_point(330.0, 200.0).unwrap();
+            let disk = score_disk(&mask, &cam, centre, 0.4, 0).expect("inside the frame");
+            let reference = reference_area(&cam, 640, 360, centre, 0.4);
+            assert!(
+                (disk.area_px as i64 - reference as i64).abs() <= 2,
+                "pitch {pitch} roll {roll}: {} vs {reference}",
+                disk.area_px
+            );
+            assert_eq!(disk.safe_ratio, 1.0);
+        }
+    }
+
+    #[test]
+    fn every_candidate_centre_projects_to_its_pixel_and_lies_wholly_in_the_frame() {
+        let cam = camera(60.0, 0.0);
+        let found = feasible_ground_candidates(&Mask::empty(640, 360), &cam, 0.4, 0.95, 1000, None);
+        assert!(found.len() > 20, "{}", found.len());
+        for c in &found {
+            let g = c.ground.as_ref().unwrap();
+            let p = cam.ground_point(c.cx, c.cy).unwrap();
+            assert!((p.right_m - g.right_m).abs() < 1e-6 && (p.forward_m - g.forward_m).abs() < 1e-6);
+            assert!(c.cx - c.r >= 0.0 && c.cx + c.r <= 639.0, "{c:?}");
+            assert_eq!(g.clearance_m, None, "nothing is unsafe");
+        }
+    }
+
+    #[test]
+    fn far_disks_look_smaller() {
+        let cam = camera(50.0, 0.0);
+        let found = feasible_ground_candidates(&Mask::empty(640, 360), &cam, 0.4, 0.95, 1000, None);
+        let near = found.iter().max_by(|a, b| a.cy.total_cmp(&b.cy)).unwrap();
+        let far = found.iter().min_by(|a, b| a.cy.total_cmp(&b.cy)).unwrap();
+        assert!(near.r > 1.5 * far.r, "near {} far {}", near.r, far.r);
+    }
+
+    #[test]
+    fn equally_safe_disks_are_ordered_by_clearance() {
+        let cam = camera(90.0, 0.0);
+        let mut mask = Mask::empty(640, 360);
+        mask.fill_box(0.0, 0.0, 60.0, 359.0);
+        let found = feasible_ground_candidates(&mask, &cam, 0.3, 0.95, 1000, None);
+        let clearances: Vec<f64> = found
+            .iter()
+            .filter(|c| c.safe_ratio == 1.0)
+            .map(|c| c.ground.as_ref().unwrap().clearance_m.unwrap())
+            .collect();
+        assert!(clearances.windows(2).all(|w| w[0] >= w[1]), "{clearances:?}");
+        // The first is the disk farthest to the right, away from the unsafe strip on the left.
+        assert!(found[0].cx > 500.0, "{:?}", found[0]);
+    }
+
+    #[test]
+    fn the_pad_on_the_ground_has_its_size_in_metres() {
+        let cam = camera(90.0, 0.0);
+        // Straight down from 4 m with an 80° field over 640 px: f = 381.4 px, so 1 m is 95.3 px.
+        let f = 320.0 / 40f64.to_radians().tan();
+        let side = f / 4.0;
+        let pad = pad_ground(&cam, [319.5 - side / 2.0, 179.5 - side / 2.0, side, side]).unwrap();
+        assert!((pad.size_m - 1.0).abs() < 1e-9, "{pad:?}");
+        assert!(pad.distance_m < 1e-9);
+    }
+}
