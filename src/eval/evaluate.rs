@@ -3,9 +3,9 @@
 //!
 //! Conventions beyond METHOD.md:
 //! - Stochastic methods (those calling a detector or a VLM: every method but
-//!   `gradient`) run `--runs` times per batch; `gradient` is deterministic
-//!   and runs once whatever `--runs` says (so does a method the backends
-//!   degraded to gradient). Per-frame figures are averaged
+//!   `gradient` and `geometry`) run `--runs` times per batch; the model-free
+//!   ones are deterministic and run once whatever `--runs` says (so does a
+//!   method the backends degraded to one of them). Per-frame figures are averaged
 //!   over runs first, then over frames.
 //! - The drop-zone circles are the lattice of the decision frame at the
 //!   options' `radius_px` (default 100 px, as METHOD.md), the same for every
@@ -229,7 +229,7 @@ async fn evaluate_batch(
             pooled[k].0.extend_from_slice(&predicted_ratios);
             pooled[k].1.extend(safe_labels(&true_ratios, eta));
         }
-        // A method degraded to gradient gives the same answer every time.
+        // A method degraded to a model-free one gives the same answer every time.
         if !is_stochastic(ran) {
             runs = run + 1;
             break;
@@ -496,9 +496,9 @@ mod tests {
     }
 
     #[test]
-    fn only_gradient_is_deterministic() {
-        assert!(!is_stochastic(Method::Gradient));
-        assert!(Method::ALL.iter().filter(|m| is_stochastic(**m)).count() == Method::ALL.len() - 1);
+    fn only_the_model_free_methods_are_deterministic() {
+        assert!(!is_stochastic(Method::Gradient) && !is_stochastic(Method::Geometry));
+        assert!(Method::ALL.iter().filter(|m| is_stochastic(**m)).count() == Method::ALL.len() - 2);
     }
 
     #[test]
