@@ -530,6 +530,23 @@ fn solve<const N: usize>(mut a: [[f64; N]; N], mut b: [f64; N]) -> Option<[f64; 
 /// Height above the ground of every pixel, metres: NaN at and above the
 /// horizon and where the depth has no reading.
 pub fn height_map(raw: &Plane, camera: &CameraModel, ground: &Ground) -> Plane {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU supports AVX2, checked just above.
+        return unsafe { height_map_avx2(raw, camera, ground) };
+    }
+    height_map_portable(raw, camera, ground)
+}
+
+/// The same loops compiled for AVX2: four pixels at a time, the same arithmetic.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn height_map_avx2(raw: &Plane, camera: &CameraModel, ground: &Ground) -> Plane {
+    height_map_portable(raw, camera, ground)
+}
+
+#[inline(always)]
+fn height_map_portable(raw: &Plane, camera: &CameraModel, ground: &Ground) -> Plane {
     let DepthScale { scale, offset, .. } = ground.depth;
     // One loop per convention, so the pixel loop has no branch on it.
     match ground.depth.convention {

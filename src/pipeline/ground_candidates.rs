@@ -108,7 +108,7 @@ pub fn pad_ground(camera: &CameraModel, [x, y, w, h]: [f64; 4]) -> Option<PadGro
 /// a square grid, so the nearest to any point is found by a few cells.
 pub struct Hazards {
     cell_m: f64,
-    cells: HashMap<(i64, i64), Vec<GroundPoint>>,
+    cells: HashMap<(i64, i64), Vec<GroundPoint>, CellHash>,
     /// The smallest and largest cell keys holding points.
     lo: (i64, i64),
     hi: (i64, i64),
@@ -117,16 +117,37 @@ pub struct Hazards {
 impl Hazards {
     /// The borders of `unsafe_mask` on the ground; `cell_m` sets the grid (about the drop radius).
     pub fn new(unsafe_mask: &Mask, camera: &CameraModel, cell_m: f64) -> Self {
+        Self::within(unsafe_mask, camera, cell_m, None)
+    }
+
+    /// [`Hazards::new`] keeping only the points inside `region` (`right_lo, right_hi, forward_lo, forward_hi`).
+    fn within(unsafe_mask: &Mask, camera: &CameraModel, cell_m: f64, region: Option<(f64, f64, f64, f64)>) -> Self {
         let (w, h) = (unsafe_mask.width(), unsafe_mask.height());
         let data = unsafe_mask.data();
-        let mut cells: HashMap<(i64, i64), Vec<GroundPoint>> = HashMap::new();
+        let mut cells: HashMap<(i64, i64), Vec<GroundPoint>, CellHash> = HashMap::default();
         let (mut lo, mut hi) = ((i64::MAX, i64::MAX), (i64::MIN, i64::MIN));
         for y in 0..h {
             let row = &data[y * w..(y + 1) * w];
             let above = (y > 0).then(|| &data[(y - 1) * w..y * w]);
             let below = (y + 1 < h).then(|| &data[(y + 1) * w..(y + 2) * w]);
+            let mut skip_to = 0;
             for x in 0..w {
-                if row[x] == 0 {
+                // Eight pixels at a time: a run that is all safe, or all unsafe with unsafe
+                // rows above and below and unsafe pixels either side, has no border pixel.
+                if x % 8 == 0 && x + 8 <= w {
+                    let word = |r: &[u8]| u64::from_ne_bytes(r[x..x + 8].try_into().expect("eight bytes"));
+                    const ALL: u64 = 0x0101_0101_0101_0101;
+                    let here = word(row);
+                    let inner = here == ALL
+                        && above.is_none_or(|r| word(r) == ALL)
+                        && below.is_none_or(|r| word(r) == ALL)
+                        && (x == 0 || row[x - 1] != 0)
+                        && (x + 8 == w || row[x + 8] != 0);
+                    if here == 0 || inner {
+                        skip_to = x + 8;
+                    }
+                }
+                if x < skip_to || row[x] == 0 {
                     continue;
                 }
                 let border = (x > 0 && row[x - 1] == 0)
@@ -136,6 +157,11 @@ impl Hazards {
                 let Some(p) = border.then(|| camera.ground_point(x as f64, y as f64)).flatten() else {
                     continue;
                 };
+                let inside = region
+                    .is_none_or(|(rl, rh, fl, fh)| (rl..=rh).contains(&p.right_m) && (fl..=fh).contains(&p.forward_m));
+                if !inside {
+                    continue;
+                }
                 let key = cell_of(p, cell_m);
                 lo = (lo.0.min(key.0), lo.1.min(key.1));
                 hi = (hi.0.max(key.0), hi.1.max(key.1));
@@ -147,35 +173,194 @@ impl Hazards {
 
     /// Horizontal distance from `p` to the nearest hazard border; None when there is none.
     pub fn clearance(&self, p: GroundPoint) -> Option<f64> {
+        self.clearance_within(p, 0..=i64::MAX)
+    }
+
+    /// [`Hazards::clearance`], searching only the rings of cells around `p` in `rings`
+    /// (where another estimate says the nearest point lies).
+    fn clearance_within(&self, p: GroundPoint, rings: std::ops::RangeInclusive<i64>) -> Option<f64> {
+        let (first, last) = (*rings.start(), *rings.end());
         if self.cells.is_empty() {
             return None;
         }
         let key = cell_of(p, self.cell_m);
+        // The smallest squared distance so far.
         let mut best = f64::INFINITY;
         // Rings of cells around p's: a point in ring k lies at least (k - 1) cells away.
-        for ring in 0i64.. {
-            if (ring - 1) as f64 * self.cell_m > best {
+        for ring in first.. {
+            let nearest = ((ring - 1).max(0) as f64 * self.cell_m).powi(2);
+            if nearest > best {
                 break;
             }
-            for dx in -ring..=ring {
-                for dy in -ring..=ring {
-                    if dx.abs() != ring && dy.abs() != ring {
-                        continue;
-                    }
-                    for q in self.cells.get(&(key.0 + dx, key.1 + dy)).into_iter().flatten() {
-                        best = best.min((q.right_m - p.right_m).hypot(q.forward_m - p.forward_m));
-                    }
+            // The ring's cells: its top and bottom rows, then its sides between them.
+            let rows = (-ring..=ring).flat_map(|dx| [(dx, -ring), (dx, ring)]);
+            let sides = (1 - ring..ring).flat_map(|dy| [(-ring, dy), (ring, dy)]);
+            for (dx, dy) in rows.chain(sides) {
+                for q in self.cells.get(&(key.0 + dx, key.1 + dy)).into_iter().flatten() {
+                    let (a, b) = (q.right_m - p.right_m, q.forward_m - p.forward_m);
+                    best = best.min(a * a + b * b);
                 }
             }
             let covered = key.0 - ring <= self.lo.0
                 && key.0 + ring >= self.hi.0
                 && key.1 - ring <= self.lo.1
                 && key.1 + ring >= self.hi.1;
-            if covered {
+            if covered || ring >= last {
                 break;
             }
         }
-        best.is_finite().then_some(best)
+        best.is_finite().then(|| best.sqrt())
+    }
+}
+
+/// The distance from every cell of a ground grid to the nearest hazard
+/// border point, to order candidates by clearance in constant time a query
+/// (exact to the cell size; the candidates reported are measured exactly).
+struct ClearanceGrid {
+    origin: (f64, f64),
+    cell_m: f64,
+    nx: usize,
+    ny: usize,
+    /// Metres from each cell's centre to the nearest cell holding a border point; infinite when none.
+    distance: Vec<f64>,
+}
+
+/// At most this many cells a side.
+const GRID_SIDE: usize = 512;
+
+impl ClearanceGrid {
+    fn new(hazards: &Hazards, (rl, rh, fl, fh): (f64, f64, f64, f64), cell_m: f64) -> Self {
+        let nx = (((rh - rl) / cell_m).ceil() as usize + 1).clamp(1, GRID_SIDE + 1);
+        let ny = (((fh - fl) / cell_m).ceil() as usize + 1).clamp(1, GRID_SIDE + 1);
+        // Squared distances in cells: 0 at a border point, a large finite value elsewhere.
+        const FAR: f64 = 1e12;
+        let mut squared = vec![FAR; nx * ny];
+        for p in hazards.cells.values().flatten() {
+            let (i, j) = (
+                ((p.right_m - rl) / cell_m) as usize,
+                ((p.forward_m - fl) / cell_m) as usize,
+            );
+            if i < nx && j < ny {
+                squared[j * nx + i] = 0.0;
+            }
+        }
+        let mut line = Vec::new();
+        let mut out = Vec::new();
+        for j in 0..ny {
+            line.clear();
+            line.extend_from_slice(&squared[j * nx..(j + 1) * nx]);
+            squared_distance_1d(&line, &mut out);
+            squared[j * nx..(j + 1) * nx].copy_from_slice(&out);
+        }
+        for i in 0..nx {
+            line.clear();
+            line.extend((0..ny).map(|j| squared[j * nx + i]));
+            squared_distance_1d(&line, &mut out);
+            for (j, d) in out.iter().enumerate() {
+                squared[j * nx + i] = *d;
+            }
+        }
+        let distance = squared
+            .into_iter()
+            .map(|d| {
+                if d >= FAR / 2.0 {
+                    f64::INFINITY
+                } else {
+                    d.sqrt() * cell_m
+                }
+            })
+            .collect();
+        Self {
+            origin: (rl, fl),
+            cell_m,
+            nx,
+            ny,
+            distance,
+        }
+    }
+
+    /// The distance at `p`'s cell (infinite off the grid or without hazards).
+    fn at(&self, p: GroundPoint) -> f64 {
+        let (i, j) = (
+            (p.right_m - self.origin.0) / self.cell_m,
+            (p.forward_m - self.origin.1) / self.cell_m,
+        );
+        if i < 0.0 || j < 0.0 || i as usize >= self.nx || j as usize >= self.ny {
+            return f64::INFINITY;
+        }
+        self.distance[j as usize * self.nx + i as usize]
+    }
+}
+
+/// The squared distance transform of one line (Felzenszwalb and Huttenlocher):
+/// `out[q] = min_p (q - p)² + f[p]`.
+fn squared_distance_1d(f: &[f64], out: &mut Vec<f64>) {
+    let n = f.len();
+    out.clear();
+    out.resize(n, 0.0);
+    if n == 0 {
+        return;
+    }
+    let mut hull = vec![0usize; n];
+    let mut bounds = vec![0f64; n + 1];
+    let mut k = 0usize;
+    bounds[0] = f64::NEG_INFINITY;
+    bounds[1] = f64::INFINITY;
+    for q in 1..n {
+        let parabola = |p: usize| f[p] + (p * p) as f64;
+        let mut s;
+        loop {
+            let p = hull[k];
+            s = (parabola(q) - parabola(p)) / (2.0 * (q - p) as f64);
+            if s <= bounds[k] {
+                k -= 1;
+            } else {
+                break;
+            }
+        }
+        k += 1;
+        hull[k] = q;
+        bounds[k] = s;
+        bounds[k + 1] = f64::INFINITY;
+    }
+    k = 0;
+    for (q, o) in out.iter_mut().enumerate() {
+        while bounds[k + 1] < q as f64 {
+            k += 1;
+        }
+        let p = hull[k];
+        *o = (q as f64 - p as f64).powi(2) + f[p];
+    }
+}
+
+/// A multiply-and-rotate hash for cell keys: the keys are small integers the caller
+/// computed, so a keyed, DoS-resistant hash buys nothing and costs most of the lookup.
+#[derive(Default, Clone, Copy)]
+pub struct CellHash;
+
+impl std::hash::BuildHasher for CellHash {
+    type Hasher = CellHasher;
+    fn build_hasher(&self) -> CellHasher {
+        CellHasher(0)
+    }
+}
+
+pub struct CellHasher(u64);
+
+impl std::hash::Hasher for CellHasher {
+    fn finish(&self) -> u64 {
+        self.0
+    }
+    fn write(&mut self, bytes: &[u8]) {
+        for &b in bytes {
+            self.write_u64(u64::from(b));
+        }
+    }
+    fn write_i64(&mut self, v: i64) {
+        self.write_u64(v as u64);
+    }
+    fn write_u64(&mut self, v: u64) {
+        self.0 = (self.0.rotate_left(26) ^ v).wrapping_mul(0x9E37_79B9_7F4A_7C15);
     }
 }
 
@@ -207,8 +392,15 @@ pub fn feasible_ground_candidates(
     top_k: usize,
     pad: Option<&PadGround>,
 ) -> Vec<Candidate> {
-    let hazards = Hazards::new(unsafe_mask, camera, radius_m.max(0.05));
     let (width, height) = (unsafe_mask.width(), unsafe_mask.height());
+    let Some(region) = visible_ground(camera, width, height, radius_m) else {
+        return Vec::new();
+    };
+    // Cells of a quarter radius, coarser on a ground too wide for GRID_SIDE of them.
+    let extent = (region.1 - region.0).max(region.3 - region.2);
+    let cell_m = (radius_m / 4.0).max(extent / GRID_SIDE as f64).max(1e-3);
+    let hazards = Hazards::within(unsafe_mask, camera, cell_m, Some(region));
+    let grid = ClearanceGrid::new(&hazards, region, cell_m);
     let frame_distance = |c: &Candidate| {
         let dx = c.cx - (width as f64 - 1.0) / 2.0;
         let dy = c.cy - (height as f64 - 1.0) / 2.0;
@@ -227,7 +419,14 @@ pub fn feasible_ground_candidates(
         if disk.area_px == 0 || disk.safe_ratio.is_nan() || disk.safe_ratio < eta {
             continue;
         }
-        kept.push(candidate(&disk, camera, radius_m, &hazards, pad));
+        let near = grid.at(disk.centre);
+        kept.push(candidate(
+            &disk,
+            camera,
+            radius_m,
+            near.is_finite().then_some(near),
+            pad,
+        ));
         if kept.len() >= 2 * top_k.max(1) {
             kept.sort_by(order);
             kept.truncate(top_k);
@@ -235,6 +434,24 @@ pub fn feasible_ground_candidates(
     }
     kept.sort_by(order);
     kept.truncate(top_k);
+    // The candidates answered get their clearance measured exactly, searching just past
+    // where the grid found the nearest border.
+    for c in &mut kept {
+        if let Some(g) = c.ground.as_mut() {
+            let centre = GroundPoint {
+                right_m: g.right_m,
+                forward_m: g.forward_m,
+            };
+            // The grid's distance is between cell centres, within two cells of the true
+            // one; a point d away lies in the ring of cells d/√2 to d cells out.
+            let rings = g.clearance_m.map_or(0..=i64::MAX, |d| {
+                let (near, far) = ((d / cell_m) / std::f64::consts::SQRT_2, d / cell_m);
+                (near.floor() as i64 - 2).max(0)..=far.ceil() as i64 + 3
+            });
+            g.clearance_m = hazards.clearance_within(centre, rings);
+        }
+    }
+    kept.sort_by(order);
     kept
 }
 
@@ -242,7 +459,7 @@ fn candidate(
     disk: &Disk,
     camera: &CameraModel,
     radius_m: f64,
-    hazards: &Hazards,
+    clearance_m: Option<f64>,
     pad: Option<&PadGround>,
 ) -> Candidate {
     Candidate {
@@ -252,13 +469,7 @@ fn candidate(
         r: disk.r_px,
         safe_ratio: disk.safe_ratio,
         area_px: disk.area_px,
-        ground: Some(figures(
-            camera,
-            disk.centre,
-            radius_m,
-            hazards.clearance(disk.centre),
-            pad,
-        )),
+        ground: Some(figures(camera, disk.centre, radius_m, clearance_m, pad)),
     }
 }
 
@@ -352,6 +563,11 @@ fn score_disk(
     let (width, height) = (unsafe_mask.width(), unsafe_mask.height());
     let (right, bottom) = (width as f64 - 1.0, height as f64 - 1.0);
     let pixel = camera.project(centre)?;
+    // A disk whose centre lies farther outside the frame than its radius could reach is out.
+    let reach = camera.focal * radius_m / camera.ground_depth(pixel.0, pixel.1)?;
+    if pixel.0 < reach * 0.5 || pixel.0 > right - reach * 0.5 || pixel.1 < 0.0 || pixel.1 > bottom {
+        return None;
+    }
     let (mut x_lo, mut x_hi, mut y_lo, mut y_hi) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
     for k in 0..BOUNDARY_POINTS {
         let (s, c) = (k as f64 * std::f64::consts::TAU / BOUNDARY_POINTS as f64).sin_cos();
@@ -542,6 +758,67 @@ mod tests {
         assert!(clearances.windows(2).all(|w| w[0] >= w[1]), "{clearances:?}");
         // The first is the disk farthest to the right, away from the unsafe strip on the left.
         assert!(found[0].cx > 500.0, "{:?}", found[0]);
+    }
+
+    #[test]
+    fn hazard_borders_are_the_unsafe_pixels_next_to_safe_ones() {
+        let cam = camera(90.0, 0.0);
+        let mut mask = Mask::empty(640, 360);
+        mask.fill_box(3.0, 5.0, 200.0, 100.0);
+        mask.fill_box(100.0, 50.0, 301.0, 359.0);
+        mask.fill_box(600.0, 0.0, 640.0, 360.0);
+        mask.set(450, 200, true);
+        let (w, h) = (640usize, 360usize);
+        let mut expected = 0;
+        for y in 0..h {
+            for x in 0..w {
+                let unsafe_at = |x: i64, y: i64| {
+                    x < 0 || y < 0 || x >= w as i64 || y >= h as i64 || mask.get(x as usize, y as usize)
+                };
+                let (xi, yi) = (x as i64, y as i64);
+                let border = mask.get(x, y)
+                    && (!unsafe_at(xi - 1, yi)
+                        || !unsafe_at(xi + 1, yi)
+                        || !unsafe_at(xi, yi - 1)
+                        || !unsafe_at(xi, yi + 1));
+                expected += usize::from(border);
+            }
+        }
+        let hazards = Hazards::new(&mask, &cam, 0.3);
+        assert_eq!(hazards.cells.values().map(Vec::len).sum::<usize>(), expected);
+        let lone = cam.ground_point(450.0, 200.0).unwrap();
+        assert_eq!(hazards.clearance(lone), Some(0.0));
+    }
+
+    #[test]
+    fn the_distance_transform_of_a_line_is_the_distance_to_the_nearest_zero() {
+        let far = 1e12;
+        let mut out = Vec::new();
+        squared_distance_1d(&[far, far, 0.0, far, far, far, 0.0, far], &mut out);
+        assert_eq!(out, vec![4.0, 1.0, 0.0, 1.0, 4.0, 1.0, 0.0, 1.0]);
+    }
+
+    #[test]
+    fn a_tiny_drop_radius_over_a_wide_view_stays_quick() {
+        // 10 cm disks with the horizon in view: a large lattice, but bounded, and the
+        // clearance of each disk a lookup (a search per disk took minutes at 1080p).
+        let cam = Camera {
+            altitude_m: 4.0,
+            pitch_deg: 20.0,
+            hfov_deg: Some(90.0),
+            focal_px: None,
+            principal_px: None,
+            roll_deg: 0.0,
+            yaw_deg: None,
+            position: None,
+        }
+        .model(320, 180);
+        let mut mask = Mask::empty(320, 180);
+        mask.fill_box(0.0, 0.0, 320.0, 60.0);
+        mask.set(300, 175, true);
+        let found = feasible_ground_candidates(&mask, &cam, 0.1, 0.95, 30, None);
+        assert_eq!(found.len(), 30);
+        assert!(found.iter().all(|c| c.ground.as_ref().unwrap().clearance_m.is_some()));
     }
 
     #[test]
