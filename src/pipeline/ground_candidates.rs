@@ -67,13 +67,6 @@ pub struct PadGround {
 }
 
 impl PadGround {
-    pub fn centre(&self) -> GroundPoint {
-        GroundPoint {
-            right_m: self.right_m,
-            forward_m: self.forward_m,
-        }
-    }
-
     /// Half the pad's diagonal on the ground: the drop radius the pad sets.
     pub fn radius_m(&self) -> f64 {
         self.size_m / std::f64::consts::SQRT_2
@@ -115,12 +108,8 @@ pub struct Hazards {
 }
 
 impl Hazards {
-    /// The borders of `unsafe_mask` on the ground; `cell_m` sets the grid (about the drop radius).
-    pub fn new(unsafe_mask: &Mask, camera: &CameraModel, cell_m: f64) -> Self {
-        Self::within(unsafe_mask, camera, cell_m, None)
-    }
-
-    /// [`Hazards::new`] keeping only the points inside `region` (`right_lo, right_hi, forward_lo, forward_hi`).
+    /// The borders of `unsafe_mask` on the ground inside `region` (`right_lo, right_hi,
+    /// forward_lo, forward_hi`; everywhere when None), in cells of `cell_m`.
     fn within(unsafe_mask: &Mask, camera: &CameraModel, cell_m: f64, region: Option<(f64, f64, f64, f64)>) -> Self {
         let (w, h) = (unsafe_mask.width(), unsafe_mask.height());
         let data = unsafe_mask.data();
@@ -171,13 +160,9 @@ impl Hazards {
         Self { cell_m, cells, lo, hi }
     }
 
-    /// Horizontal distance from `p` to the nearest hazard border; None when there is none.
-    pub fn clearance(&self, p: GroundPoint) -> Option<f64> {
-        self.clearance_within(p, 0..=i64::MAX)
-    }
-
-    /// [`Hazards::clearance`], searching only the rings of cells around `p` in `rings`
-    /// (where another estimate says the nearest point lies).
+    /// Horizontal distance from `p` to the nearest hazard border (None when there is
+    /// none), searching only the rings of cells around `p` in `rings` (where another
+    /// estimate says the nearest point lies; `0..=i64::MAX` searches them all).
     fn clearance_within(&self, p: GroundPoint, rings: std::ops::RangeInclusive<i64>) -> Option<f64> {
         let (first, last) = (*rings.start(), *rings.end());
         if self.cells.is_empty() {
@@ -415,7 +400,7 @@ pub fn feasible_ground_candidates(
             .then(a.index.cmp(&b.index))
     };
     let mut kept: Vec<Candidate> = Vec::new();
-    for disk in ground_lattice(unsafe_mask, camera, radius_m) {
+    for disk in ground_lattice(unsafe_mask, camera, radius_m, region) {
         if disk.area_px == 0 || disk.safe_ratio.is_nan() || disk.safe_ratio < eta {
             continue;
         }
@@ -521,19 +506,18 @@ fn visible_ground(camera: &CameraModel, width: usize, height: usize, radius_m: f
     (rl <= rh && fl <= fh).then_some((rl.max(-reach), rh.min(reach), fl.max(-reach), fh.min(reach)))
 }
 
-/// Every disk of the ground lattice wholly inside the frame, scored against `unsafe_mask`,
+/// Every disk of the ground lattice over `region` ([`visible_ground`]) wholly inside the
+/// frame, scored against `unsafe_mask`,
 /// in enumeration order: rows of constant `forward_m` from near to far, `right_m` ascending,
 /// odd rows shifted by one radius.
 fn ground_lattice<'a>(
     unsafe_mask: &'a Mask,
     camera: &'a CameraModel,
     radius_m: f64,
+    (rl, rh, fl, fh): (f64, f64, f64, f64),
 ) -> impl Iterator<Item = Disk> + 'a {
-    let (width, height) = (unsafe_mask.width(), unsafe_mask.height());
-    let region = visible_ground(camera, width, height, radius_m).filter(|_| radius_m > 0.0 && radius_m.is_finite());
-    let (rl, rh, fl, fh) = region.unwrap_or((0.0, -1.0, 0.0, -1.0));
     let row_step = 3f64.sqrt() * radius_m;
-    let rows = if region.is_some() {
+    let rows = if radius_m > 0.0 && radius_m.is_finite() {
         ((fh - fl) / row_step).floor().max(-1.0) as i64 + 1
     } else {
         0
@@ -784,10 +768,10 @@ mod tests {
                 expected += usize::from(border);
             }
         }
-        let hazards = Hazards::new(&mask, &cam, 0.3);
+        let hazards = Hazards::within(&mask, &cam, 0.3, None);
         assert_eq!(hazards.cells.values().map(Vec::len).sum::<usize>(), expected);
         let lone = cam.ground_point(450.0, 200.0).unwrap();
-        assert_eq!(hazards.clearance(lone), Some(0.0));
+        assert_eq!(hazards.clearance_within(lone, 0..=i64::MAX), Some(0.0));
     }
 
     #[test]
