@@ -281,8 +281,7 @@ fn core_with_camera(raw: &Plane, camera: &CameraModel, pad_bbox: [f64; 4], param
     let depth = normalize(raw);
     let gradient = geometric_hazards(&depth, params);
     let ground = fit_ground(raw, DepthConvention::LargerIsFarther, camera);
-    let heights = height_map(raw, camera, &ground);
-    let elevation = elevation_hazards(&heights, &ElevationParams::default());
+    let elevation = elevation_hazards(raw, camera, &ground, &ElevationParams::default());
     let fused = gradient.or(&elevation);
     let pad = pad_ground(camera, pad_bbox);
     let ordered = feasible_ground_candidates(&fused, camera, 0.4, 0.95, 30, pad.as_ref());
@@ -297,8 +296,7 @@ fn bench_ground<M: Measurement>(c: &mut Criterion<M>) {
         let (raw, camera, pad_bbox) = yard(w, h);
         let ground = fit_ground(&raw, DepthConvention::LargerIsFarther, &camera);
         assert!(ground.fitted(), "{:?}", ground.fit);
-        let heights = height_map(&raw, &camera, &ground);
-        let elevation = elevation_hazards(&heights, &ElevationParams::default());
+        let elevation = elevation_hazards(&raw, &camera, &ground, &ElevationParams::default());
         let fused = geometric_hazards(&normalize(&raw), &params).or(&elevation);
         group.bench_function(BenchmarkId::new("fit_ground", &size), |b| {
             b.iter(|| fit_ground(&raw, DepthConvention::LargerIsFarther, &camera))
@@ -309,7 +307,7 @@ fn bench_ground<M: Measurement>(c: &mut Criterion<M>) {
         group.bench_function(BenchmarkId::new("elevation_step", &size), |b| {
             b.iter(|| {
                 let ground = fit_ground(&raw, DepthConvention::LargerIsFarther, &camera);
-                elevation_hazards(&height_map(&raw, &camera, &ground), &ElevationParams::default())
+                elevation_hazards(&raw, &camera, &ground, &ElevationParams::default())
             })
         });
         group.bench_function(BenchmarkId::new("ground_candidates_0.4m", &size), |b| {

@@ -145,6 +145,54 @@ impl BitMask {
         mask
     }
 
+    /// How many pixels of row `y` from `lo` to `hi` (inclusive, `hi < width`) are set.
+    pub fn count_in_row(&self, y: usize, lo: usize, hi: usize) -> usize {
+        let row = self.row(y);
+        let (first, last) = (lo / 64, hi / 64);
+        let low = u64::MAX << (lo % 64);
+        let high = u64::MAX >> (63 - hi % 64);
+        if first == last {
+            return (row[first] & low & high).count_ones() as usize;
+        }
+        let inner: u32 = row[first + 1..last].iter().map(|w| w.count_ones()).sum();
+        ((row[first] & low).count_ones() + inner + (row[last] & high).count_ones()) as usize
+    }
+
+    /// Calls `visit(x, y)` for every set pixel with a clear 4-neighbour, row by
+    /// row; pixels outside the image count as set (the frame's edge is no border).
+    pub fn for_each_border(&self, mut visit: impl FnMut(usize, usize)) {
+        let (stride, tail) = (self.stride, self.tail_mask());
+        if stride == 0 {
+            return;
+        }
+        let all = vec![u64::MAX; stride];
+        for y in 0..self.height {
+            let row = self.row(y);
+            let above = if y > 0 { self.row(y - 1) } else { &all };
+            let below = if y + 1 < self.height { self.row(y + 1) } else { &all };
+            // A word with the padding past the row's end set: outside counts as set.
+            let word = |r: &[u64], i: usize| if i + 1 == stride { r[i] | !tail } else { r[i] };
+            for i in 0..stride {
+                let here = row[i];
+                if here == 0 {
+                    continue;
+                }
+                let before = if i == 0 { u64::MAX } else { word(row, i - 1) };
+                let after = if i + 1 == stride { u64::MAX } else { word(row, i + 1) };
+                let padded = word(row, i);
+                // Bit b of `left` is pixel b - 1, of `right` pixel b + 1.
+                let left = (padded << 1) | (before >> 63);
+                let right = (padded >> 1) | (after << 63);
+                let inner = left & right & word(above, i) & word(below, i);
+                let mut border = here & !inner;
+                while border != 0 {
+                    visit(64 * i + border.trailing_zeros() as usize, y);
+                    border &= border - 1;
+                }
+            }
+        }
+    }
+
     /// The complement, padding kept clear.
     pub fn not(&self) -> Self {
         let mut out = self.clone();
@@ -323,5 +371,68 @@ fn set_span(row: &mut [u64], start: usize, end: usize) {
         let bits = if n == 64 { u64::MAX } else { ((1u64 << n) - 1) << b };
         row[i] |= bits;
         x += n;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A deterministic speckled mask with blobs, `width × height`.
+    fn speckled(width: usize, height: usize, seed: u64) -> Mask {
+        let mut state = seed | 1;
+        let data = (0..width * height)
+            .map(|i| {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                let (x, y) = (i % width, i / width);
+                u8::from(state % 7 == 0 || (x / 5 + y / 3) % 3 == 0)
+            })
+            .collect();
+        Mask::from_vec(width, height, data)
+    }
+
+    #[test]
+    fn counts_in_a_row_match_the_bytes() {
+        for width in [1, 63, 64, 65, 130, 200] {
+            let mask = speckled(width, 3, width as u64);
+            let bits = BitMask::from_mask(&mask);
+            for y in 0..3 {
+                let row = &mask.data()[y * width..(y + 1) * width];
+                for lo in 0..width {
+                    for hi in (lo..width).step_by(7).chain([width - 1]) {
+                        let bytes = row[lo..=hi].iter().filter(|&&v| v != 0).count();
+                        assert_eq!(bits.count_in_row(y, lo, hi), bytes, "width {width} row {y} {lo}..={hi}");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn borders_are_set_pixels_with_a_clear_neighbour_inside_the_frame() {
+        for (width, height) in [(1, 1), (1, 5), (63, 4), (64, 3), (65, 6), (130, 9)] {
+            let mask = speckled(width, height, (width * height) as u64);
+            let at = |x: usize, y: usize| mask.data()[y * width + x] != 0;
+            let mut expected = Vec::new();
+            for y in 0..height {
+                for x in 0..width {
+                    let clear_beside = (x > 0 && !at(x - 1, y))
+                        || (x + 1 < width && !at(x + 1, y))
+                        || (y > 0 && !at(x, y - 1))
+                        || (y + 1 < height && !at(x, y + 1));
+                    if at(x, y) && clear_beside {
+                        expected.push((x, y));
+                    }
+                }
+            }
+            let mut found = Vec::new();
+            BitMask::from_mask(&mask).for_each_border(|x, y| found.push((x, y)));
+            assert_eq!(found, expected, "{width}×{height}");
+        }
+        let mut none = 0;
+        BitMask::from_mask(&Mask::from_vec(3, 2, vec![1; 6])).for_each_border(|_, _| none += 1);
+        assert_eq!(none, 0, "a full mask has no border: the frame's edge is none");
     }
 }

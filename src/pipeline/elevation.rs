@@ -530,28 +530,48 @@ fn solve<const N: usize>(mut a: [[f64; N]; N], mut b: [f64; N]) -> Option<[f64; 
 /// Height above the ground of every pixel, metres: NaN at and above the
 /// horizon and where the depth has no reading.
 pub fn height_map(raw: &Plane, camera: &CameraModel, ground: &Ground) -> Plane {
+    let mut out = Vec::with_capacity(raw.width * raw.height);
+    each_height_row(raw, camera, ground, |heights| out.extend_from_slice(heights));
+    Plane::from_vec(raw.width, raw.height, out)
+}
+
+/// The elevation hazards of the ground under `raw`: too high, too deep, or no
+/// height (sky, no reading). The same as thresholding [`height_map`], in one
+/// pass that never stores a height.
+pub fn elevation_hazards(raw: &Plane, camera: &CameraModel, ground: &Ground, params: &ElevationParams) -> Mask {
+    let (high, deep) = (params.max_height_m as f32, -(params.max_depth_m as f32));
+    let mut out = Vec::with_capacity(raw.width * raw.height);
+    // `&`, not `&&`: no branch, so the comparison vectorises (NaN fails both).
+    each_height_row(raw, camera, ground, |heights| {
+        out.extend(heights.iter().map(|&h| u8::from(!((h <= high) & (h >= deep)))))
+    });
+    Mask::from_vec(raw.width, raw.height, out)
+}
+
+/// Calls `row(heights)` with the heights of every row of `raw`, top to bottom (NaN for no height).
+fn each_height_row(raw: &Plane, camera: &CameraModel, ground: &Ground, row: impl FnMut(&[f32])) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         // SAFETY: the CPU supports AVX2, checked just above.
-        return unsafe { height_map_avx2(raw, camera, ground) };
+        return unsafe { each_height_avx2(raw, camera, ground, row) };
     }
-    height_map_portable(raw, camera, ground)
+    each_height_portable(raw, camera, ground, row)
 }
 
 /// The same loops compiled for AVX2: four pixels at a time, the same arithmetic.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn height_map_avx2(raw: &Plane, camera: &CameraModel, ground: &Ground) -> Plane {
-    height_map_portable(raw, camera, ground)
+unsafe fn each_height_avx2(raw: &Plane, camera: &CameraModel, ground: &Ground, row: impl FnMut(&[f32])) {
+    each_height_portable(raw, camera, ground, row)
 }
 
 #[inline(always)]
-fn height_map_portable(raw: &Plane, camera: &CameraModel, ground: &Ground) -> Plane {
+fn each_height_portable(raw: &Plane, camera: &CameraModel, ground: &Ground, row: impl FnMut(&[f32])) {
     let DepthScale { scale, offset, .. } = ground.depth;
     // One loop per convention, so the pixel loop has no branch on it.
     match ground.depth.convention {
-        DepthConvention::LargerIsFarther => heights_with(raw, camera, ground, move |v| scale * v + offset),
-        DepthConvention::LargerIsNearer => heights_with(raw, camera, ground, move |v| {
+        DepthConvention::LargerIsFarther => heights_with(raw, camera, ground, row, move |v| scale * v + offset),
+        DepthConvention::LargerIsNearer => heights_with(raw, camera, ground, row, move |v| {
             let inverse = scale * v + offset;
             if inverse > 0.0 {
                 1.0 / inverse
@@ -560,22 +580,26 @@ fn height_map_portable(raw: &Plane, camera: &CameraModel, ground: &Ground) -> Pl
             }
         }),
         DepthConvention::Millimetres => {
-            heights_with(raw, camera, ground, |v| if v > 0.0 { v * 0.001 } else { f64::NAN })
+            heights_with(raw, camera, ground, row, |v| if v > 0.0 { v * 0.001 } else { f64::NAN })
         }
     }
 }
 
 #[inline(always)]
-fn heights_with(raw: &Plane, camera: &CameraModel, ground: &Ground, z_of: impl Fn(f64) -> f64 + Copy) -> Plane {
+fn heights_with(
+    raw: &Plane,
+    camera: &CameraModel,
+    ground: &Ground,
+    mut visit: impl FnMut(&[f32]),
+    z_of: impl Fn(f64) -> f64 + Copy,
+) {
     let (width, height) = (raw.width, raw.height);
     let c = ground.surface;
     let altitude = camera.altitude_m;
-    let mut out = vec![0f32; width * height];
-    for (v, (out_row, row)) in out
-        .chunks_exact_mut(width.max(1))
-        .zip(raw.data.chunks_exact(width.max(1)))
-        .enumerate()
-    {
+    // One row at a time in a buffer that stays in cache: the loop below vectorises
+    // into it, and the caller keeps or thresholds it in a second tight loop.
+    let mut out_row = vec![0f32; width];
+    for (v, row) in raw.data.chunks_exact(width.max(1)).take(height).enumerate() {
         let (x0, y) = surface_xy(0.0, v as f64, width, height);
         let x_step = surface_xy(1.0, v as f64, width, height).0 - x0;
         // The cubic along this row, in x alone: Horner's form per pixel.
@@ -593,19 +617,8 @@ fn heights_with(raw: &Plane, camera: &CameraModel, ground: &Ground, z_of: impl F
             let h = (altitude - z_of(value as f64) * down - surface) as f32;
             *o = if down > 0.0 { h } else { f32::NAN };
         }
+        visit(&out_row);
     }
-    Plane::from_vec(width, height, out)
-}
-
-/// The elevation hazards of a height map: too high, too deep, or no height (sky, no reading).
-pub fn elevation_hazards(heights: &Plane, params: &ElevationParams) -> Mask {
-    let (high, deep) = (params.max_height_m as f32, -(params.max_depth_m as f32));
-    let data = heights
-        .data
-        .iter()
-        .map(|&h| u8::from(h.is_nan() || h > high || h < deep))
-        .collect();
-    Mask::from_vec(heights.width, heights.height, data)
 }
 
 /// The pixels at and above the horizon: never ground, never a zone.
@@ -680,13 +693,26 @@ mod tests {
         Plane::from_vec(W, H, data)
     }
 
-    fn heights_of(z: &[f64], convention: DepthConvention, truth: &Camera, told: &Camera) -> (Ground, Plane) {
-        let _ = truth;
+    /// The ground, heights and elevation hazards of `z` as posted in `convention`, seen
+    /// by a camera `told`; the one-pass hazards are checked against thresholded heights.
+    fn heights_of(z: &[f64], convention: DepthConvention, told: &Camera) -> (Ground, Plane, Mask) {
         let model = told.model(W, H);
         let raw = encode(z, convention, told.pitch_deg < 85.0);
         let ground = fit_ground(&raw, convention, &model);
         let heights = height_map(&raw, &model, &ground);
-        (ground, heights)
+        let params = ElevationParams::default();
+        let mask = elevation_hazards(&raw, &model, &ground, &params);
+        let (high, deep) = (params.max_height_m as f32, -(params.max_depth_m as f32));
+        let thresholded: Vec<u8> = heights
+            .data
+            .iter()
+            .map(|&h| u8::from(h.is_nan() || h > high || h < deep))
+            .collect();
+        assert!(
+            mask.data() == thresholded.as_slice(),
+            "one pass and thresholded heights differ"
+        );
+        (ground, heights, mask)
     }
 
     fn at(p: &Plane, u: usize, v: usize) -> f64 {
@@ -704,7 +730,7 @@ mod tests {
             DepthConvention::LargerIsNearer,
             DepthConvention::Millimetres,
         ] {
-            let (ground, heights) = heights_of(&z, convention, &cam, &cam);
+            let (ground, heights, _) = heights_of(&z, convention, &cam);
             assert!(ground.fitted(), "{convention:?}: {:?}", ground.fit);
             assert!(
                 (at(&heights, 160, 110) - 0.5).abs() < 0.01,
@@ -725,7 +751,7 @@ mod tests {
         let cam = camera(3.5, 55.0);
         let z = z_depth(&cam.model(W, H), &[BOX], |_, _| 1.0);
         for convention in [DepthConvention::LargerIsFarther, DepthConvention::LargerIsNearer] {
-            let (ground, heights) = heights_of(&z, convention, &cam, &cam);
+            let (ground, heights, _) = heights_of(&z, convention, &cam);
             assert!(ground.fitted(), "{:?}", ground.fit);
             assert!(
                 (at(&heights, 160, 110) - 0.5).abs() < 0.02,
@@ -768,9 +794,8 @@ mod tests {
                 DepthConvention::LargerIsNearer,
                 DepthConvention::Millimetres,
             ] {
-                let (ground, heights) = heights_of(&z, convention, &truth, &told);
+                let (ground, _, mask) = heights_of(&z, convention, &told);
                 assert!(ground.fitted(), "{altitude} {pitch} {convention:?}: {:?}", ground.fit);
-                let mask = elevation_hazards(&heights, &ElevationParams::default());
                 let lawn = hazard_share(&mask, in_box, false);
                 let raised = hazard_share(&mask, in_box, true);
                 assert!(lawn < 0.01, "{altitude} {pitch} {convention:?}: lawn {lawn}");
@@ -785,9 +810,8 @@ mod tests {
         let wave =
             |u: f64, v: f64| 1.0 + 0.1 * (u / W as f64 * std::f64::consts::PI).sin() * (v / H as f64 * 2.0 - 1.0);
         let z = z_depth(&cam.model(W, H), &[BOX], wave);
-        let (ground, heights) = heights_of(&z, DepthConvention::LargerIsFarther, &cam, &cam);
+        let (ground, _, mask) = heights_of(&z, DepthConvention::LargerIsFarther, &cam);
         assert!(ground.fitted(), "{:?}", ground.fit);
-        let mask = elevation_hazards(&heights, &ElevationParams::default());
         let (lawn, raised) = (hazard_share(&mask, in_box, false), hazard_share(&mask, in_box, true));
         assert!(
             lawn < 0.02 && raised > 0.95,
@@ -801,7 +825,7 @@ mod tests {
         let cam = camera(4.0, 70.0);
         let deck = (0, 0, 230, 180, 0.6);
         let z = z_depth(&cam.model(W, H), &[deck], |_, _| 1.0);
-        let (ground, heights) = heights_of(&z, DepthConvention::LargerIsNearer, &cam, &cam);
+        let (ground, heights, _) = heights_of(&z, DepthConvention::LargerIsNearer, &cam);
         assert!(ground.fitted(), "{:?}", ground.fit);
         assert!(
             (at(&heights, 100, 90) - 0.6).abs() < 0.03,
@@ -815,7 +839,7 @@ mod tests {
     fn a_frame_that_is_all_roof_is_a_weak_fit_with_metric_depth() {
         let cam = camera(4.0, 90.0);
         let z = z_depth(&cam.model(W, H), &[(0, 0, W, H, 1.2)], |_, _| 1.0);
-        let (ground, _) = heights_of(&z, DepthConvention::Millimetres, &cam, &cam);
+        let (ground, _, _) = heights_of(&z, DepthConvention::Millimetres, &cam);
         assert!(!ground.fitted());
         assert!(
             ground.fit.reason.as_deref().unwrap().contains("all roof"),
@@ -843,13 +867,12 @@ mod tests {
         let cam = camera(3.0, 15.0);
         let model = cam.model(W, H);
         let z = z_depth(&model, &[], |_, _| 1.0);
-        let (ground, heights) = heights_of(&z, DepthConvention::LargerIsFarther, &cam, &cam);
+        let (ground, heights, mask) = heights_of(&z, DepthConvention::LargerIsFarther, &cam);
         assert!(ground.fitted(), "{:?}", ground.fit);
         assert!(at(&heights, 160, 0).is_nan(), "the top row looks above the horizon");
         assert!(at(&heights, 160, 170).abs() < 0.01);
         let sky = sky_mask(&model, W, H);
         assert!(sky.data()[160] == 1 && sky.data()[170 * W + 160] == 0);
-        let mask = elevation_hazards(&heights, &ElevationParams::default());
         assert_eq!(mask.data()[160], 1);
     }
 

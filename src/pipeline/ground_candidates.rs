@@ -4,11 +4,11 @@
 //! frame. Every candidate carries its place on the ground.
 
 use std::cmp::Ordering;
-use std::collections::HashMap;
 
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
+use super::bits::BitMask;
 use super::camera::{CameraModel, GroundPoint};
 use super::candidates::Candidate;
 use super::Mask;
@@ -97,67 +97,103 @@ pub fn pad_ground(camera: &CameraModel, [x, y, w, h]: [f64; 4]) -> Option<PadGro
     })
 }
 
-/// The ground points of the unsafe pixels that border safe ones, bucketed on
-/// a square grid, so the nearest to any point is found by a few cells.
+/// The ground points of the unsafe pixels that border safe ones, bucketed
+/// on a square grid over a region of the ground, so the nearest to any point
+/// is found by a few cells.
 pub struct Hazards {
+    /// The ground point of cell `(0, 0)`'s corner.
+    origin: (f64, f64),
     cell_m: f64,
-    cells: HashMap<(i64, i64), Vec<GroundPoint>, CellHash>,
+    nx: usize,
+    ny: usize,
+    /// Cell `(i, j)`'s points are `points[starts[c]..starts[c + 1]]`, `c = j·nx + i`.
+    starts: Vec<u32>,
+    points: Vec<GroundPoint>,
     /// The smallest and largest cell keys holding points.
     lo: (i64, i64),
     hi: (i64, i64),
 }
 
+/// At most this many cells a side.
+const GRID_SIDE: usize = 512;
+
 impl Hazards {
-    /// The borders of `unsafe_mask` on the ground inside `region` (`right_lo, right_hi,
-    /// forward_lo, forward_hi`; everywhere when None), in cells of `cell_m`.
-    fn within(unsafe_mask: &Mask, camera: &CameraModel, cell_m: f64, region: Option<(f64, f64, f64, f64)>) -> Self {
-        let (w, h) = (unsafe_mask.width(), unsafe_mask.height());
-        let data = unsafe_mask.data();
-        let mut cells: HashMap<(i64, i64), Vec<GroundPoint>, CellHash> = HashMap::default();
+    /// The borders of `unsafe_bits` on the ground within `region` (`right_lo,
+    /// right_hi, forward_lo, forward_hi`), in cells of `cell_m` (at most
+    /// [`GRID_SIDE`] + 1 a side: a caller's cell is coarse enough for the region).
+    fn within(
+        unsafe_bits: &BitMask,
+        camera: &CameraModel,
+        cell_m: f64,
+        (rl, rh, fl, fh): (f64, f64, f64, f64),
+    ) -> Self {
+        let nx = (((rh - rl) / cell_m).ceil() as usize + 1).clamp(1, GRID_SIDE + 1);
+        let ny = (((fh - fl) / cell_m).ceil() as usize + 1).clamp(1, GRID_SIDE + 1);
         let (mut lo, mut hi) = ((i64::MAX, i64::MAX), (i64::MIN, i64::MIN));
-        for y in 0..h {
-            let row = &data[y * w..(y + 1) * w];
-            let above = (y > 0).then(|| &data[(y - 1) * w..y * w]);
-            let below = (y + 1 < h).then(|| &data[(y + 1) * w..(y + 2) * w]);
-            let mut skip_to = 0;
-            for x in 0..w {
-                // Eight pixels at a time: a run that is all safe, or all unsafe with unsafe
-                // rows above and below and unsafe pixels either side, has no border pixel.
-                if x % 8 == 0 && x + 8 <= w {
-                    let word = |r: &[u8]| u64::from_ne_bytes(r[x..x + 8].try_into().expect("eight bytes"));
-                    const ALL: u64 = 0x0101_0101_0101_0101;
-                    let here = word(row);
-                    let inner = here == ALL
-                        && above.is_none_or(|r| word(r) == ALL)
-                        && below.is_none_or(|r| word(r) == ALL)
-                        && (x == 0 || row[x - 1] != 0)
-                        && (x + 8 == w || row[x + 8] != 0);
-                    if here == 0 || inner {
-                        skip_to = x + 8;
-                    }
-                }
-                if x < skip_to || row[x] == 0 {
-                    continue;
-                }
-                let border = (x > 0 && row[x - 1] == 0)
-                    || (x + 1 < w && row[x + 1] == 0)
-                    || above.is_some_and(|r| r[x] == 0)
-                    || below.is_some_and(|r| r[x] == 0);
-                let Some(p) = border.then(|| camera.ground_point(x as f64, y as f64)).flatten() else {
-                    continue;
-                };
-                let inside = region
-                    .is_none_or(|(rl, rh, fl, fh)| (rl..=rh).contains(&p.right_m) && (fl..=fh).contains(&p.forward_m));
-                if !inside {
-                    continue;
-                }
-                let key = cell_of(p, cell_m);
-                lo = (lo.0.min(key.0), lo.1.min(key.1));
-                hi = (hi.0.max(key.0), hi.1.max(key.1));
-                cells.entry(key).or_default().push(p);
+        // The points with their cells, then sorted into the cells by counting.
+        let mut found: Vec<(u32, GroundPoint)> = Vec::new();
+        let mut starts = vec![0u32; nx * ny + 1];
+        unsafe_bits.for_each_border(|x, y| {
+            let Some(p) = camera.ground_point(x as f64, y as f64) else {
+                return;
+            };
+            let (i, j) = (
+                ((p.right_m - rl) / cell_m).floor(),
+                ((p.forward_m - fl) / cell_m).floor(),
+            );
+            if !(i >= 0.0 && j >= 0.0 && (i as usize) < nx && (j as usize) < ny) {
+                return;
             }
+            let (i, j) = (i as i64, j as i64);
+            lo = (lo.0.min(i), lo.1.min(j));
+            hi = (hi.0.max(i), hi.1.max(j));
+            let cell = j as usize * nx + i as usize;
+            starts[cell + 1] += 1;
+            found.push((cell as u32, p));
+        });
+        for c in 0..nx * ny {
+            starts[c + 1] += starts[c];
         }
-        Self { cell_m, cells, lo, hi }
+        let mut next = starts.clone();
+        let mut points = vec![
+            GroundPoint {
+                right_m: 0.0,
+                forward_m: 0.0
+            };
+            found.len()
+        ];
+        for (cell, p) in found {
+            let at = &mut next[cell as usize];
+            points[*at as usize] = p;
+            *at += 1;
+        }
+        Self {
+            origin: (rl, fl),
+            cell_m,
+            nx,
+            ny,
+            starts,
+            points,
+            lo,
+            hi,
+        }
+    }
+
+    /// The points of cell `(i, j)`; none off the grid.
+    fn cell(&self, i: i64, j: i64) -> &[GroundPoint] {
+        if i < 0 || j < 0 || i as usize >= self.nx || j as usize >= self.ny {
+            return &[];
+        }
+        let c = j as usize * self.nx + i as usize;
+        &self.points[self.starts[c] as usize..self.starts[c + 1] as usize]
+    }
+
+    /// The cell `p` lies in (perhaps off the grid).
+    fn key(&self, p: GroundPoint) -> (i64, i64) {
+        (
+            ((p.right_m - self.origin.0) / self.cell_m).floor() as i64,
+            ((p.forward_m - self.origin.1) / self.cell_m).floor() as i64,
+        )
     }
 
     /// Horizontal distance from `p` to the nearest hazard border (None when there is
@@ -165,10 +201,10 @@ impl Hazards {
     /// estimate says the nearest point lies; `0..=i64::MAX` searches them all).
     fn clearance_within(&self, p: GroundPoint, rings: std::ops::RangeInclusive<i64>) -> Option<f64> {
         let (first, last) = (*rings.start(), *rings.end());
-        if self.cells.is_empty() {
+        if self.points.is_empty() {
             return None;
         }
-        let key = cell_of(p, self.cell_m);
+        let key = self.key(p);
         // The smallest squared distance so far.
         let mut best = f64::INFINITY;
         // Rings of cells around p's: a point in ring k lies at least (k - 1) cells away.
@@ -181,7 +217,7 @@ impl Hazards {
             let rows = (-ring..=ring).flat_map(|dx| [(dx, -ring), (dx, ring)]);
             let sides = (1 - ring..ring).flat_map(|dy| [(-ring, dy), (ring, dy)]);
             for (dx, dy) in rows.chain(sides) {
-                for q in self.cells.get(&(key.0 + dx, key.1 + dy)).into_iter().flatten() {
+                for q in self.cell(key.0 + dx, key.1 + dy) {
                     let (a, b) = (q.right_m - p.right_m, q.forward_m - p.forward_m);
                     best = best.min(a * a + b * b);
                 }
@@ -210,25 +246,16 @@ struct ClearanceGrid {
     distance: Vec<f64>,
 }
 
-/// At most this many cells a side.
-const GRID_SIDE: usize = 512;
-
 impl ClearanceGrid {
-    fn new(hazards: &Hazards, (rl, rh, fl, fh): (f64, f64, f64, f64), cell_m: f64) -> Self {
-        let nx = (((rh - rl) / cell_m).ceil() as usize + 1).clamp(1, GRID_SIDE + 1);
-        let ny = (((fh - fl) / cell_m).ceil() as usize + 1).clamp(1, GRID_SIDE + 1);
-        // Squared distances in cells: 0 at a border point, a large finite value elsewhere.
+    fn new(hazards: &Hazards) -> Self {
+        let (nx, ny, cell_m) = (hazards.nx, hazards.ny, hazards.cell_m);
+        // Squared distances in cells: 0 at a cell holding a border point, a large finite value elsewhere.
         const FAR: f64 = 1e12;
-        let mut squared = vec![FAR; nx * ny];
-        for p in hazards.cells.values().flatten() {
-            let (i, j) = (
-                ((p.right_m - rl) / cell_m) as usize,
-                ((p.forward_m - fl) / cell_m) as usize,
-            );
-            if i < nx && j < ny {
-                squared[j * nx + i] = 0.0;
-            }
-        }
+        let mut squared: Vec<f64> = hazards
+            .starts
+            .windows(2)
+            .map(|w| if w[1] > w[0] { 0.0 } else { FAR })
+            .collect();
         let mut line = Vec::new();
         let mut out = Vec::new();
         for j in 0..ny {
@@ -256,7 +283,7 @@ impl ClearanceGrid {
             })
             .collect();
         Self {
-            origin: (rl, fl),
+            origin: hazards.origin,
             cell_m,
             nx,
             ny,
@@ -318,44 +345,6 @@ fn squared_distance_1d(f: &[f64], out: &mut Vec<f64>) {
     }
 }
 
-/// A multiply-and-rotate hash for cell keys: the keys are small integers the caller
-/// computed, so a keyed, DoS-resistant hash buys nothing and costs most of the lookup.
-#[derive(Default, Clone, Copy)]
-pub struct CellHash;
-
-impl std::hash::BuildHasher for CellHash {
-    type Hasher = CellHasher;
-    fn build_hasher(&self) -> CellHasher {
-        CellHasher(0)
-    }
-}
-
-pub struct CellHasher(u64);
-
-impl std::hash::Hasher for CellHasher {
-    fn finish(&self) -> u64 {
-        self.0
-    }
-    fn write(&mut self, bytes: &[u8]) {
-        for &b in bytes {
-            self.write_u64(u64::from(b));
-        }
-    }
-    fn write_i64(&mut self, v: i64) {
-        self.write_u64(v as u64);
-    }
-    fn write_u64(&mut self, v: u64) {
-        self.0 = (self.0.rotate_left(26) ^ v).wrapping_mul(0x9E37_79B9_7F4A_7C15);
-    }
-}
-
-fn cell_of(p: GroundPoint, cell_m: f64) -> (i64, i64) {
-    (
-        (p.right_m / cell_m).floor() as i64,
-        (p.forward_m / cell_m).floor() as i64,
-    )
-}
-
 /// A scored ground disk before it is a [`Candidate`].
 struct Disk {
     index: usize,
@@ -384,8 +373,9 @@ pub fn feasible_ground_candidates(
     // Cells of a quarter radius, coarser on a ground too wide for GRID_SIDE of them.
     let extent = (region.1 - region.0).max(region.3 - region.2);
     let cell_m = (radius_m / 4.0).max(extent / GRID_SIDE as f64).max(1e-3);
-    let hazards = Hazards::within(unsafe_mask, camera, cell_m, Some(region));
-    let grid = ClearanceGrid::new(&hazards, region, cell_m);
+    let unsafe_bits = BitMask::from_mask(unsafe_mask);
+    let hazards = Hazards::within(&unsafe_bits, camera, cell_m, region);
+    let grid = ClearanceGrid::new(&hazards);
     let frame_distance = |c: &Candidate| {
         let dx = c.cx - (width as f64 - 1.0) / 2.0;
         let dy = c.cy - (height as f64 - 1.0) / 2.0;
@@ -400,7 +390,7 @@ pub fn feasible_ground_candidates(
             .then(a.index.cmp(&b.index))
     };
     let mut kept: Vec<Candidate> = Vec::new();
-    for disk in ground_lattice(unsafe_mask, camera, radius_m, region) {
+    for disk in ground_lattice(&unsafe_bits, camera, radius_m, region) {
         if disk.area_px == 0 || disk.safe_ratio.is_nan() || disk.safe_ratio < eta {
             continue;
         }
@@ -511,7 +501,7 @@ fn visible_ground(camera: &CameraModel, width: usize, height: usize, radius_m: f
 /// in enumeration order: rows of constant `forward_m` from near to far, `right_m` ascending,
 /// odd rows shifted by one radius.
 fn ground_lattice<'a>(
-    unsafe_mask: &'a Mask,
+    unsafe_bits: &'a BitMask,
     camera: &'a CameraModel,
     radius_m: f64,
     (rl, rh, fl, fh): (f64, f64, f64, f64),
@@ -533,18 +523,18 @@ fn ground_lattice<'a>(
             })
         })
         .enumerate()
-        .filter_map(move |(index, centre)| score_disk(unsafe_mask, camera, centre, radius_m, index))
+        .filter_map(move |(index, centre)| score_disk(unsafe_bits, camera, centre, radius_m, index))
 }
 
 /// The disk's safe ratio when its projection lies wholly inside the frame, else None.
 fn score_disk(
-    unsafe_mask: &Mask,
+    unsafe_bits: &BitMask,
     camera: &CameraModel,
     centre: GroundPoint,
     radius_m: f64,
     index: usize,
 ) -> Option<Disk> {
-    let (width, height) = (unsafe_mask.width(), unsafe_mask.height());
+    let (width, height) = (unsafe_bits.width, unsafe_bits.height);
     let (right, bottom) = (width as f64 - 1.0, height as f64 - 1.0);
     let pixel = camera.project(centre)?;
     // A disk whose centre lies farther outside the frame than its radius could reach is out.
@@ -573,7 +563,6 @@ fn score_disk(
     if r_px < MIN_PROJECTED_RADIUS_PX {
         return None;
     }
-    let data = unsafe_mask.data();
     let r2 = radius_m * radius_m;
     let (mut area, mut unsafe_px) = (0usize, 0usize);
     let (x0, x1) = (
@@ -590,8 +579,7 @@ fn score_disk(
             continue;
         }
         area += hi - lo + 1;
-        let row = &data[y * width + lo..=y * width + hi];
-        unsafe_px += row.iter().map(|&v| u32::from(v != 0)).sum::<u32>() as usize;
+        unsafe_px += unsafe_bits.count_in_row(y, lo, hi);
     }
     let safe_ratio = if area == 0 {
         0.0
@@ -616,7 +604,7 @@ pub fn ground_disk_safe_ratio(
     centre: GroundPoint,
     radius_m: f64,
 ) -> Option<f64> {
-    score_disk(unsafe_mask, camera, centre, radius_m, 0)
+    score_disk(&BitMask::from_mask(unsafe_mask), camera, centre, radius_m, 0)
         .filter(|d| d.area_px > 0)
         .map(|d| d.safe_ratio)
 }
@@ -694,7 +682,7 @@ mod tests {
             let cam = camera(pitch, roll);
             let mask = Mask::empty(640, 360);
             let centre = cam.ground_point(330.0, 200.0).unwrap();
-            let disk = score_disk(&mask, &cam, centre, 0.4, 0).expect("inside the frame");
+            let disk = score_disk(&BitMask::from_mask(&mask), &cam, centre, 0.4, 0).expect("inside the frame");
             let reference = reference_area(&cam, 640, 360, centre, 0.4);
             assert!(
                 (disk.area_px as i64 - reference as i64).abs() <= 2,
@@ -768,8 +756,9 @@ mod tests {
                 expected += usize::from(border);
             }
         }
-        let hazards = Hazards::within(&mask, &cam, 0.3, None);
-        assert_eq!(hazards.cells.values().map(Vec::len).sum::<usize>(), expected);
+        let region = visible_ground(&cam, w, h, 0.3).expect("the ground is in view");
+        let hazards = Hazards::within(&BitMask::from_mask(&mask), &cam, 0.3, region);
+        assert_eq!(hazards.points.len(), expected);
         let lone = cam.ground_point(450.0, 200.0).unwrap();
         assert_eq!(hazards.clearance_within(lone, 0..=i64::MAX), Some(0.0));
     }

@@ -300,16 +300,14 @@ impl Runner {
             decision,
             depth: depth.decision.clone(),
             depth_convention: options.depth_convention,
-            heights: elevation
-                .as_ref()
-                .and_then(|e| e.heights.clone())
-                .map(|h| (h, options.elevation.clone())),
+            heights: elevation.as_ref().and_then(|e| e.heights.clone()),
             gradient_unsafe,
             detector_unsafe: semantic.unsafe_mask,
             refined_unsafe: refined.unsafe_mask,
             initial_unsafe,
             final_unsafe: final_unsafe.clone(),
             candidates_overlay: ranked.candidates_overlay,
+            candidates: zones.feasible.clone(),
             zones: ranked.zones.clone(),
             caption: coverage::caption(plan.method, &coverage),
             pad: pad.clone(),

@@ -5,7 +5,7 @@
 use std::sync::Arc;
 
 use crate::pipeline::camera::CameraModel;
-use crate::pipeline::elevation::{self, GroundFit};
+use crate::pipeline::elevation::{self, Ground, GroundFit};
 use crate::pipeline::options::{DepthConvention, ElevationParams};
 use crate::pipeline::result::WarningCode;
 use crate::pipeline::{Mask, Plane};
@@ -16,9 +16,26 @@ use crate::runner::{RunError, Runner, Stage};
 pub struct Elevation {
     /// Elevation hazards and the pixels at or above the horizon (only those when the fit is weak).
     pub unsafe_mask: Arc<Mask>,
-    /// Height above the ground per pixel, metres; none when the fit is weak.
-    pub heights: Option<Arc<Plane>>,
+    /// What heights above the ground are measured from; none when the fit is weak.
+    pub heights: Option<HeightSource>,
     pub fit: GroundFit,
+}
+
+/// The depth and the ground that give every pixel's height: the `height_map`
+/// picture measures them again when it is drawn, so the run never stores one.
+#[derive(Clone)]
+pub struct HeightSource {
+    pub raw: Arc<Plane>,
+    pub camera: CameraModel,
+    pub ground: Ground,
+    pub params: ElevationParams,
+}
+
+impl HeightSource {
+    /// Height above the ground per pixel, metres.
+    pub fn heights(&self) -> Plane {
+        elevation::height_map(&self.raw, &self.camera, &self.ground)
+    }
 }
 
 /// The elevation step on the decision frame's depth `raw`, read in `convention`.
@@ -33,12 +50,16 @@ pub async fn hazards(
     let work = move || {
         let ground = elevation::fit_ground(&raw, convention, &camera);
         if ground.fitted() {
-            let heights = elevation::height_map(&raw, &camera, &ground);
-            let unsafe_mask = elevation::elevation_hazards(&heights, &params);
+            let unsafe_mask = elevation::elevation_hazards(&raw, &camera, &ground, &params);
             Elevation {
                 unsafe_mask: Arc::new(unsafe_mask),
-                heights: Some(Arc::new(heights)),
-                fit: ground.fit,
+                fit: ground.fit.clone(),
+                heights: Some(HeightSource {
+                    raw,
+                    camera,
+                    ground,
+                    params,
+                }),
             }
         } else {
             Elevation {

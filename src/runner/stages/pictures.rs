@@ -11,10 +11,12 @@ use std::sync::Arc;
 
 use image::RgbImage;
 
-use crate::pipeline::options::{DepthConvention, ElevationParams};
+use crate::pipeline::candidates::Candidate;
+use crate::pipeline::options::DepthConvention;
 use crate::pipeline::parallel::parallel_map;
 use crate::pipeline::ranking::RankedZone;
 use crate::pipeline::{depth, render, Mask, Plane};
+use crate::runner::stages::elevation::HeightSource;
 use crate::runner::Artifact;
 
 /// Everything the render stage turns into PNG files.
@@ -22,14 +24,16 @@ pub struct Pictures {
     pub decision: Arc<RgbImage>,
     pub depth: Option<Arc<Plane>>,
     pub depth_convention: DepthConvention,
-    /// Heights above the ground (with a camera and a trusted ground fit), and what is too high or deep.
-    pub heights: Option<(Arc<Plane>, ElevationParams)>,
+    /// What heights above the ground are measured from (with a camera and a trusted ground fit).
+    pub heights: Option<HeightSource>,
     pub gradient_unsafe: Option<Arc<Mask>>,
     pub detector_unsafe: Option<Arc<Mask>>,
     pub refined_unsafe: Option<Arc<Mask>>,
     pub initial_unsafe: Arc<Mask>,
     pub final_unsafe: Arc<Mask>,
-    pub candidates_overlay: Arc<RgbImage>,
+    /// The overlay agent 2 saw; drawn here from `candidates` when agent 2 did not run.
+    pub candidates_overlay: Option<Arc<RgbImage>>,
+    pub candidates: Vec<Candidate>,
     pub zones: Vec<RankedZone>,
     /// One line naming the method and what it could not see, e.g. "method gradient · not checked: people, vehicles, objects (no detector)".
     pub caption: String,
@@ -41,7 +45,7 @@ pub struct Pictures {
 enum Picture<'a> {
     Mask(&'a Mask),
     Depth(&'a Plane),
-    Heights(&'a Plane, &'a ElevationParams),
+    Heights(&'a HeightSource),
     /// The hazards of a mask other than the final one, for people.
     Hazards(&'a Mask),
     /// The final hazards for people (`overlay`).
@@ -49,6 +53,8 @@ enum Picture<'a> {
     Ranked,
     NoCandidate,
     Drawn(&'a RgbImage),
+    /// Every feasible circle numbered on the final hazards, as agent 2 would see them.
+    Candidates,
 }
 
 impl Pictures {
@@ -69,8 +75,8 @@ impl Pictures {
         if let Some(d) = &self.depth {
             pictures.push(("depth", Picture::Depth(d)));
         }
-        if let Some((heights, params)) = &self.heights {
-            pictures.push(("height_map", Picture::Heights(heights, params)));
+        if let Some(source) = &self.heights {
+            pictures.push(("height_map", Picture::Heights(source)));
         }
         // Without a refinement the first overlay is the final one: drawn and encoded once.
         let initial_is_final = self.initial_unsafe == self.final_unsafe;
@@ -84,7 +90,13 @@ impl Pictures {
             pictures.push(("ranked_overlay", Picture::Ranked));
         }
         pictures.push(("overlay", Picture::Final));
-        pictures.push(("candidates_overlay", Picture::Drawn(&self.candidates_overlay)));
+        pictures.push((
+            "candidates_overlay",
+            match &self.candidates_overlay {
+                Some(seen) => Picture::Drawn(seen),
+                None => Picture::Candidates,
+            },
+        ));
         // The final hazards under `overlay` and the zones' pictures, marked once.
         let wash = render::hazard_wash(&self.decision, &self.final_unsafe);
         let caption = self.caption.as_str();
@@ -93,10 +105,10 @@ impl Pictures {
             png: match picture {
                 Picture::Mask(mask) => render::encode_png(&render::mask_image(mask)),
                 Picture::Depth(d) => render::encode_png(&depth::depth_view(d, self.depth_convention)),
-                Picture::Heights(heights, params) => render::encode_png(&render::height_picture(
+                Picture::Heights(source) => render::encode_png(&render::height_picture(
                     &self.decision,
-                    heights,
-                    params,
+                    &source.heights(),
+                    &source.params,
                     &self.zones,
                     &self.pad,
                     caption,
@@ -109,6 +121,10 @@ impl Pictures {
                 Picture::Ranked => render::encode_png(&render::ranked_overlay(&wash, &self.zones, &self.pad, caption)),
                 Picture::NoCandidate => render::encode_png(&render::no_candidate_overlay(&wash, &self.pad, caption)),
                 Picture::Drawn(rgb) => render::encode_png(*rgb),
+                Picture::Candidates => render::encode_png(&render::candidates_overlay(
+                    &render::safety_overlay(&self.decision, &self.final_unsafe),
+                    &self.candidates,
+                )),
             },
         });
         if initial_is_final {
@@ -157,7 +173,8 @@ mod tests {
             refined_unsafe: Some(mask.clone()),
             initial_unsafe: mask.clone(),
             final_unsafe: mask.clone(),
-            candidates_overlay: Arc::new(RgbImage::new(40, 30)),
+            candidates_overlay: None,
+            candidates: Vec::new(),
             zones: Vec::new(),
             caption: "method gradient".into(),
             pad: unjudged(),
@@ -183,7 +200,8 @@ mod tests {
             refined_unsafe: None,
             initial_unsafe: Arc::new(initial),
             final_unsafe: hazards.clone(),
-            candidates_overlay: Arc::new(RgbImage::new(40, 30)),
+            candidates_overlay: None,
+            candidates: Vec::new(),
             zones: Vec::new(),
             caption: "method gradient".into(),
             pad: unjudged(),
@@ -216,14 +234,23 @@ mod tests {
     }
 
     #[test]
-    fn the_overlays_for_people_keep_safe_ground_and_candidates_are_stored_as_agent_2_saw_them() {
+    fn the_overlays_for_people_keep_safe_ground_and_candidates_are_drawn_as_agent_2_sees_them() {
         let decision = RgbImage::from_pixel(320, 180, image::Rgb([90, 120, 60]));
         let mut hazards = Mask::empty(320, 180);
         hazards.fill_box(200.0, 20.0, 300.0, 120.0);
         let hazards = Arc::new(hazards);
+        let feasible = vec![Candidate {
+            index: 4,
+            cx: 100.0,
+            cy: 90.0,
+            r: 30.0,
+            safe_ratio: 1.0,
+            area_px: 2821,
+            ground: None,
+        }];
         let candidates = Arc::new(render::candidates_overlay(
             &render::safety_overlay(&decision, &hazards),
-            &[],
+            &feasible,
         ));
         let zone = RankedZone {
             rank: 1,
@@ -236,7 +263,7 @@ mod tests {
             source: crate::pipeline::ranking::ZoneSource::Heuristic,
             ground: None,
         };
-        let pictures = |zones: Vec<RankedZone>| Pictures {
+        let pictures = |zones: Vec<RankedZone>, seen: Option<Arc<RgbImage>>| Pictures {
             decision: Arc::new(decision.clone()),
             depth: None,
             depth_convention: Default::default(),
@@ -246,7 +273,8 @@ mod tests {
             refined_unsafe: None,
             initial_unsafe: hazards.clone(),
             final_unsafe: hazards.clone(),
-            candidates_overlay: candidates.clone(),
+            candidates_overlay: seen,
+            candidates: feasible.clone(),
             zones,
             caption: "method gradient".into(),
             pad: unjudged(),
@@ -256,7 +284,7 @@ mod tests {
             image::load_from_memory(&a.png).unwrap().into_rgb8()
         };
         for (zones, zone_picture) in [(vec![], "no_candidate_overlay"), (vec![zone], "ranked_overlay")] {
-            let artifacts = pictures(zones).render();
+            let artifacts = pictures(zones.clone(), Some(candidates.clone())).render();
             for name in ["overlay", zone_picture] {
                 let picture = decode(&artifacts, name);
                 // Safe ground below the hazard and above the caption, as the camera saw it.
@@ -267,6 +295,9 @@ mod tests {
                 assert_ne!(picture, render::safety_overlay(&decision, &hazards), "{name}");
             }
             assert_eq!(decode(&artifacts, "candidates_overlay"), *candidates);
+            // Without agent 2 the same picture is drawn here from the candidates.
+            let drawn = pictures(zones, None).render();
+            assert_eq!(decode(&drawn, "candidates_overlay"), *candidates);
         }
     }
 }

@@ -1,12 +1,12 @@
 //! Step 7: the zones, ranked by agent 2 by the user's preference when the
-//! plan says so, else in the heuristic order; the overlays agent 2 sees are
-//! drawn here, timed with the stage that needs them.
+//! plan says so, else in the heuristic order; the overlay agent 2 sees is
+//! drawn here only when agent 2 runs, timed with the stage that needs it.
 
 use std::sync::Arc;
 
 use image::RgbImage;
 
-use crate::backends::{CandidateForRanking, RankingRequest};
+use crate::backends::{CandidateForRanking, RankingRequest, Vlm};
 use crate::pipeline::candidates::Candidate;
 use crate::pipeline::decode::Batch;
 use crate::pipeline::options::RunOptions;
@@ -16,11 +16,12 @@ use crate::pipeline::{render, Mask};
 use crate::runner::state::RunState;
 use crate::runner::{RunError, Runner, Stage};
 
-/// The ranked zones and the overlay drawn for them.
+/// The ranked zones and the overlay drawn for agent 2.
 pub struct Ranked {
     pub zones: Vec<RankedZone>,
-    /// The final green/red overlay with every feasible circle numbered, as agent 2 sees it.
-    pub candidates_overlay: Arc<RgbImage>,
+    /// The final green/red overlay with every feasible circle numbered, as agent 2 saw it
+    /// (none when agent 2 did not run: the render stage draws it then).
+    pub candidates_overlay: Option<Arc<RgbImage>>,
 }
 
 /// Ranks `feasible` (agent 2 when `by_agent`, else the heuristic order).
@@ -33,21 +34,39 @@ pub async fn rank(
     options: &RunOptions,
     run: &mut RunState<'_>,
 ) -> Result<Ranked, RunError> {
+    let (width, height) = (batch.width(), batch.height());
+    let vlm = match &runner.backends.vlm {
+        Some(vlm) if by_agent && !feasible.is_empty() => vlm,
+        _ => {
+            let zones = run
+                .timed(Stage::Rank, async {
+                    ranking::heuristic_zones(feasible, options.top_n, width, height)
+                })
+                .await;
+            return Ok(Ranked {
+                zones,
+                candidates_overlay: None,
+            });
+        }
+    };
     let draw = {
         let (decision, final_unsafe, feasible) =
             (batch.decision_frame().clone(), final_unsafe.clone(), feasible.to_vec());
         move || {
-            let final_overlay = render::safety_overlay(&decision, &final_unsafe);
-            Arc::new(render::candidates_overlay(&final_overlay, &feasible))
+            Arc::new(render::candidates_overlay(
+                &render::safety_overlay(&decision, &final_unsafe),
+                &feasible,
+            ))
         }
     };
     let (ranked, warning) = run
         .timed(Stage::Rank, async {
             let candidates_overlay = runner.cpu(draw).await?;
-            let (zones, warning) = order(runner, batch, feasible, &candidates_overlay, by_agent, options).await;
+            let (zones, warning) =
+                by_agent_or_heuristic(vlm.as_ref(), batch, feasible, &candidates_overlay, options).await;
             let ranked = Ranked {
                 zones,
-                candidates_overlay,
+                candidates_overlay: Some(candidates_overlay),
             };
             Ok::<_, RunError>((ranked, warning))
         })
@@ -58,22 +77,17 @@ pub async fn rank(
     Ok(ranked)
 }
 
-/// Agent 2's order when it may rank and answers; the heuristic order fills in with a
-/// warning when it fails or gives fewer valid zones than asked.
-async fn order(
-    runner: &Runner,
+/// Agent 2's order when it answers; the heuristic order fills in with a warning
+/// when it fails or gives fewer valid zones than asked.
+async fn by_agent_or_heuristic(
+    vlm: &dyn Vlm,
     batch: &Arc<Batch>,
     feasible: &[Candidate],
     candidates_overlay: &Arc<RgbImage>,
-    by_agent: bool,
     options: &RunOptions,
 ) -> (Vec<RankedZone>, Option<String>) {
     let (width, height) = (batch.width(), batch.height());
     let heuristic = || ranking::heuristic_zones(feasible, options.top_n, width, height);
-    let vlm = match &runner.backends.vlm {
-        Some(vlm) if by_agent && !feasible.is_empty() => vlm,
-        _ => return (heuristic(), None),
-    };
     let request = RankingRequest {
         frames: batch.frames.clone(),
         candidates_overlay: candidates_overlay.clone(),
