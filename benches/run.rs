@@ -49,7 +49,8 @@ fn whole_run(c: &mut Criterion) {
         group.bench_with_input(BenchmarkId::from_parameter(format!("{w}x{h}")), &input, |b, input| {
             b.iter(|| {
                 rt.block_on(async {
-                    let decoded = decode(input, DecodeLimits::default()).unwrap();
+                    let reads = runner.reads(&options, input.frames.len());
+                    let decoded = decode(input, DecodeLimits::default(), &reads).unwrap();
                     runner
                         .execute(decoded.batch, decoded.decode_ms, &options, &NoEvents)
                         .await

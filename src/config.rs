@@ -8,6 +8,7 @@ use std::time::Duration;
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
 use crate::pipeline::options::DepthConvention;
+use crate::runner::ARTIFACT_NAMES;
 use crate::secret::Secret;
 
 /// seesay: where a delivery drone can safely drop its parcel (See&Say method).
@@ -196,6 +197,10 @@ pub struct ServeArgs {
     /// Comma-separated origins allowed by CORS; none: CORS closed.
     #[arg(long, env = "SEESAY_CORS_ORIGINS")]
     pub cors_origins: Option<String>,
+    /// Comma-separated pictures drawn at every run's end (e.g. `overlay,ranked_overlay`,
+    /// or `all`); the others are drawn when first fetched. The masks always are.
+    #[arg(long, env = "SEESAY_EAGER_ARTIFACTS", value_parser = parse_artifact_names, default_value = "")]
+    pub eager_artifacts: EagerArtifacts,
     #[command(flatten)]
     pub backends: BackendArgs,
 }
@@ -271,6 +276,16 @@ pub struct SynthArgs {
     /// How the depth maps are written: larger-is-nearer, larger-is-farther or millimetres.
     #[arg(long, env = "SEESAY_DEPTH_CONVENTION", default_value = "larger-is-nearer", value_parser = parse_depth_convention)]
     pub depth_convention: DepthConvention,
+    /// How the frames are written: png (lossless) or jpeg (quality 90, as drone cameras send them).
+    #[arg(long, env = "SEESAY_FRAME_FORMAT", value_enum, default_value_t = FrameFormat::Png)]
+    pub frame_format: FrameFormat,
+}
+
+/// The file format of the frames `seesay synth` writes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum FrameFormat {
+    Png,
+    Jpeg,
 }
 
 fn parse_depth_convention(text: &str) -> Result<DepthConvention, String> {
@@ -292,6 +307,33 @@ pub struct DemoArgs {
 }
 
 /// Parses `1048576`, `512KiB`, `64MiB`, `1GiB` (also KB/MB/GB as powers of 1024).
+/// `--eager-artifacts`: which pictures a run draws at its end.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum EagerArtifacts {
+    All,
+    Only(Vec<&'static str>),
+}
+
+/// Parses `--eager-artifacts`: `all`, or artifact names separated by commas (may be empty).
+pub fn parse_artifact_names(text: &str) -> Result<EagerArtifacts, String> {
+    if text.trim() == "all" {
+        return Ok(EagerArtifacts::All);
+    }
+    let names = text
+        .split(',')
+        .map(str::trim)
+        .filter(|name| !name.is_empty())
+        .map(|name| {
+            ARTIFACT_NAMES
+                .iter()
+                .find(|known| **known == name)
+                .copied()
+                .ok_or_else(|| format!("{name:?} is not a picture; the names are {}", ARTIFACT_NAMES.join(", ")))
+        })
+        .collect::<Result<_, _>>()?;
+    Ok(EagerArtifacts::Only(names))
+}
+
 pub fn parse_size(text: &str) -> Result<usize, String> {
     let t = text.trim();
     let split = t.find(|c: char| !c.is_ascii_digit()).unwrap_or(t.len());

@@ -3,15 +3,21 @@
 
 use std::path::Path;
 
+use seesay::config::FrameFormat;
 use seesay::eval::dataset::load;
 use seesay::eval::synth::{generate_batch, write_batch};
 use seesay::pipeline::options::DepthConvention;
 
 fn make_set(root: &Path, batches: usize) {
+    make_set_of(root, batches, FrameFormat::Png);
+}
+
+fn make_set_of(root: &Path, batches: usize, format: FrameFormat) {
     for i in 0..batches {
         write_batch(
             &generate_batch(9, i, 64, 48, 2, DepthConvention::LargerIsNearer),
             &root.join(format!("b{i}")),
+            format,
         )
         .unwrap();
     }
@@ -19,6 +25,25 @@ fn make_set(root: &Path, batches: usize) {
 
 fn error_of(root: &Path) -> String {
     load(root, 2).expect_err("the dataset should be refused").to_string()
+}
+
+#[test]
+fn jpeg_frames_load_as_drone_cameras_send_them() {
+    let tmp = tempfile::tempdir().unwrap();
+    make_set_of(tmp.path(), 1, FrameFormat::Jpeg);
+    let d = load(tmp.path(), 2).unwrap();
+    let frames = &d.batches[0].frames;
+    assert!(
+        frames.iter().all(|f| f.extension().is_some_and(|e| e == "jpg")),
+        "{frames:?}"
+    );
+    assert_eq!(frames.len(), 2);
+    std::fs::copy(&frames[0], tmp.path().join("b0/frame_0.png")).unwrap();
+    assert!(
+        error_of(tmp.path()).contains("is frame 0 again"),
+        "{}",
+        error_of(tmp.path())
+    );
 }
 
 #[test]

@@ -23,7 +23,7 @@ use seesay::backends::retry::RetryPolicy;
 use seesay::backends::roboflow::{RoboflowConfig, RoboflowDetector, RoboflowModel};
 use seesay::backends::{rle, BackendError, Backends, DepthEstimator};
 use seesay::config::TokenLimitField;
-use seesay::pipeline::decode::{decode_batch, Batch, DecodeLimits, EncodedBatch};
+use seesay::pipeline::decode::{decode_batch, Batch, DecodeLimits, EncodedBatch, Reads};
 use seesay::pipeline::options::{Method, RunOptions, VISDRONE_PROMPTS};
 use seesay::pipeline::ranking::ZoneSource;
 use seesay::pipeline::result::{PadSource, WarningCode};
@@ -75,18 +75,23 @@ fn depth_png() -> Bytes {
 
 /// The five frames through the real decoder, with 16-bit depth maps or without.
 fn batch(with_depth: bool) -> Arc<Batch> {
+    let encoded = encoded(with_depth);
+    Arc::new(decode_batch(&encoded, DecodeLimits::default(), &Reads::everything(5)).unwrap())
+}
+
+/// The five frames as PNG, with 16-bit depth maps or without.
+fn encoded(with_depth: bool) -> EncodedBatch {
     let frames = (0..5).map(|i| png(&image::DynamicImage::ImageRgb8(frame(i)))).collect();
     let depth = if with_depth {
         (0..5).map(|_| depth_png()).collect()
     } else {
         Vec::new()
     };
-    let encoded = EncodedBatch {
+    EncodedBatch {
         frames,
         depth,
         hazard_mask: None,
-    };
-    Arc::new(decode_batch(&encoded, DecodeLimits::default()).unwrap())
+    }
 }
 
 fn box_mask(b: [f64; 4]) -> Mask {
@@ -481,12 +486,13 @@ async fn a_single_frame_batch_sends_three_images_and_may_leave_the_pad_unknown()
         detector: Some(dinox_detector(&detector, GENEROUS)),
         vlm: Some(vlm_client(&vlm, GENEROUS)),
     });
-    let full = batch(true);
-    let single = Arc::new(Batch {
+    let full = encoded(true);
+    let last = EncodedBatch {
         frames: vec![full.frames[4].clone()],
-        depth: full.depth.as_ref().map(|d| vec![d[4].clone()]),
+        depth: vec![full.depth[4].clone()],
         hazard_mask: None,
-    });
+    };
+    let single = Arc::new(decode_batch(&last, DecodeLimits::default(), &Reads::everything(1)).unwrap());
     let out = run(&r, single, &options(Method::Seesay)).await;
     let pad = &out.result.pad;
     assert_eq!(

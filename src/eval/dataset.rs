@@ -88,9 +88,9 @@ fn batch_error(batch: &str, file: &str, problem: impl Into<String>) -> DatasetEr
     }
 }
 
-/// `frame_12.png` -> 12 for prefix `frame_`.
-fn numbered(name: &str, prefix: &str) -> Option<usize> {
-    let digits = name.strip_prefix(prefix)?.strip_suffix(".png")?;
+/// `frame_12.png` -> 12 for prefix `frame_` and extension `.png`.
+fn numbered(name: &str, prefix: &str, extension: &str) -> Option<usize> {
+    let digits = name.strip_prefix(prefix)?.strip_suffix(extension)?;
     if digits.is_empty() || !digits.bytes().all(|b| b.is_ascii_digit()) || (digits.len() > 1 && digits.starts_with('0'))
     {
         return None;
@@ -149,13 +149,21 @@ impl BatchFiles {
 pub fn check_batch(name: &str, dir: &Path) -> Result<BatchFiles, DatasetError> {
     let entries = std::fs::read_dir(dir).map_err(|e| batch_error(name, ".", format!("cannot be listed: {e}")))?;
     let mut frame_ids = Vec::new();
+    let mut frame_files = std::collections::BTreeMap::new();
     let mut depth_ids = Vec::new();
     for entry in entries {
         let entry = entry.map_err(|e| batch_error(name, ".", format!("cannot be listed: {e}")))?;
         let file = entry.file_name().to_string_lossy().into_owned();
-        if let Some(i) = numbered(&file, "frame_") {
+        // Frames in PNG or JPEG (as drone cameras send them).
+        let frame = [".png", ".jpg", ".jpeg"]
+            .iter()
+            .find_map(|ext| numbered(&file, "frame_", ext));
+        if let Some(i) = frame {
+            if let Some(other) = frame_files.insert(i, file.clone()) {
+                return Err(batch_error(name, &file, format!("is frame {i} again ({other} is too)")));
+            }
             frame_ids.push(i);
-        } else if let Some(i) = numbered(&file, "depth_") {
+        } else if let Some(i) = numbered(&file, "depth_", ".png") {
             depth_ids.push(i);
         }
     }
@@ -216,7 +224,7 @@ pub fn check_batch(name: &str, dir: &Path) -> Result<BatchFiles, DatasetError> {
     };
     let mut frames = Vec::new();
     for i in 0..frame_ids.len() {
-        let file = format!("frame_{i}.png");
+        let file = frame_files[&i].clone();
         check_size(&file, &open_image(name, dir, &file)?)?;
         frames.push(dir.join(file));
     }
@@ -340,12 +348,13 @@ mod tests {
 
     #[test]
     fn numbered_files_parse_without_leading_zeros() {
-        assert_eq!(numbered("frame_0.png", "frame_"), Some(0));
-        assert_eq!(numbered("frame_12.png", "frame_"), Some(12));
-        assert_eq!(numbered("frame_01.png", "frame_"), None);
-        assert_eq!(numbered("frame_.png", "frame_"), None);
-        assert_eq!(numbered("frame_1.jpg", "frame_"), None);
-        assert_eq!(numbered("depth_3.png", "frame_"), None);
+        assert_eq!(numbered("frame_0.png", "frame_", ".png"), Some(0));
+        assert_eq!(numbered("frame_12.png", "frame_", ".png"), Some(12));
+        assert_eq!(numbered("frame_01.png", "frame_", ".png"), None);
+        assert_eq!(numbered("frame_.png", "frame_", ".png"), None);
+        assert_eq!(numbered("frame_1.jpg", "frame_", ".png"), None);
+        assert_eq!(numbered("frame_1.jpg", "frame_", ".jpg"), Some(1));
+        assert_eq!(numbered("depth_3.png", "frame_", ".png"), None);
     }
 
     #[test]

@@ -8,6 +8,7 @@ use anyhow::Context;
 use super::dataset;
 use super::synth;
 use crate::config::DemoArgs;
+use crate::config::FrameFormat;
 use crate::pipeline::decode::DecodeLimits;
 use crate::pipeline::options::DepthConvention;
 use crate::pipeline::options::RunOptions;
@@ -40,12 +41,11 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         5,
         DepthConvention::LargerIsNearer,
     );
-    synth::write_batch(&generated, &batch_dir)?;
+    synth::write_batch(&generated, &batch_dir, FrameFormat::Png)?;
     println!("scene (seed {seed}): {}", generated.scene.description);
     println!("batch written to {}", batch_dir.display());
 
     let files = dataset::check_batch("batch", &batch_dir)?;
-    let decoded = decode(&files.encoded()?, DecodeLimits::default()).context("the demo batch cannot be decoded")?;
     let backends = crate::backends::build(&args.backends).context("cannot set up the backends")?;
     let runner = Runner::new(backends, CpuPool::per_core(), args.backends.pad_prompt.clone());
     let options = RunOptions {
@@ -53,6 +53,9 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         camera: files.scene.camera.clone(),
         ..RunOptions::default()
     };
+    let reads = runner.reads(&options, files.frames.len());
+    let decoded =
+        decode(&files.encoded()?, DecodeLimits::default(), &reads).context("the demo batch cannot be decoded")?;
     let output = runner
         .execute(decoded.batch, decoded.decode_ms, &options, &NoEvents)
         .await

@@ -105,22 +105,23 @@ async fn evaluate_batch(
     method: Method,
 ) -> anyhow::Result<FrameEval> {
     let batch_name = files.name.clone();
+    let mut options = plan.options.clone();
+    options.method = Some(method);
+    options.pad_bbox = files.scene.pad_bbox.or(options.pad_bbox);
+    options.camera = files.scene.camera.clone().or(options.camera);
+    options.depth_convention = files.scene.depth_convention.unwrap_or(options.depth_convention);
+    let reads = runner.reads(&options, files.frames.len());
     let loaded = {
         let files = files.clone();
         blocking(move || -> anyhow::Result<_> {
             let encoded = files.encoded()?;
-            let decoded = decode(&encoded, DecodeLimits::default())
+            let decoded = decode(&encoded, DecodeLimits::default(), &reads)
                 .with_context(|| format!("batch {}: cannot be decoded", files.name))?;
             Ok((decoded, files.ground_truth()?))
         })
         .await??
     };
     let (Decoded { batch, decode_ms }, truth) = loaded;
-    let mut options = plan.options.clone();
-    options.method = Some(method);
-    options.pad_bbox = files.scene.pad_bbox.or(options.pad_bbox);
-    options.camera = files.scene.camera.clone().or(options.camera);
-    options.depth_convention = files.scene.depth_convention.unwrap_or(options.depth_convention);
     let camera = options.camera.as_ref().map(|c| c.model(files.width, files.height));
     options
         .validate_for_frame(files.width, files.height)

@@ -31,6 +31,7 @@ pub fn synth_command(args: SynthArgs) -> anyhow::Result<()> {
         args.size,
         args.frames,
         args.depth_convention,
+        args.frame_format,
     )?;
     println!(
         "wrote {} of {} at {}x{} to {}",

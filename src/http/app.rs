@@ -14,7 +14,7 @@ use tokio::sync::watch;
 use tokio::task::JoinHandle;
 
 use super::{auth, listen, prometheus, retention, router, AppState, Shared};
-use crate::config::ServeArgs;
+use crate::config::{EagerArtifacts, ServeArgs};
 use crate::pipeline::decode::DecodeLimits;
 use crate::runner::coverage::ConfiguredCoverage;
 use crate::runner::pool::{Job, Pool, PoolConfig};
@@ -45,7 +45,11 @@ impl App {
             None => CpuPool::per_core(),
         };
         let workers = cpu.workers();
-        let runner = Arc::new(Runner::new(backends, cpu, args.backends.pad_prompt.clone()));
+        let runner = Runner::new(backends, cpu, args.backends.pad_prompt.clone());
+        let runner = Arc::new(match &args.eager_artifacts {
+            EagerArtifacts::All => runner,
+            EagerArtifacts::Only(names) => runner.with_eager_pictures(names.clone()),
+        });
         let limits = DecodeLimits {
             max_pixels: args.max_frame_pixels,
         };

@@ -23,7 +23,8 @@ use crate::pipeline::options::RunOptions;
 use crate::runner::admission::Permit;
 use crate::runner::pool::Job;
 use crate::runner::stages::decode::{decode, Decoded};
-use crate::store::{artifact_name, FrameInfo, NewRun, RunFilter, ARTIFACT_NAMES};
+use crate::runner::stages::pictures::StoredImages;
+use crate::store::{artifact_name, FrameInfo, Ingredients, NewRun, RunFilter, ARTIFACT_NAMES};
 
 /// The longest `?wait=`, in seconds.
 pub const MAX_WAIT_S: u64 = 120;
@@ -240,9 +241,10 @@ async fn store_decoded(
     };
     // Decoding is CPU work: off the async threads.
     let (encoded, limits) = (batch.clone(), state.limits);
+    let reads = state.runner.reads(options, batch.frames.len());
     let decoding = async {
         let _turn = state.decoding.acquire().await;
-        tokio::task::spawn_blocking(move || decode(&encoded, limits)).await
+        tokio::task::spawn_blocking(move || decode(&encoded, limits, &reads)).await
     };
     let ((stored, write_ms), decoded) = tokio::join!(writing, decoding);
     // The client's mistakes first: a bad batch is a 400 even on a full disk.
@@ -531,7 +533,9 @@ pub async fn delete_run(
             detector_mask_refined, overlay_initial, overlay, candidates_overlay, ranked_overlay or no_candidate_overlay"),
     ),
     responses(
-        (status = 200, description = "The picture", content_type = "image/png"),
+        (status = 200, description = "The picture (drawn when first fetched, then kept); `ETag` and \
+            `Cache-Control: immutable`", content_type = "image/png"),
+        (status = 304, description = "The picture has not changed (`If-None-Match` names its `ETag`)"),
         (status = 401, description = "Missing or wrong key", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such run, name, or picture of this run", body = Problem,
             content_type = "application/problem+json"),
@@ -541,6 +545,7 @@ pub async fn delete_run(
 pub async fn get_artifact(
     State(state): State<AppState>,
     path: Result<Path<(String, String)>, PathRejection>,
+    request_headers: HeaderMap,
 ) -> Result<Response, ApiError> {
     let (id, name) = path?.0;
     let id = run_id(&id)?;
@@ -550,24 +555,97 @@ pub async fn get_artifact(
             ARTIFACT_NAMES.join(", ")
         ))
     })?;
+    // A run's picture never changes once it exists: its tag is the run and the name.
+    let etag = format!("\"{}-{name}\"", id.simple());
     if let Some(png) = state.store.artifact(id, name).await? {
-        let headers = [
-            (header::CONTENT_TYPE, "image/png"),
-            // A stored picture never changes; a deleted run's URL answers 404.
-            (header::CACHE_CONTROL, "private, max-age=3600"),
-        ];
-        return Ok((headers, png).into_response());
+        return Ok(picture(png, &etag, &request_headers));
     }
     let run = state.store.get_run(id).await?.ok_or_else(|| no_run(id))?;
     let made: Vec<String> = run
         .result
         .map(|r| r.artifacts.into_iter().map(|a| a.name).collect())
         .unwrap_or_default();
+    if run.status == RunStatus::Succeeded && made.iter().any(|m| m == name) {
+        if let Some(png) = draw_picture(&state, id, run.frames.count as usize, name).await? {
+            return Ok(picture(png, &etag, &request_headers));
+        }
+    }
     Err(ApiError::NotFound(if run.status == RunStatus::Succeeded {
         format!("run {id} has no {name}; it has {}", made.join(", "))
     } else {
         format!("run {id} is {}; pictures exist once it succeeded", run.status.as_str())
     }))
+}
+
+/// Draws picture `name` of the finished run `id` from what it stored, and keeps it;
+/// None when the run stored nothing to draw it from.
+async fn draw_picture(
+    state: &AppState,
+    id: Uuid,
+    frame_count: usize,
+    name: &'static str,
+) -> Result<Option<Bytes>, ApiError> {
+    let Some(ingredients) = state.store.picture_ingredients(id, frame_count).await? else {
+        return Ok(None);
+    };
+    let limits = state.limits;
+    let drawn = state
+        .runner
+        .cpu
+        .run(move || {
+            let Ingredients {
+                recipe,
+                frame,
+                depth,
+                masks,
+            } = ingredients;
+            let images = StoredImages {
+                decision_frame: &frame,
+                decision_depth: depth.as_deref(),
+                masks: &masks,
+            };
+            recipe.load(images, limits, name).map(|pictures| pictures.draw(name))
+        })
+        .await
+        .map_err(|e| ApiError::Internal(format!("drawing {name} of run {id} stopped: {e}")))?
+        .map_err(|e| ApiError::Internal(format!("the stored pictures of run {id} cannot be read: {e}")))?;
+    let Some(png) = drawn.map(Bytes::from) else {
+        return Ok(None);
+    };
+    // Kept for the next fetch, after this answer (the write is synced); a failure to
+    // keep it costs only a redraw then.
+    let (store, kept) = (state.store.clone(), png.clone());
+    tokio::spawn(async move {
+        if let Err(error) = store.put_artifact(id, name, kept).await {
+            tracing::warn!(run_id = %id, name, %error, "could not keep a drawn picture");
+        }
+    });
+    Ok(Some(png))
+}
+
+/// A picture's answer: 304 when the client holds this `etag`, else the PNG, both
+/// cacheable for good (a deleted run's URL answers 404).
+fn picture(png: Bytes, etag: &str, request_headers: &HeaderMap) -> Response {
+    let held = request_headers
+        .get_all(header::IF_NONE_MATCH)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .flat_map(|v| v.split(','))
+        .any(|tag| {
+            let tag = tag.trim();
+            tag == "*" || tag.trim_start_matches("W/") == etag
+        });
+    let headers = [
+        (header::ETAG, etag.to_string()),
+        (
+            header::CACHE_CONTROL,
+            "private, max-age=31536000, immutable".to_string(),
+        ),
+    ];
+    if held {
+        return (StatusCode::NOT_MODIFIED, headers).into_response();
+    }
+    (headers, [(header::CONTENT_TYPE, "image/png")], png).into_response()
 }
 
 /// `64 MiB`, `1.5 MiB`, `900 bytes`.

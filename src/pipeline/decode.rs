@@ -36,27 +36,65 @@ pub struct EncodedBatch {
     pub hazard_mask: Option<Bytes>,
 }
 
+/// Which images of a batch a run reads. The others are checked from their
+/// headers (format, size) and never decoded: a method that looks at the
+/// decision frame alone does not pay for the frames around it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Reads {
+    /// Every frame (a VLM sees them all), else the decision frame only.
+    pub every_frame: bool,
+    /// The positions (from 0) of the frames whose depth map is read.
+    pub depth_of: Vec<usize>,
+}
+
+impl Reads {
+    /// Every image of a batch of `count` frames.
+    pub fn everything(count: usize) -> Self {
+        Self {
+            every_frame: true,
+            depth_of: (0..count).collect(),
+        }
+    }
+}
+
 /// A decoded, checked batch: all images share one size.
 #[derive(Debug, Clone)]
 pub struct Batch {
-    /// RGB frames, oldest first; the last is the decision frame. Shared: stages and
-    /// upstream requests take a frame without copying it.
-    pub frames: Vec<Arc<RgbImage>>,
-    /// Raw (not normalised) depth per frame, when the client gave it.
-    pub depth: Option<Vec<Plane>>,
+    width: usize,
+    height: usize,
+    /// RGB frames, oldest first, where the run reads them (the last, the decision
+    /// frame, always). Shared: stages and upstream requests take a frame without copying it.
+    pub frames: Vec<Option<Arc<RgbImage>>>,
+    /// Raw (not normalised) depth per frame when the client gave it, where the run reads it.
+    pub depth: Option<Vec<Option<Plane>>>,
     /// Semantic hazards of the decision frame given by the client (1 = unsafe).
     pub hazard_mask: Option<Mask>,
 }
 
 impl Batch {
     pub fn width(&self) -> usize {
-        self.frames[0].width() as usize
+        self.width
     }
     pub fn height(&self) -> usize {
-        self.frames[0].height() as usize
+        self.height
+    }
+    /// How many frames were posted.
+    pub fn frame_count(&self) -> usize {
+        self.frames.len()
     }
     pub fn decision_frame(&self) -> &Arc<RgbImage> {
-        self.frames.last().expect("a batch has at least one frame")
+        self.frames
+            .last()
+            .and_then(Option::as_ref)
+            .expect("a batch's decision frame is always decoded")
+    }
+    /// The decoded frames, oldest first: all of them when the run reads every frame.
+    pub fn decoded_frames(&self) -> Vec<Arc<RgbImage>> {
+        self.frames.iter().flatten().cloned().collect()
+    }
+    /// The client's depth map of frame `position`, when it was posted and read.
+    pub fn depth_of(&self, position: usize) -> Option<&Plane> {
+        self.depth.as_ref()?.get(position)?.as_ref()
     }
 }
 
@@ -130,6 +168,27 @@ pub fn decode_frame(bytes: &[u8], what: &str, limits: DecodeLimits) -> Result<Rg
 /// depth visualisation into wrong depth, so it is not done. Gray PNGs of 1,
 /// 2 or 4 bits are read as their 8-bit expansion.
 pub fn decode_depth(bytes: &[u8], what: &str, limits: DecodeLimits) -> Result<Plane, PipelineError> {
+    let decoder = depth_decoder(bytes, what, limits)?;
+    let (width, height) = decoder.dimensions();
+    let data: Vec<f32> = match DynamicImage::from_decoder(decoder).map_err(|e| undecodable(what, e))? {
+        DynamicImage::ImageLuma8(img) => img.into_raw().into_iter().map(f32::from).collect(),
+        DynamicImage::ImageLuma16(img) => img.into_raw().into_iter().map(f32::from).collect(),
+        other => {
+            return Err(PipelineError::NotGrayscale {
+                what: what.to_string(),
+                found: format!("a PNG decoded as {:?}", other.color()),
+            })
+        }
+    };
+    Ok(Plane::from_vec(width as usize, height as usize, data))
+}
+
+/// A depth map's decoder, its header checked: a grayscale PNG within the limits.
+fn depth_decoder<'a>(
+    bytes: &'a [u8],
+    what: &str,
+    limits: DecodeLimits,
+) -> Result<impl ImageDecoder + 'a, PipelineError> {
     let (format, decoder) = checked_decoder(bytes, what, limits)?;
     let not_gray = |found: String| PipelineError::NotGrayscale {
         what: what.to_string(),
@@ -150,13 +209,7 @@ pub fn decode_depth(bytes: &[u8], what: &str, limits: DecodeLimits) -> Result<Pl
     if !gray {
         return Err(not_gray(format!("a PNG of colour type {original:?}")));
     }
-    let (width, height) = decoder.dimensions();
-    let data: Vec<f32> = match DynamicImage::from_decoder(decoder).map_err(|e| undecodable(what, e))? {
-        DynamicImage::ImageLuma8(img) => img.into_raw().into_iter().map(f32::from).collect(),
-        DynamicImage::ImageLuma16(img) => img.into_raw().into_iter().map(f32::from).collect(),
-        other => return Err(not_gray(format!("a PNG decoded as {:?}", other.color()))),
-    };
-    Ok(Plane::from_vec(width as usize, height as usize, data))
+    Ok(decoder)
 }
 
 /// Decodes a binary mask PNG: a pixel is set when its gray value is `>= 128`.
@@ -200,95 +253,87 @@ pub fn check_counts(input: &EncodedBatch) -> Result<(), PipelineError> {
 }
 
 /// Decodes and checks a whole batch: 1 to 16 frames of one size, depth maps
-/// (none or one per frame) and the hazard mask of that same size.
+/// (none or one per frame) and the hazard mask of that same size. Only the
+/// images in `reads` are decoded; the others are checked from their headers.
 ///
 /// Images are named from 1 in errors: "frame 3" is the third frame,
 /// "depth 2" the depth map of the second.
-pub fn decode_batch(input: &EncodedBatch, limits: DecodeLimits) -> Result<Batch, PipelineError> {
+pub fn decode_batch(input: &EncodedBatch, limits: DecodeLimits, reads: &Reads) -> Result<Batch, PipelineError> {
     check_counts(input)?;
     let count = input.frames.len();
     // Every image decodes on its own core; the checks below then run in
     // batch order, so the first problem reported is the same as in a
     // one-by-one decode.
     let mut jobs: Vec<(ImageKind, String, &[u8])> = Vec::with_capacity(2 * count + 1);
-    jobs.extend(
-        input
-            .frames
-            .iter()
-            .enumerate()
-            .map(|(i, b)| (ImageKind::Frame, format!("frame {}", i + 1), &b[..])),
-    );
-    jobs.extend(
-        input
-            .depth
-            .iter()
-            .enumerate()
-            .map(|(i, b)| (ImageKind::Depth, format!("depth {}", i + 1), &b[..])),
-    );
+    jobs.extend(input.frames.iter().enumerate().map(|(i, b)| {
+        let read = reads.every_frame || i + 1 == count;
+        (ImageKind::Frame { read }, format!("frame {}", i + 1), &b[..])
+    }));
+    jobs.extend(input.depth.iter().enumerate().map(|(i, b)| {
+        let read = reads.depth_of.contains(&i);
+        (ImageKind::Depth { read }, format!("depth {}", i + 1), &b[..])
+    }));
     if let Some(bytes) = &input.hazard_mask {
         jobs.push((ImageKind::Mask, "hazard mask".to_string(), &bytes[..]));
     }
     let decoded = parallel_map(&jobs, |(kind, what, bytes)| match kind {
-        ImageKind::Frame => decode_frame(bytes, what, limits).map(Decoded::Frame),
-        ImageKind::Depth => decode_depth(bytes, what, limits).map(Decoded::Depth),
+        ImageKind::Frame { read: true } => decode_frame(bytes, what, limits).map(Decoded::Frame),
+        ImageKind::Frame { read: false } => {
+            checked_decoder(bytes, what, limits).map(|(_, d)| Decoded::Header(d.dimensions()))
+        }
+        ImageKind::Depth { read: true } => decode_depth(bytes, what, limits).map(Decoded::Depth),
+        ImageKind::Depth { read: false } => depth_decoder(bytes, what, limits).map(|d| Decoded::Header(d.dimensions())),
         ImageKind::Mask => decode_mask(bytes, what, limits).map(Decoded::Mask),
     });
 
-    let mut frames: Vec<RgbImage> = Vec::with_capacity(count);
-    let mut maps = Vec::with_capacity(input.depth.len());
+    let mut size: Option<(usize, usize)> = None;
+    let mut frames: Vec<Option<Arc<RgbImage>>> = Vec::with_capacity(count);
+    let mut maps: Vec<Option<Plane>> = Vec::with_capacity(input.depth.len());
     let mut hazard_mask = None;
-    for ((_, what, _), image) in jobs.into_iter().zip(decoded) {
-        match image? {
-            Decoded::Frame(frame) => {
-                if let Some(first) = frames.first() {
-                    if frame.dimensions() != first.dimensions() {
-                        return Err(size_mismatch(
-                            what,
-                            (frame.width() as usize, frame.height() as usize),
-                            "frame 1".to_string(),
-                            (first.width() as usize, first.height() as usize),
-                        ));
-                    }
-                }
-                frames.push(frame);
-            }
-            Decoded::Depth(map) => {
-                let size = (frames[0].width() as usize, frames[0].height() as usize);
-                if (map.width, map.height) != size {
-                    return Err(size_mismatch(
-                        what,
-                        (map.width, map.height),
-                        format!("frame {}", maps.len() + 1),
-                        size,
-                    ));
-                }
-                maps.push(map);
-            }
-            Decoded::Mask(mask) => {
-                let size = (frames[0].width() as usize, frames[0].height() as usize);
-                if (mask.width(), mask.height()) != size {
-                    return Err(size_mismatch(
-                        what,
-                        (mask.width(), mask.height()),
-                        format!("the decision frame (frame {count})"),
-                        size,
-                    ));
-                }
-                hazard_mask = Some(mask);
-            }
+    for ((kind, what, _), image) in jobs.into_iter().zip(decoded) {
+        let image = image?;
+        let found = match &image {
+            Decoded::Frame(frame) => (frame.width() as usize, frame.height() as usize),
+            Decoded::Depth(map) => (map.width, map.height),
+            Decoded::Mask(mask) => (mask.width(), mask.height()),
+            Decoded::Header((w, h)) => (*w as usize, *h as usize),
+        };
+        let expected = *size.get_or_insert(found);
+        if found != expected {
+            let expected_what = match kind {
+                ImageKind::Frame { .. } => "frame 1".to_string(),
+                ImageKind::Depth { .. } => format!("frame {}", maps.len() + 1),
+                ImageKind::Mask => format!("the decision frame (frame {count})"),
+            };
+            return Err(size_mismatch(what, found, expected_what, expected));
+        }
+        match (kind, image) {
+            (_, Decoded::Frame(frame)) => frames.push(Some(Arc::new(frame))),
+            (_, Decoded::Depth(map)) => maps.push(Some(map)),
+            (_, Decoded::Mask(mask)) => hazard_mask = Some(mask),
+            (ImageKind::Frame { .. }, Decoded::Header(_)) => frames.push(None),
+            (_, Decoded::Header(_)) => maps.push(None),
         }
     }
-    let depth = (!maps.is_empty()).then_some(maps);
+    let (width, height) = size.expect("a batch has at least one frame");
     Ok(Batch {
-        frames: frames.into_iter().map(Arc::new).collect(),
-        depth,
+        width,
+        height,
+        frames,
+        depth: (!maps.is_empty()).then_some(maps),
         hazard_mask,
     })
 }
 
+#[derive(Clone, Copy)]
 enum ImageKind {
-    Frame,
-    Depth,
+    /// `read`: decoded, else checked from its header.
+    Frame {
+        read: bool,
+    },
+    Depth {
+        read: bool,
+    },
     Mask,
 }
 
@@ -296,6 +341,8 @@ enum Decoded {
     Frame(RgbImage),
     Depth(Plane),
     Mask(Mask),
+    /// Checked from its header only: its size.
+    Header((u32, u32)),
 }
 
 #[cfg(test)]
@@ -485,6 +532,68 @@ mod tests {
         }
     }
 
+    fn decode_all(input: &EncodedBatch) -> Result<Batch, PipelineError> {
+        decode_batch(input, limits(), &Reads::everything(input.frames.len()))
+    }
+
+    #[test]
+    fn a_method_that_reads_the_decision_frame_decodes_only_it_and_its_depth() {
+        let input = batch(
+            vec![rgb_png(6, 4), rgb_png(6, 4), rgb_png(6, 4)],
+            vec![gray_png(6, 4, 1), gray_png(6, 4, 2), gray_png(6, 4, 3)],
+            None,
+        );
+        let reads = Reads {
+            every_frame: false,
+            depth_of: vec![2],
+        };
+        let b = decode_batch(&input, limits(), &reads).unwrap();
+        assert_eq!(b.frame_count(), 3);
+        assert!(b.frames[0].is_none() && b.frames[1].is_none());
+        assert_eq!(b.decision_frame().dimensions(), (6, 4));
+        assert_eq!(b.decoded_frames().len(), 1);
+        assert!(b.depth_of(0).is_none() && b.depth_of(1).is_none());
+        assert_eq!(b.depth_of(2).unwrap().data[0], 3.0);
+    }
+
+    #[test]
+    fn images_not_read_are_still_checked_from_their_headers() {
+        let decision_only = Reads {
+            every_frame: false,
+            depth_of: vec![1],
+        };
+        let frames = |first: Bytes| vec![first, rgb_png(6, 4)];
+        let err = decode_batch(&batch(frames(rgb_png(5, 4)), vec![], None), limits(), &decision_only).unwrap_err();
+        assert!(
+            err.to_string().starts_with("frame 2 is 6x4, but frame 1 is 5x4"),
+            "{err}"
+        );
+        let err = decode_batch(
+            &batch(frames(Bytes::from_static(b"nope")), vec![], None),
+            limits(),
+            &decision_only,
+        )
+        .unwrap_err();
+        assert!(err.to_string().contains("frame 1"), "{err}");
+        let colour_depth = vec![rgb_png(6, 4), gray_png(6, 4, 0)];
+        let err = decode_batch(
+            &batch(frames(rgb_png(6, 4)), colour_depth, None),
+            limits(),
+            &decision_only,
+        )
+        .unwrap_err();
+        assert!(
+            matches!(err, PipelineError::NotGrayscale { .. }) && err.to_string().contains("depth 1"),
+            "{err}"
+        );
+        // Pixel data is what a header check does not read: an unread frame with a sound
+        // header is stored as posted; read, the same bytes are refused.
+        let hollow = Bytes::from(png_header_only(6, 4));
+        let input = batch(frames(hollow), vec![], None);
+        assert!(decode_batch(&input, limits(), &decision_only).is_ok());
+        assert!(decode_all(&input).is_err());
+    }
+
     #[test]
     fn a_valid_batch_decodes_with_its_depth_and_mask() {
         let input = batch(
@@ -492,29 +601,29 @@ mod tests {
             vec![gray_png(6, 4, 1), gray_png(6, 4, 2)],
             Some(gray_png(6, 4, 255)),
         );
-        let b = decode_batch(&input, limits()).unwrap();
+        let b = decode_all(&input).unwrap();
         assert_eq!((b.width(), b.height(), b.frames.len()), (6, 4, 2));
-        assert_eq!(b.depth.as_ref().unwrap()[1].data[0], 2.0);
+        assert_eq!(b.depth_of(1).unwrap().data[0], 2.0);
         assert_eq!(b.hazard_mask.unwrap().count(), 24);
-        let b = decode_batch(&batch(vec![rgb_png(6, 4)], vec![], None), limits()).unwrap();
+        let b = decode_all(&batch(vec![rgb_png(6, 4)], vec![], None)).unwrap();
         assert!(b.depth.is_none() && b.hazard_mask.is_none());
     }
 
     #[test]
     fn frame_counts_outside_1_to_16_are_refused() {
         assert!(matches!(
-            decode_batch(&batch(vec![], vec![], None), limits()),
+            decode_all(&batch(vec![], vec![], None)),
             Err(PipelineError::Count(_))
         ));
         let many = vec![rgb_png(2, 2); 17];
-        let err = decode_batch(&batch(many, vec![], None), limits()).unwrap_err();
+        let err = decode_all(&batch(many, vec![], None)).unwrap_err();
         assert!(err.to_string().contains("17"), "{err}");
     }
 
     #[test]
     fn frames_of_different_sizes_are_refused_naming_the_frame() {
         let input = batch(vec![rgb_png(6, 4), rgb_png(6, 4), rgb_png(5, 4)], vec![], None);
-        let err = decode_batch(&input, limits()).unwrap_err();
+        let err = decode_all(&input).unwrap_err();
         assert!(matches!(err, PipelineError::SizeMismatch { .. }));
         assert!(
             err.to_string().starts_with("frame 3 is 5x4, but frame 1 is 6x4"),
@@ -525,7 +634,7 @@ mod tests {
     #[test]
     fn depth_counts_other_than_none_or_one_per_frame_are_refused() {
         let input = batch(vec![rgb_png(6, 4), rgb_png(6, 4)], vec![gray_png(6, 4, 0)], None);
-        let err = decode_batch(&input, limits()).unwrap_err();
+        let err = decode_all(&input).unwrap_err();
         assert!(matches!(err, PipelineError::Count(_)));
         assert!(err.to_string().contains("1 depth maps for 2 frames"), "{err}");
     }
@@ -537,7 +646,7 @@ mod tests {
             vec![gray_png(6, 4, 0), gray_png(4, 6, 0)],
             None,
         );
-        let err = decode_batch(&input, limits()).unwrap_err();
+        let err = decode_all(&input).unwrap_err();
         assert!(
             err.to_string().starts_with("depth 2 is 4x6, but frame 2 is 6x4"),
             "{err}"
@@ -547,14 +656,14 @@ mod tests {
     #[test]
     fn a_hazard_mask_of_another_size_is_refused() {
         let input = batch(vec![rgb_png(6, 4)], vec![], Some(gray_png(6, 5, 0)));
-        let err = decode_batch(&input, limits()).unwrap_err();
+        let err = decode_all(&input).unwrap_err();
         assert!(err.to_string().starts_with("hazard mask is 6x5"), "{err}");
     }
 
     #[test]
     fn an_undecodable_depth_map_is_named() {
         let input = batch(vec![rgb_png(6, 4)], vec![Bytes::from_static(b"nope")], None);
-        let err = decode_batch(&input, limits()).unwrap_err();
+        let err = decode_all(&input).unwrap_err();
         assert!(err.to_string().starts_with("depth 1 is not a decodable"), "{err}");
     }
 
@@ -562,9 +671,7 @@ mod tests {
     fn the_first_problem_in_batch_order_is_reported() {
         let frames = vec![rgb_png(6, 4), Bytes::from_static(b"junk"), rgb_png(6, 4)];
         let depth = vec![gray_png(5, 4, 1), gray_png(6, 4, 1), gray_png(6, 4, 1)];
-        let err = decode_batch(&batch(frames, depth, None), limits())
-            .unwrap_err()
-            .to_string();
+        let err = decode_all(&batch(frames, depth, None)).unwrap_err().to_string();
         assert!(err.starts_with("frame 2 "), "{err}");
     }
 }

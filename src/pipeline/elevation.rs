@@ -72,7 +72,7 @@ pub struct GroundFit {
 
 /// The ground of one frame: how depth values become z-depth, and the smooth
 /// surface heights are measured from.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Ground {
     pub fit: GroundFit,
     depth: DepthScale,
@@ -87,7 +87,7 @@ impl Ground {
 }
 
 /// Depth values to z-depth in metres.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 struct DepthScale {
     convention: DepthConvention,
     scale: f64,

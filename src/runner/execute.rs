@@ -8,14 +8,14 @@ use thiserror::Error;
 use super::coverage::{self, Looked};
 use super::plan::Plan;
 use super::stages::decode::{self, Decoded};
-use super::stages::pictures::Pictures;
+use super::stages::pictures::{DepthPicture, Pictures};
 use super::stages::refine::RefineInput;
 use super::stages::zones::ZoneInput;
 use super::stages::{self, depth, elevation, geometry, rank, refine, semantic, zones};
 use super::state::RunState;
 use super::{CpuError, CpuPool, EventSink, Stage};
 use crate::backends::Backends;
-use crate::pipeline::decode::{Batch, DecodeLimits, EncodedBatch};
+use crate::pipeline::decode::{Batch, DecodeLimits, EncodedBatch, Reads};
 use crate::pipeline::ground_candidates;
 use crate::pipeline::options::{Method, RunOptions};
 use crate::pipeline::result::{ArtifactRef, Prompts, RunResult, WarningCode};
@@ -49,7 +49,12 @@ pub struct Artifact {
 #[derive(Debug, Clone)]
 pub struct RunOutput {
     pub result: RunResult,
+    /// The pictures drawn at the run's end (the eager ones, the masks, and what
+    /// cannot be drawn later); `result.artifacts` names every picture the run has.
     pub artifacts: Vec<Artifact>,
+    /// The files the other pictures are drawn from later, with the decision frame
+    /// and depth map as posted: the recipe, and the initial hazards when they differ.
+    pub recipe: Vec<(&'static str, Vec<u8>)>,
     /// The final unsafe mask of the decision frame (the `safety_map` picture, unencoded).
     pub safety_map: Mask,
 }
@@ -70,15 +75,26 @@ pub struct Runner {
     pub cpu: CpuPool,
     /// The prompt that finds the landing pad.
     pub pad_prompt: String,
+    /// The pictures drawn at a run's end; None: all of them.
+    eager_pictures: Option<Vec<&'static str>>,
 }
 
 impl Runner {
+    /// A runner that draws every picture at a run's end (the CLI, the evaluator).
     pub fn new(backends: Backends, cpu: CpuPool, pad_prompt: String) -> Self {
         Self {
             backends,
             cpu,
             pad_prompt,
+            eager_pictures: None,
         }
+    }
+
+    /// Draws only `names` at a run's end (besides what must be: see [`Pictures::render`]);
+    /// the service draws the others when they are first fetched.
+    pub fn with_eager_pictures(mut self, names: Vec<&'static str>) -> Self {
+        self.eager_pictures = Some(names);
+        self
     }
 
     /// The best method the configured backends allow.
@@ -95,9 +111,20 @@ impl Runner {
         Ok(self.cpu.run(work).await?)
     }
 
-    /// Decodes `encoded` on a CPU worker.
-    pub async fn decode(&self, encoded: EncodedBatch, limits: DecodeLimits) -> Result<Decoded, RunError> {
-        Ok(self.cpu(move || decode::decode(&encoded, limits)).await??)
+    /// The images of a batch of `frame_count` frames a run with `options` reads.
+    pub fn reads(&self, options: &RunOptions, frame_count: usize) -> Reads {
+        Plan::resolve(options, &self.backends, frame_count).0.reads()
+    }
+
+    /// Decodes on a CPU worker what a run of `encoded` with `options` reads.
+    pub async fn decode(
+        &self,
+        encoded: EncodedBatch,
+        limits: DecodeLimits,
+        options: &RunOptions,
+    ) -> Result<Decoded, RunError> {
+        let reads = self.reads(options, encoded.frames.len().max(1));
+        Ok(self.cpu(move || decode::decode(&encoded, limits, &reads)).await??)
     }
 
     /// Decodes `encoded`, then runs it: what a batch from outside goes through.
@@ -108,7 +135,7 @@ impl Runner {
         options: &RunOptions,
         events: &dyn EventSink,
     ) -> Result<RunOutput, RunError> {
-        let decoded = self.decode(encoded, limits).await?;
+        let decoded = self.decode(encoded, limits, options).await?;
         self.execute(decoded.batch, decoded.decode_ms, options, events).await
     }
 
@@ -128,7 +155,7 @@ impl Runner {
 
         let mut run = RunState::new(events);
         run.ran_before(Stage::Decode, decode_ms);
-        let (plan, fallback) = Plan::resolve(options, &self.backends, batch.frames.len());
+        let (plan, fallback) = Plan::resolve(options, &self.backends, batch.frame_count());
         run.warnings.extend(fallback);
         let decision = batch.decision_frame().clone();
         let initial_prompts = options.initial_prompts();
@@ -160,13 +187,13 @@ impl Runner {
             ),
             _ => None,
         };
-        let elevation = match (&depth.decision_raw, camera) {
+        let elevation = match (&depth.decision_raw, &options.camera) {
             (Some((raw, convention)), Some(camera)) if measure_elevation => Some(
                 elevation::hazards(
                     self,
                     raw.clone(),
                     *convention,
-                    camera,
+                    camera.clone(),
                     options.elevation.clone(),
                     &mut run,
                 )
@@ -298,7 +325,10 @@ impl Runner {
         .await?;
         let pictures = Pictures {
             decision,
-            depth: depth.decision.clone(),
+            depth: depth.decision.clone().map(|normalized| DepthPicture {
+                normalized,
+                posted: batch.depth.is_some(),
+            }),
             depth_convention: options.depth_convention,
             heights: elevation.as_ref().and_then(|e| e.heights.clone()),
             gradient_unsafe,
@@ -306,13 +336,22 @@ impl Runner {
             refined_unsafe: refined.unsafe_mask,
             initial_unsafe,
             final_unsafe: final_unsafe.clone(),
-            candidates_overlay: ranked.candidates_overlay,
             candidates: zones.feasible.clone(),
             zones: ranked.zones.clone(),
             caption: coverage::caption(plan.method, &coverage),
             pad: pad.clone(),
         };
-        let artifacts = run.timed(Stage::Render, self.cpu(move || pictures.render())).await?;
+        let names = pictures.names();
+        let eager = self.eager_pictures.clone();
+        let (artifacts, recipe) = run
+            .timed(
+                Stage::Render,
+                self.cpu(move || {
+                    let artifacts = pictures.render(|name| eager.as_ref().is_none_or(|e| e.contains(&name)));
+                    (artifacts, pictures.recipe_files())
+                }),
+            )
+            .await?;
 
         let (scene_description, future_prediction, reasoning) = match &refined.assessment {
             Some((a, _)) => (
@@ -340,11 +379,11 @@ impl Runner {
             ground_fit: elevation.map(|e| e.fit),
             candidates: zones.feasible,
             zones: ranked.zones,
-            artifacts: artifacts
+            artifacts: names
                 .iter()
-                .map(|a| ArtifactRef {
-                    name: a.name.to_string(),
-                    url: format!("{}.png", a.name),
+                .map(|name| ArtifactRef {
+                    name: name.to_string(),
+                    url: format!("{name}.png"),
                 })
                 .collect(),
             timings_ms: run.timings,
@@ -354,6 +393,7 @@ impl Runner {
         Ok(RunOutput {
             result,
             artifacts,
+            recipe,
             safety_map: Arc::unwrap_or_clone(final_unsafe),
         })
     }

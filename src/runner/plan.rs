@@ -3,6 +3,7 @@
 //! ranked. The stages follow the plan; none of them asks "which method?".
 
 use crate::backends::Backends;
+use crate::pipeline::decode::Reads;
 use crate::pipeline::options::{Method, RunOptions};
 use crate::pipeline::result::{Warning, WarningCode};
 
@@ -80,6 +81,17 @@ impl Plan {
             agent_ranking: agents,
         };
         (plan, fallback)
+    }
+}
+
+impl Plan {
+    /// The images of a batch this plan reads: every frame
+    /// when a VLM sees them, else the decision frame; the depth maps it uses.
+    pub fn reads(&self) -> Reads {
+        Reads {
+            every_frame: self.refine_rounds > 0 || self.agent_ranking,
+            depth_of: self.depth_frames.clone(),
+        }
     }
 }
 

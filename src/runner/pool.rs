@@ -287,7 +287,7 @@ async fn run_job(context: &Context, job: Job) {
 async fn execute(context: &Context, job: Job) -> RunOutcome {
     let (batch, decode_ms) = match job.decoded {
         Some(decoded) => decoded,
-        None => match decode_stored(context, job.id).await {
+        None => match decode_stored(context, job.id, &job.options).await {
             Ok(decoded) => decoded,
             Err(failure) => return RunOutcome::Failed(failure),
         },
@@ -317,13 +317,13 @@ async fn execute(context: &Context, job: Job) -> RunOutcome {
     }
 }
 
-async fn decode_stored(context: &Context, id: Uuid) -> Result<(Arc<Batch>, f64), RunFailure> {
+async fn decode_stored(context: &Context, id: Uuid, options: &RunOptions) -> Result<(Arc<Batch>, f64), RunFailure> {
     let encoded = context
         .journal
         .load_batch(id)
         .await
         .map_err(|e| RunFailure::new("storage", e.to_string()))?;
-    match context.runner.decode(encoded, context.limits).await {
+    match context.runner.decode(encoded, context.limits, options).await {
         Ok(decoded) => Ok((decoded.batch, decoded.decode_ms)),
         Err(RunError::Invalid(error)) => Err(RunFailure::new("invalid_batch", error.to_string())),
         Err(error) => Err(RunFailure::new("internal", error.to_string())),

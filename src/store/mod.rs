@@ -15,8 +15,12 @@
 //!   112 ms before, see README). The `run_inputs` table of migration 0001 held
 //!   them before; [`Store::open`] moves whatever an older folder left there.
 //! - `runs/<id>/<artifact>.png`: the pictures of a finished run, each written
-//!   to a temporary file, synced and renamed into place before the run's row
-//!   says it succeeded.
+//!   to a temporary file, synced and renamed into place: those drawn at the
+//!   run's end (the masks, and any the service draws eagerly) before the run's
+//!   row says it succeeded, the others when they are first fetched.
+//! - `runs/<id>/pictures.json` (and `initial_unsafe.png` when the initial
+//!   hazards differ from the final ones): what those others are drawn from,
+//!   with the decision frame and its depth map as posted.
 //!
 //! After a run ends its context frames are dropped; the decision frame (and
 //! its depth map) and every picture stay until the run is deleted. A folder
@@ -27,6 +31,7 @@ mod blobs;
 mod model;
 mod sqlite;
 
+use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::Arc;
 use std::time::Duration;
@@ -39,6 +44,7 @@ use crate::domain::SentEvent;
 use crate::pipeline::decode::EncodedBatch;
 use crate::pipeline::result::ArtifactRef;
 use crate::runner::pool::{JournalError, RunJournal, RunOutcome};
+use crate::runner::stages::pictures::{PictureRecipe, INITIAL_MASK_FILE, MASK_PICTURES, RECIPE_FILE};
 use blobs::{BlobStore, LocalBlobs};
 use model::artifact_url;
 pub use model::{
@@ -171,10 +177,58 @@ impl Store {
         self.database.events(id).await
     }
 
-    /// The bytes of a stored picture, when the run has it.
+    /// The bytes of a stored picture, when it was drawn.
     pub async fn artifact(&self, id: Uuid, name: &'static str) -> Result<Option<Bytes>, StoreError> {
         let key = format!("{}/{}", run_prefix(id), picture_name(name));
         Ok(self.blobs.get(&key).await?)
+    }
+
+    /// Keeps a picture drawn after the run ended, for the next fetch.
+    pub async fn put_artifact(&self, id: Uuid, name: &'static str, png: Bytes) -> Result<(), StoreError> {
+        Ok(self
+            .blobs
+            .put_all(&run_prefix(id), vec![(picture_name(name), png)])
+            .await?)
+    }
+
+    /// What the pictures of the finished run `id` with `frame_count` frames are drawn
+    /// from: its recipe, its masks and its decision frame and depth map as posted.
+    /// None when the run stored no recipe (it drew every picture at its end).
+    pub async fn picture_ingredients(&self, id: Uuid, frame_count: usize) -> Result<Option<Ingredients>, StoreError> {
+        let prefix = run_prefix(id);
+        let Some(recipe) = self.blobs.get(&format!("{prefix}/{RECIPE_FILE}")).await? else {
+            return Ok(None);
+        };
+        let recipe: PictureRecipe = serde_json::from_slice(&recipe)?;
+        let mut masks = BTreeMap::new();
+        let files = MASK_PICTURES
+            .iter()
+            .map(|name| picture_name(name))
+            .chain([INITIAL_MASK_FILE.to_string()]);
+        for file in files {
+            if let Some(png) = self.blobs.get(&format!("{prefix}/{file}")).await? {
+                masks.insert(file, png.to_vec());
+            }
+        }
+        let decision = frame_count.saturating_sub(1);
+        let inputs = inputs_prefix(id);
+        let frame = self
+            .blobs
+            .get(&format!("{inputs}/{}", input_name("frame", decision)))
+            .await?;
+        let Some(frame) = frame else {
+            return Ok(None);
+        };
+        let depth = self
+            .blobs
+            .get(&format!("{inputs}/{}", input_name("depth", decision)))
+            .await?;
+        Ok(Some(Ingredients {
+            recipe,
+            frame,
+            depth,
+            masks,
+        }))
     }
 
     /// At start: queued runs stay queued, interrupted runs are queued again, a run
@@ -230,17 +284,24 @@ impl Store {
     ) -> Result<Option<RunRecord>, StoreError> {
         let finished = match outcome {
             RunOutcome::Succeeded(output) => {
-                let pictures: Vec<(&'static str, Bytes)> = output
+                // Every picture the run has, drawn now or when first fetched.
+                let names: Vec<&'static str> = output
+                    .result
                     .artifacts
                     .iter()
-                    .filter_map(|a| artifact_name(a.name).map(|name| (name, Bytes::from(a.png.clone()))))
+                    .filter_map(|a| artifact_name(&a.name))
                     .collect();
-                let names: Vec<&'static str> = pictures.iter().map(|(n, _)| *n).collect();
-                let files = pictures
-                    .into_iter()
-                    .map(|(name, png)| (picture_name(name), png))
-                    .collect();
-                self.blobs.put_all(&run_prefix(id), files).await?;
+                let drawn = output
+                    .artifacts
+                    .iter()
+                    .filter_map(|a| artifact_name(a.name).map(|name| (picture_name(name), Bytes::from(a.png.clone()))));
+                let recipe = output
+                    .recipe
+                    .iter()
+                    .map(|(file, bytes)| (file.to_string(), Bytes::from(bytes.clone())));
+                self.blobs
+                    .put_all(&run_prefix(id), drawn.chain(recipe).collect())
+                    .await?;
                 let mut result = output.result.clone();
                 result.artifacts = names
                     .iter()
@@ -282,6 +343,15 @@ impl Store {
         }
         Ok(())
     }
+}
+
+/// What a run's later pictures are drawn from (see [`Store::picture_ingredients`]).
+pub struct Ingredients {
+    pub recipe: PictureRecipe,
+    pub frame: Bytes,
+    pub depth: Option<Bytes>,
+    /// The stored masks by file name.
+    pub masks: BTreeMap<String, Vec<u8>>,
 }
 
 /// How a finished run reads in its `result` event: the run as `GET /v1/runs/{id}` answers it.

@@ -47,6 +47,7 @@
 //! and pixel textures from a hash of `(x, y, scene seed)`: the same seed
 //! gives byte-identical files.
 
+use crate::config::FrameFormat;
 use crate::pipeline::options::DepthConvention;
 use std::path::{Path, PathBuf};
 
@@ -238,14 +239,25 @@ pub fn generate_batch(
     }
 }
 
-/// Writes one batch's files into `dir` (created if missing).
-pub fn write_batch(batch: &SyntheticBatch, dir: &Path) -> anyhow::Result<()> {
+/// Writes one batch's files into `dir` (created if missing), the frames in `format`.
+pub fn write_batch(batch: &SyntheticBatch, dir: &Path, format: FrameFormat) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     for (i, frame) in batch.frames.iter().enumerate() {
-        let path = dir.join(format!("frame_{i}.png"));
-        frame
-            .save(&path)
-            .with_context(|| format!("cannot write {}", path.display()))?;
+        let path = match format {
+            FrameFormat::Png => dir.join(format!("frame_{i}.png")),
+            FrameFormat::Jpeg => dir.join(format!("frame_{i}.jpg")),
+        };
+        let written = match format {
+            FrameFormat::Png => frame.save(&path).map_err(anyhow::Error::from),
+            FrameFormat::Jpeg => std::fs::File::create(&path)
+                .map_err(anyhow::Error::from)
+                .and_then(|file| {
+                    let mut encoder =
+                        image::codecs::jpeg::JpegEncoder::new_with_quality(std::io::BufWriter::new(file), 90);
+                    Ok(encoder.encode_image(frame)?)
+                }),
+        };
+        written.with_context(|| format!("cannot write {}", path.display()))?;
     }
     for (i, depth) in batch.depth.iter().enumerate() {
         let path = dir.join(format!("depth_{i}.png"));
@@ -272,6 +284,7 @@ pub fn write_dataset(
     size: (u32, u32),
     frames: usize,
     convention: DepthConvention,
+    format: FrameFormat,
 ) -> anyhow::Result<Vec<PathBuf>> {
     if frames == 0 || frames > crate::pipeline::decode::MAX_FRAMES {
         anyhow::bail!(
@@ -286,7 +299,7 @@ pub fn write_dataset(
     for index in 0..scenes {
         let batch = generate_batch(seed, index, size.0 as usize, size.1 as usize, frames, convention);
         let dir = out.join(format!("scene_{index:03}"));
-        write_batch(&batch, &dir)?;
+        write_batch(&batch, &dir, format)?;
         dirs.push(dir);
     }
     Ok(dirs)

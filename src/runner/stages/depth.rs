@@ -31,7 +31,7 @@ pub async fn estimate(
     keep_raw: bool,
     convention: DepthConvention,
 ) -> (DepthMaps, Vec<Warning>) {
-    let decision_frame = batch.frames.len() - 1;
+    let decision_frame = batch.frame_count() - 1;
     let mut decision_raw = None;
     let mut maps = BTreeMap::new();
     let mut warnings = Vec::new();
@@ -41,16 +41,22 @@ pub async fn estimate(
         for &i in frames {
             let (batch, model) = (batch.clone(), model.clone());
             let keep = keep_raw && i == decision_frame;
-            let work = move || match (&batch.depth, model) {
-                (Some(given), _) => {
-                    let raw = keep.then(|| (Arc::new(given[i].clone()), convention));
-                    Ok((depth::normalize(&given[i]), raw))
+            // The plan decoded what it reads; "not read" would be a bug, said as a failure.
+            let work = move || -> Result<_, String> {
+                match (&batch.depth, model) {
+                    (Some(_), _) => {
+                        let given = batch.depth_of(i).ok_or("its depth map was not read")?;
+                        let raw = keep.then(|| (Arc::new(given.clone()), convention));
+                        Ok((depth::normalize(given), raw))
+                    }
+                    (None, Some(model)) => {
+                        let frame = batch.frames[i].as_ref().ok_or("the frame was not read")?;
+                        let raw = model.estimate(frame).map_err(|e| e.to_string())?;
+                        let map = depth::normalize(&raw);
+                        Ok((map, keep.then(|| (Arc::new(raw), DepthConvention::LargerIsNearer))))
+                    }
+                    (None, None) => unreachable!("checked above"),
                 }
-                (None, Some(model)) => model.estimate(&batch.frames[i]).map(|raw| {
-                    let map = depth::normalize(&raw);
-                    (map, keep.then(|| (Arc::new(raw), DepthConvention::LargerIsNearer)))
-                }),
-                (None, None) => unreachable!("checked above"),
             };
             match runner.cpu(work).await {
                 Ok(Ok((map, raw))) => {
@@ -67,7 +73,7 @@ pub async fn estimate(
             }
         }
     }
-    let decision = maps.get(&(batch.frames.len() - 1)).cloned();
+    let decision = maps.get(&decision_frame).cloned();
     if !frames.is_empty() && decision.is_none() {
         let message = if batch.depth.is_none() && model.is_none() {
             "no depth for the decision frame (none given and no depth model configured): \

@@ -4,7 +4,7 @@
 
 use std::sync::Arc;
 
-use crate::pipeline::camera::CameraModel;
+use crate::pipeline::camera::Camera;
 use crate::pipeline::elevation::{self, Ground, GroundFit};
 use crate::pipeline::options::{DepthConvention, ElevationParams};
 use crate::pipeline::result::WarningCode;
@@ -26,7 +26,7 @@ pub struct Elevation {
 #[derive(Clone)]
 pub struct HeightSource {
     pub raw: Arc<Plane>,
-    pub camera: CameraModel,
+    pub camera: Camera,
     pub ground: Ground,
     pub params: ElevationParams,
 }
@@ -34,7 +34,11 @@ pub struct HeightSource {
 impl HeightSource {
     /// Height above the ground per pixel, metres.
     pub fn heights(&self) -> Plane {
-        elevation::height_map(&self.raw, &self.camera, &self.ground)
+        elevation::height_map(
+            &self.raw,
+            &self.camera.model(self.raw.width, self.raw.height),
+            &self.ground,
+        )
     }
 }
 
@@ -43,14 +47,15 @@ pub async fn hazards(
     runner: &Runner,
     raw: Arc<Plane>,
     convention: DepthConvention,
-    camera: CameraModel,
+    camera: Camera,
     params: ElevationParams,
     run: &mut RunState<'_>,
 ) -> Result<Elevation, RunError> {
     let work = move || {
-        let ground = elevation::fit_ground(&raw, convention, &camera);
+        let model = camera.model(raw.width, raw.height);
+        let ground = elevation::fit_ground(&raw, convention, &model);
         if ground.fitted() {
-            let unsafe_mask = elevation::elevation_hazards(&raw, &camera, &ground, &params);
+            let unsafe_mask = elevation::elevation_hazards(&raw, &model, &ground, &params);
             Elevation {
                 unsafe_mask: Arc::new(unsafe_mask),
                 fit: ground.fit.clone(),
@@ -63,7 +68,7 @@ pub async fn hazards(
             }
         } else {
             Elevation {
-                unsafe_mask: Arc::new(elevation::sky_mask(&camera, raw.width, raw.height)),
+                unsafe_mask: Arc::new(elevation::sky_mask(&model, raw.width, raw.height)),
                 heights: None,
                 fit: ground.fit,
             }

@@ -16,12 +16,9 @@ use crate::pipeline::{render, Mask};
 use crate::runner::state::RunState;
 use crate::runner::{RunError, Runner, Stage};
 
-/// The ranked zones and the overlay drawn for agent 2.
+/// The ranked zones.
 pub struct Ranked {
     pub zones: Vec<RankedZone>,
-    /// The final green/red overlay with every feasible circle numbered, as agent 2 saw it
-    /// (none when agent 2 did not run: the render stage draws it then).
-    pub candidates_overlay: Option<Arc<RgbImage>>,
 }
 
 /// Ranks `feasible` (agent 2 when `by_agent`, else the heuristic order).
@@ -43,10 +40,7 @@ pub async fn rank(
                     ranking::heuristic_zones(feasible, options.top_n, width, height)
                 })
                 .await;
-            return Ok(Ranked {
-                zones,
-                candidates_overlay: None,
-            });
+            return Ok(Ranked { zones });
         }
     };
     let draw = {
@@ -64,10 +58,7 @@ pub async fn rank(
             let candidates_overlay = runner.cpu(draw).await?;
             let (zones, warning) =
                 by_agent_or_heuristic(vlm.as_ref(), batch, feasible, &candidates_overlay, options).await;
-            let ranked = Ranked {
-                zones,
-                candidates_overlay: Some(candidates_overlay),
-            };
+            let ranked = Ranked { zones };
             Ok::<_, RunError>((ranked, warning))
         })
         .await?;
@@ -89,7 +80,7 @@ async fn by_agent_or_heuristic(
     let (width, height) = (batch.width(), batch.height());
     let heuristic = || ranking::heuristic_zones(feasible, options.top_n, width, height);
     let request = RankingRequest {
-        frames: batch.frames.clone(),
+        frames: batch.decoded_frames(),
         candidates_overlay: candidates_overlay.clone(),
         candidates: feasible
             .iter()

@@ -82,7 +82,7 @@ pub async fn refine(
     for round in 1..=rounds {
         let overlay = overlay(runner, &decision, &current_unsafe).await?;
         let request = PadAssessmentRequest {
-            frames: input.batch.frames.clone(),
+            frames: input.batch.decoded_frames(),
             depth_views: depth_views.clone(),
             overlay,
             prompts: prompts.clone(),
