@@ -585,7 +585,7 @@ async fn draw_picture(
     frame_count: usize,
     name: &'static str,
 ) -> Result<Option<Bytes>, ApiError> {
-    let Some(ingredients) = state.store.picture_ingredients(id, frame_count).await? else {
+    let Some(ingredients) = state.store.picture_ingredients(id, frame_count, name).await? else {
         return Ok(None);
     };
     let limits = state.limits;

@@ -44,7 +44,7 @@ use crate::domain::SentEvent;
 use crate::pipeline::decode::EncodedBatch;
 use crate::pipeline::result::ArtifactRef;
 use crate::runner::pool::{JournalError, RunJournal, RunOutcome};
-use crate::runner::stages::pictures::{PictureRecipe, INITIAL_MASK_FILE, MASK_PICTURES, RECIPE_FILE};
+use crate::runner::stages::pictures::{PictureRecipe, INITIAL_MASK_FILE, RECIPE_FILE};
 use blobs::{BlobStore, LocalBlobs};
 use model::artifact_url;
 pub use model::{
@@ -191,38 +191,36 @@ impl Store {
             .await?)
     }
 
-    /// What the pictures of the finished run `id` with `frame_count` frames are drawn
-    /// from: its recipe, its masks and its decision frame and depth map as posted.
-    /// None when the run stored no recipe (it drew every picture at its end).
-    pub async fn picture_ingredients(&self, id: Uuid, frame_count: usize) -> Result<Option<Ingredients>, StoreError> {
+    /// What picture `name` of the finished run `id` with `frame_count` frames is drawn
+    /// from: its recipe, the final (and initial) hazards, and its decision frame (and,
+    /// for the depth pictures, depth map) as posted. None when the run stored no recipe
+    /// (it drew every picture at its end).
+    pub async fn picture_ingredients(
+        &self,
+        id: Uuid,
+        frame_count: usize,
+        name: &str,
+    ) -> Result<Option<Ingredients>, StoreError> {
         let prefix = run_prefix(id);
         let Some(recipe) = self.blobs.get(&format!("{prefix}/{RECIPE_FILE}")).await? else {
             return Ok(None);
         };
         let recipe: PictureRecipe = serde_json::from_slice(&recipe)?;
         let mut masks = BTreeMap::new();
-        let files = MASK_PICTURES
-            .iter()
-            .map(|name| picture_name(name))
-            .chain([INITIAL_MASK_FILE.to_string()]);
-        for file in files {
+        for file in [picture_name("safety_map"), INITIAL_MASK_FILE.to_string()] {
             if let Some(png) = self.blobs.get(&format!("{prefix}/{file}")).await? {
                 masks.insert(file, png.to_vec());
             }
         }
         let decision = frame_count.saturating_sub(1);
-        let inputs = inputs_prefix(id);
-        let frame = self
-            .blobs
-            .get(&format!("{inputs}/{}", input_name("frame", decision)))
-            .await?;
-        let Some(frame) = frame else {
+        let input = |kind: &str| format!("{}/{}", inputs_prefix(id), input_name(kind, decision));
+        let Some(frame) = self.blobs.get(&input("frame")).await? else {
             return Ok(None);
         };
-        let depth = self
-            .blobs
-            .get(&format!("{inputs}/{}", input_name("depth", decision)))
-            .await?;
+        let depth = match name {
+            "depth" | "height_map" => self.blobs.get(&input("depth")).await?,
+            _ => None,
+        };
         Ok(Some(Ingredients {
             recipe,
             frame,

@@ -63,7 +63,7 @@ pub struct Pictures {
 
 /// The pictures that are masks, with the mask each shows: always drawn at the
 /// run's end, since the others are drawn from them.
-pub const MASK_PICTURES: [&str; 4] = ["safety_map", "gradient_mask", "detector_mask", "detector_mask_refined"];
+const MASK_PICTURES: [&str; 4] = ["safety_map", "gradient_mask", "detector_mask", "detector_mask_refined"];
 
 /// The file holding the initial hazards when they differ from the final ones.
 pub const INITIAL_MASK_FILE: &str = "initial_unsafe.png";
@@ -74,7 +74,6 @@ pub const RECIPE_FILE: &str = "pictures.json";
 /// What a run stores to draw its pictures later: everything but the images.
 #[derive(Debug, Serialize, Deserialize)]
 pub struct PictureRecipe {
-    pub names: Vec<String>,
     pub caption: String,
     pub zones: Vec<RankedZone>,
     pub pad: PadVerdict,
@@ -100,7 +99,7 @@ pub struct StoredHeights {
 pub struct StoredImages<'a> {
     pub decision_frame: &'a [u8],
     pub decision_depth: Option<&'a [u8]>,
-    /// The stored masks by file (`safety_map.png`, ..., [`INITIAL_MASK_FILE`]).
+    /// The stored hazards by file (`safety_map.png`, and [`INITIAL_MASK_FILE`] when the run has it).
     pub masks: &'a BTreeMap<String, Vec<u8>>,
 }
 
@@ -234,7 +233,6 @@ impl Pictures {
     pub fn recipe_files(&self) -> Vec<(&'static str, Vec<u8>)> {
         let initial_differs = self.initial_unsafe != self.final_unsafe;
         let recipe = PictureRecipe {
-            names: self.names().iter().map(|n| n.to_string()).collect(),
             caption: self.caption.clone(),
             zones: self.zones.clone(),
             pad: self.pad.clone(),
@@ -275,12 +273,13 @@ impl PictureRecipe {
                 .map(|png| decode_mask(png, file, limits).map(Arc::new))
                 .transpose()
         };
-        let final_unsafe = mask("safety_map.png")?.ok_or_else(|| PipelineError::Undecodable {
-            what: "the stored safety map".into(),
+        let missing = |what: &str| PipelineError::Undecodable {
+            what: what.into(),
             reason: "it is missing".into(),
-        })?;
+        };
+        let final_unsafe = mask("safety_map.png")?.ok_or_else(|| missing("the stored safety map"))?;
         let initial_unsafe = if self.initial_differs && name == "overlay_initial" {
-            mask(INITIAL_MASK_FILE)?.unwrap_or_else(|| final_unsafe.clone())
+            mask(INITIAL_MASK_FILE)?.ok_or_else(|| missing("the stored initial hazards"))?
         } else {
             final_unsafe.clone()
         };
