@@ -9,6 +9,10 @@ COPY Cargo.toml Cargo.lock build.rs ./
 COPY src ./src
 COPY migrations ./migrations
 COPY benches ./benches
+# Compiled in: the pictures' font and the shipped detector (YOLOX-nano, used by
+# the default --detector auto, since the image has ONNX Runtime).
+COPY assets ./assets
+COPY models ./models
 RUN cargo build --release --locked --bin seesay
 
 # 2. ONNX Runtime from the onnxruntime wheel on PyPI (not a CDN): only the shared library.

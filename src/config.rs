@@ -44,10 +44,14 @@ pub enum Command {
     Openapi,
 }
 
-/// Which open-vocabulary detector to call.
+/// Which detector finds semantic hazards.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum DetectorKind {
+    /// The local YOLOX detector when ONNX Runtime is found (--ort-lib or ORT_DYLIB_PATH), else none.
+    Auto,
     None,
+    /// The local YOLOX detector through ONNX Runtime (the shipped YOLOX-nano, or --detector-model).
+    Yolox,
     /// DINO-X cloud API v2 (token from DINOX_API_TOKEN).
     Dinox,
     /// Roboflow Inference server, SAM3 text-prompted masks.
@@ -93,9 +97,24 @@ pub struct BackendArgs {
     #[arg(long, env = "SEESAY_DEPTH_THREADS", default_value_t = 1)]
     pub depth_threads: usize,
 
-    /// Open-vocabulary detector.
-    #[arg(long, env = "SEESAY_DETECTOR", value_enum, default_value_t = DetectorKind::None)]
+    /// Detector of semantic hazards.
+    #[arg(long, env = "SEESAY_DETECTOR", value_enum, default_value_t = DetectorKind::Auto)]
     pub detector: DetectorKind,
+    /// A raw YOLOX ONNX export for --detector yolox (default: the shipped YOLOX-nano, 416×416, COCO).
+    #[arg(long, env = "SEESAY_DETECTOR_MODEL")]
+    pub detector_model: Option<PathBuf>,
+    /// The class names of --detector-model, one a line in output order (default: the 80 COCO classes).
+    #[arg(long, env = "SEESAY_DETECTOR_CLASSES")]
+    pub detector_classes: Option<PathBuf>,
+    /// Threads ONNX Runtime may use for one YOLOX inference.
+    #[arg(long, env = "SEESAY_DETECTOR_THREADS", default_value_t = 1)]
+    pub detector_threads: usize,
+    /// YOLOX: also look at overlapping square tiles of this many frame pixels (small objects); 0: the whole frame only.
+    #[arg(long, env = "SEESAY_DETECTOR_TILE", default_value_t = 0)]
+    pub detector_tile: u32,
+    /// YOLOX: a box overlapping a better box of its class by more than this IoU is dropped.
+    #[arg(long, env = "SEESAY_DETECTOR_NMS_IOU", default_value_t = 0.45)]
+    pub detector_nms_iou: f64,
     /// Base URL of the detector (default: the DINO-X cloud, or a Roboflow server on 127.0.0.1:9001).
     #[arg(long, env = "SEESAY_DETECTOR_URL")]
     pub detector_url: Option<String>,

@@ -10,11 +10,13 @@
 //! - [`eval`]: metrics, the dataset evaluator and the synthetic scene generator.
 //!
 //! Beside them, [`allocator`]: mimalloc, tuned for runs that free megabytes at a time;
+//! [`cpu`]: the CPU workers that every stage and local model computes on;
 //! [`secret`]: tokens and keys that never show in logs.
 
 pub mod allocator;
 pub mod backends;
 pub mod config;
+pub mod cpu;
 pub mod domain;
 pub mod eval;
 pub mod http;

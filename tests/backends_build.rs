@@ -4,8 +4,9 @@
 mod support;
 
 use clap::Parser;
-use seesay::backends::{build, onnx_depth, BackendError};
+use seesay::backends::{onnx_runtime, BackendError, Backends};
 use seesay::config::BackendArgs;
+use seesay::cpu::CpuPool;
 
 #[derive(Parser)]
 struct Flags {
@@ -13,13 +14,23 @@ struct Flags {
     backends: BackendArgs,
 }
 
+/// The flags, with `--detector none` unless they name one: the default (`auto`) would
+/// load ONNX Runtime into this process when `ORT_DYLIB_PATH` is set, and these tests
+/// check when it is not loaded (tests/backends_yolox.rs tests `auto`).
 fn args(flags: &[&str]) -> BackendArgs {
     let mut argv = vec!["seesay"];
+    if !flags.contains(&"--detector") {
+        argv.extend_from_slice(&["--detector", "none"]);
+    }
     argv.extend_from_slice(flags);
     Flags::try_parse_from(argv).unwrap().backends
 }
 
-fn unavailable(result: Result<seesay::backends::Backends, BackendError>) -> String {
+fn build(args: &BackendArgs) -> Result<Backends, BackendError> {
+    seesay::backends::build(args, &CpuPool::new(1))
+}
+
+fn unavailable(result: Result<Backends, BackendError>) -> String {
     match result {
         Err(BackendError::Unavailable(message)) => message,
         Err(other) => panic!("expected Unavailable, got {other}"),
@@ -31,7 +42,7 @@ fn unavailable(result: Result<seesay::backends::Backends, BackendError>) -> Stri
 fn nothing_asked_for_builds_nothing_and_loads_no_runtime() {
     let backends = build(&args(&["--ort-lib", "/nonexistent/libonnxruntime.so"])).unwrap();
     assert!(backends.depth.is_none() && backends.detector.is_none() && backends.vlm.is_none());
-    assert!(onnx_depth::loaded_runtime().is_none());
+    assert!(onnx_runtime::loaded_runtime().is_none());
 }
 
 #[test]
@@ -58,7 +69,7 @@ fn a_depth_model_without_its_runtime_library_is_a_clear_error() {
         message.contains("ONNX Runtime library") && message.contains("does not exist"),
         "{message}"
     );
-    assert!(onnx_depth::loaded_runtime().is_none());
+    assert!(onnx_runtime::loaded_runtime().is_none());
 }
 
 #[test]

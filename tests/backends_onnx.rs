@@ -10,7 +10,8 @@ mod support;
 use std::path::{Path, PathBuf};
 
 use image::RgbImage;
-use seesay::backends::onnx_depth::{self, OnnxDepth, OnnxDepthConfig, MEAN, STD};
+use seesay::backends::onnx_depth::{OnnxDepth, OnnxDepthConfig, MEAN, STD};
+use seesay::backends::onnx_runtime;
 use seesay::backends::{BackendError, DepthEstimator};
 use support::onnx;
 
@@ -124,7 +125,7 @@ fn bytes_that_are_not_a_model_are_refused() {
 #[test]
 fn the_library_version_is_read_before_loading() {
     let Some(lib) = onnx::runtime_library() else { return };
-    let version = onnx_depth::library_version(&lib).unwrap();
+    let version = onnx_runtime::library_version(&lib).unwrap();
     assert!(version.starts_with("1.31."), "{version}");
 }
 
@@ -148,7 +149,7 @@ fn a_missing_model_file_is_refused_before_loading_the_runtime() {
 fn a_file_that_is_not_a_shared_library_is_refused() {
     let dir = tempfile::tempdir().unwrap();
     let fake = write_model(dir.path(), "libonnxruntime.so.1.31.1", b"not an ELF file");
-    let err = onnx_depth::library_version(&fake).unwrap_err();
+    let err = onnx_runtime::library_version(&fake).unwrap_err();
     assert!(
         err.to_string().contains("cannot load the ONNX Runtime library"),
         "{err}"
@@ -174,10 +175,12 @@ fn build_loads_the_depth_model_the_flags_name() {
         lib.to_str().unwrap(),
         "--depth-input",
         "56",
+        "--detector",
+        "none",
     ])
     .unwrap();
-    let backends = seesay::backends::build(&flags.backends).unwrap();
+    let backends = seesay::backends::build(&flags.backends, &seesay::cpu::CpuPool::new(1)).unwrap();
     let plane = backends.depth.unwrap().estimate(&RgbImage::new(20, 10)).unwrap();
     assert_eq!((plane.width, plane.height), (20, 10));
-    assert!(onnx_depth::loaded_runtime().is_some_and(|rt| rt.version.starts_with("1.31.")));
+    assert!(onnx_runtime::loaded_runtime().is_some_and(|rt| rt.version.starts_with("1.31.")));
 }

@@ -42,6 +42,7 @@ fn seesay(args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_seesay"))
         .args(args)
         .env_remove("SEESAY_DEPTH_MODEL")
+        .env("SEESAY_DETECTOR", "none")
         .output()
         .unwrap()
 }

@@ -6,7 +6,7 @@ use std::process::Command;
 fn the_demo_prints_verdict_zones_and_picture_paths() {
     let tmp = tempfile::tempdir().unwrap();
     let out = Command::new(env!("CARGO_BIN_EXE_seesay"))
-        .args(["demo", "--seed", "3", "--out"])
+        .args(["demo", "--seed", "3", "--detector", "none", "--out"])
         .arg(tmp.path())
         .output()
         .expect("the binary runs");
@@ -24,7 +24,7 @@ fn the_demo_prints_verdict_zones_and_picture_paths() {
     // A second demo writes over the first, leaving nothing of it behind.
     std::fs::write(tmp.path().join("pictures/stale.png"), b"old").unwrap();
     let again = Command::new(env!("CARGO_BIN_EXE_seesay"))
-        .args(["demo", "--seed", "3", "--out"])
+        .args(["demo", "--seed", "3", "--detector", "none", "--out"])
         .arg(tmp.path())
         .output()
         .expect("the binary runs");

@@ -5,7 +5,7 @@ use std::process::Command;
 
 fn seesay(args: &[&str], paths: &[(&str, &Path)]) -> std::process::Output {
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_seesay"));
-    cmd.args(args);
+    cmd.args(args).env("SEESAY_DETECTOR", "none");
     for (flag, path) in paths {
         cmd.arg(flag).arg(path);
     }

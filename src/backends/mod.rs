@@ -6,10 +6,12 @@ pub mod detections;
 pub mod dinox;
 pub mod images;
 pub mod onnx_depth;
+pub mod onnx_runtime;
 pub mod openai;
 pub mod retry;
 pub mod rle;
 pub mod roboflow;
+pub mod yolox;
 
 use std::sync::Arc;
 
@@ -17,6 +19,7 @@ use async_trait::async_trait;
 use image::{GrayImage, RgbImage};
 use thiserror::Error;
 
+use crate::cpu::CpuPool;
 use crate::pipeline::hazards::Detection;
 use crate::pipeline::Plane;
 use crate::secret::Secret;
@@ -60,6 +63,11 @@ pub trait DepthEstimator: Send + Sync {
 #[async_trait]
 pub trait Detector: Send + Sync {
     fn describe(&self) -> String;
+    /// The name of a closed vocabulary ("yolox"); `None` for an
+    /// open-vocabulary detector, which looks for any prompt.
+    fn closed_vocabulary(&self) -> Option<String> {
+        None
+    }
     /// Objects in `frame` matching any of `prompts`, in pixels of `frame`.
     async fn detect(&self, frame: Arc<RgbImage>, prompts: &[String]) -> Result<Vec<Detection>, BackendError>;
     /// [`Detector::detect`] with the problems that did not fail the pass (a mask
@@ -72,7 +80,7 @@ pub trait Detector: Send + Sync {
     ) -> Result<DetectionReport, BackendError> {
         Ok(DetectionReport {
             detections: self.detect(frame, prompts).await?,
-            warnings: Vec::new(),
+            ..DetectionReport::default()
         })
     }
 }
@@ -83,6 +91,8 @@ pub struct DetectionReport {
     pub detections: Vec<Detection>,
     /// Human-readable, without secrets (e.g. "DINO-X: the mask of \"car\" did not decode; its box is used").
     pub warnings: Vec<String>,
+    /// The prompts (trimmed) a closed-vocabulary detector has no class for: not looked for.
+    pub unseen: Vec<String>,
 }
 
 impl DetectionReport {
@@ -185,11 +195,13 @@ pub struct Backends {
     pub vlm: Option<Arc<dyn Vlm>>,
 }
 
-/// Builds the backends the flags ask for. A backend that was asked for and
-/// cannot be set up (missing model, wrong ONNX Runtime, missing token, a URL
-/// that is not one) is an error naming what is wrong. Without a depth model,
-/// ONNX Runtime is never loaded.
-pub fn build(args: &crate::config::BackendArgs) -> Result<Backends, BackendError> {
+/// Builds the backends the flags ask for; local models compute on `cpu`. A
+/// backend that was asked for and cannot be set up (missing model, wrong ONNX
+/// Runtime, missing token, a URL that is not one) is an error naming what is
+/// wrong. The default detector (`auto`) is the local one when ONNX Runtime is
+/// found, else none, said in a warning at start. Without a local model, ONNX
+/// Runtime is never loaded.
+pub fn build(args: &crate::config::BackendArgs, cpu: &CpuPool) -> Result<Backends, BackendError> {
     use crate::config::{DetectorKind, VlmKind};
 
     let depth: Option<Arc<dyn DepthEstimator>> = match &args.depth_model {
@@ -212,8 +224,57 @@ pub fn build(args: &crate::config::BackendArgs) -> Result<Backends, BackendError
     if let Some(url) = detector_url {
         check_url("--detector-url", url)?;
     }
+    if !matches!(args.detector, DetectorKind::Yolox | DetectorKind::Auto)
+        && (args.detector_model.is_some() || args.detector_classes.is_some())
+    {
+        return Err(BackendError::Unavailable(format!(
+            "--detector-model and --detector-classes are for --detector yolox, not {:?}",
+            args.detector
+        )));
+    }
+    if !(0.0..=1.0).contains(&args.detector_nms_iou) {
+        return Err(BackendError::Unavailable(format!(
+            "--detector-nms-iou {} is not between 0 and 1",
+            args.detector_nms_iou
+        )));
+    }
+    let yolox = || {
+        yolox::YoloxDetector::load(
+            &yolox::YoloxConfig {
+                model_path: args.detector_model.clone(),
+                classes_path: args.detector_classes.clone(),
+                library: args.ort_lib.clone(),
+                threads: args.detector_threads,
+                threshold: args.detector_threshold,
+                nms_iou: args.detector_nms_iou,
+                tile: args.detector_tile,
+            },
+            cpu.clone(),
+        )
+    };
     let detector: Option<Arc<dyn Detector>> = match args.detector {
         DetectorKind::None => None,
+        DetectorKind::Yolox => Some(Arc::new(yolox()?)),
+        DetectorKind::Auto => match onnx_runtime::library_path(args.ort_lib.as_deref()) {
+            Err(_) => {
+                tracing::warn!(
+                    "no detector: the local one (yolox) needs ONNX Runtime, which was not found; \
+                     `tests/fetch-onnxruntime` fetches it and prints the path to give as ORT_DYLIB_PATH \
+                     (or --ort-lib). Without a detector, runs cannot see people, vehicles or objects"
+                );
+                None
+            }
+            Ok(_) => match yolox() {
+                Ok(detector) => {
+                    tracing::info!(detector = %detector.describe(), "local detector loaded");
+                    Some(Arc::new(detector))
+                }
+                Err(e) => {
+                    tracing::warn!("no detector: the local one (yolox) could not be loaded: {e}");
+                    None
+                }
+            },
+        },
         DetectorKind::Dinox => {
             let token = Secret::non_empty(args.dinox_api_token.as_ref()).ok_or_else(|| {
                 BackendError::Unavailable("--detector dinox needs an API token: set DINOX_API_TOKEN".into())

@@ -46,8 +46,9 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     println!("batch written to {}", batch_dir.display());
 
     let files = dataset::check_batch("batch", &batch_dir)?;
-    let backends = crate::backends::build(&args.backends).context("cannot set up the backends")?;
-    let runner = Runner::new(backends, CpuPool::per_core(), args.backends.pad_prompt.clone());
+    let cpu = CpuPool::per_core();
+    let backends = crate::backends::build(&args.backends, &cpu).context("cannot set up the backends")?;
+    let runner = Runner::new(backends, cpu, args.backends.pad_prompt.clone());
     let options = RunOptions {
         pad_bbox: files.scene.pad_bbox,
         camera: files.scene.camera.clone(),

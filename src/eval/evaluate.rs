@@ -382,7 +382,8 @@ pub async fn run(args: crate::config::EvalArgs) -> anyhow::Result<()> {
         .max(1);
     let dataset_root = args.dataset.clone();
     let dataset = blocking(move || dataset::load(&dataset_root, jobs)).await??;
-    let backends = crate::backends::build(&args.backends).context("cannot set up the backends")?;
+    let cpu = crate::runner::CpuPool::new(jobs);
+    let backends = crate::backends::build(&args.backends, &cpu).context("cannot set up the backends")?;
     let mut described: Vec<String> = Vec::new();
     if let Some(d) = &backends.depth {
         described.push(format!("depth {}", d.describe()));
@@ -407,11 +408,7 @@ pub async fn run(args: crate::config::EvalArgs) -> anyhow::Result<()> {
     if methods.is_empty() {
         anyhow::bail!("none of the methods asked for can run with the configured backends");
     }
-    let runner = Runner::new(
-        backends,
-        crate::runner::CpuPool::new(jobs),
-        args.backends.pad_prompt.clone(),
-    );
+    let runner = Runner::new(backends, cpu, args.backends.pad_prompt.clone());
     let plan = EvalPlan {
         methods,
         runs: args.runs,

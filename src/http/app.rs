@@ -39,11 +39,11 @@ impl App {
         let store = Store::open(&args.data_dir)
             .await
             .with_context(|| format!("opening the data folder {}", args.data_dir.display()))?;
-        let backends = crate::backends::build(&args.backends).context("setting up the backends")?;
         let cpu = match args.workers {
             Some(workers) => CpuPool::new(workers),
             None => CpuPool::per_core(),
         };
+        let backends = crate::backends::build(&args.backends, &cpu).context("setting up the backends")?;
         let workers = cpu.workers();
         let runner = Runner::new(backends, cpu, args.backends.pad_prompt.clone());
         let runner = Arc::new(match &args.eager_artifacts {

@@ -216,4 +216,9 @@ pub enum WarningCode {
     GroundFitWeak,
     /// An option that needs `camera` (`drop_radius_m`) was given without one and not used.
     CameraOptionIgnored,
+    /// The semantic hazards came from a closed-vocabulary detector (the local YOLOX): it
+    /// sees only its classes. The message names the detector.
+    ClosedVocabulary,
+    /// A prompt (or the pad) is not in the detector's closed vocabulary: it was not looked for.
+    OutsideVocabulary,
 }

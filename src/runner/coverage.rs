@@ -7,6 +7,7 @@ use crate::pipeline::options::{Method, RunOptions};
 use crate::pipeline::result::{
     Coverage, DepthSource, GeometryCoverage, SemanticCoverage, SemanticSource, Warning, WarningCode,
 };
+use crate::runner::plan::Semantic;
 
 /// What raised ground is, in the words of `unseen`.
 const GEOMETRIC_KINDS: &str = "raised or uneven ground (steps, decks, roofs, walls)";
@@ -25,6 +26,8 @@ pub struct Looked {
     pub client_depth: bool,
     pub semantic: Option<SemanticSource>,
     pub vocabulary: Option<Vec<String>>,
+    /// The prompts the detector has no class for.
+    pub outside_vocabulary: Vec<String>,
     /// Agent 1 answered.
     pub vlm: bool,
 }
@@ -39,6 +42,11 @@ pub fn of_run(looked: Looked) -> Coverage {
     }
     if looked.semantic.is_none() {
         unseen.push(SEMANTIC_KINDS.to_string());
+    } else if !looked.outside_vocabulary.is_empty() {
+        unseen.push(format!(
+            "{}: not in the detector's vocabulary",
+            looked.outside_vocabulary.join(", ")
+        ));
     }
     Coverage {
         geometry: GeometryCoverage {
@@ -62,7 +70,14 @@ pub fn of_run(looked: Looked) -> Coverage {
 
 /// What the coverage leaves to say: nothing checked, semantic hazards not checked, a
 /// preference that was not used. (A missing depth is said by the depth stage.)
-pub fn warnings(coverage: &Coverage, backends: &Backends, options: &RunOptions, ranked_by_agent: bool) -> Vec<Warning> {
+/// `planned` is where the run's method looks for semantic hazards.
+pub fn warnings(
+    coverage: &Coverage,
+    backends: &Backends,
+    planned: Semantic,
+    options: &RunOptions,
+    ranked_by_agent: bool,
+) -> Vec<Warning> {
     let mut warnings = Vec::new();
     if !coverage.checked_anything() {
         warnings.push(Warning::new(
@@ -72,10 +87,13 @@ pub fn warnings(coverage: &Coverage, backends: &Backends, options: &RunOptions, 
              verdict are given",
         ));
     } else if !coverage.semantic.checked {
-        let why = if backends.detector.is_some() {
-            "the detector gave no answer"
-        } else {
-            "no detector is configured and no hazard mask was sent"
+        let why = match (backends.detector.is_some(), planned) {
+            (false, _) => "no detector is configured and no hazard mask was sent",
+            (true, Semantic::None) => {
+                "the method does not look for them; the configured detector is used by methods detector+geometry and \
+                 seesay"
+            }
+            (true, _) => "the detector gave no answer",
         };
         warnings.push(Warning::new(
             WarningCode::SemanticUnchecked,
@@ -164,8 +182,20 @@ mod tests {
             client_depth: true,
             semantic,
             vocabulary: Some(vec!["person".into()]),
+            outside_vocabulary: Vec::new(),
             vlm: false,
         }
+    }
+
+    #[test]
+    fn prompts_outside_the_vocabulary_are_named_as_unseen() {
+        let coverage = of_run(Looked {
+            outside_vocabulary: vec!["garden hose".into(), "awning-tricycle".into()],
+            ..looked(true, Some(SemanticSource::Detector))
+        });
+        assert!(coverage.semantic.checked);
+        let named = coverage.unseen.iter().find(|u| u.contains("vocabulary")).unwrap();
+        assert!(named.contains("garden hose, awning-tricycle"), "{named}");
     }
 
     #[test]
@@ -173,7 +203,13 @@ mod tests {
         let coverage = of_run(looked(false, None));
         assert!(!coverage.checked_anything());
         assert_eq!(coverage.unseen.len(), 2);
-        let warnings = warnings(&coverage, &Backends::default(), &RunOptions::default(), false);
+        let warnings = warnings(
+            &coverage,
+            &Backends::default(),
+            Semantic::None,
+            &RunOptions::default(),
+            false,
+        );
         assert_eq!(warnings.len(), 1);
         assert_eq!(warnings[0].code, WarningCode::NothingChecked);
         assert!(warnings[0].message.contains("depth map") && warnings[0].message.contains("detector"));
@@ -187,10 +223,16 @@ mod tests {
             coverage.semantic.vocabulary, None,
             "no vocabulary without a semantic source"
         );
-        let codes: Vec<WarningCode> = warnings(&coverage, &Backends::default(), &RunOptions::default(), false)
-            .into_iter()
-            .map(|w| w.code)
-            .collect();
+        let codes: Vec<WarningCode> = warnings(
+            &coverage,
+            &Backends::default(),
+            Semantic::None,
+            &RunOptions::default(),
+            false,
+        )
+        .into_iter()
+        .map(|w| w.code)
+        .collect();
         assert_eq!(codes, [WarningCode::SemanticUnchecked]);
     }
 
@@ -201,11 +243,11 @@ mod tests {
             preference: Some("close to the garage door".into()),
             ..RunOptions::default()
         };
-        let found = warnings(&coverage, &Backends::default(), &options, false);
+        let found = warnings(&coverage, &Backends::default(), Semantic::Detector, &options, false);
         assert_eq!(found.len(), 1);
         assert_eq!(found[0].code, WarningCode::PreferenceIgnored);
         assert!(found[0].message.contains("garage door"));
-        assert!(warnings(&coverage, &Backends::default(), &options, true).is_empty());
+        assert!(warnings(&coverage, &Backends::default(), Semantic::Detector, &options, true).is_empty());
     }
 
     #[test]

@@ -267,11 +267,16 @@ impl Runner {
             client_depth: batch.depth.is_some(),
             semantic: semantic.source,
             vocabulary: refined.vocabulary.clone().or(semantic.vocabulary.clone()),
+            outside_vocabulary: match refined.vocabulary {
+                Some(_) => refined.outside_vocabulary.clone(),
+                None => semantic.outside_vocabulary.clone(),
+            },
             vlm: refined.assessment.is_some(),
         });
         run.warnings.extend(coverage::warnings(
             &coverage,
             &self.backends,
+            plan.semantic,
             options,
             plan.agent_ranking,
         ));

@@ -4,7 +4,6 @@
 
 pub mod admission;
 pub mod coverage;
-mod cpu;
 pub mod events;
 mod execute;
 pub mod hub;
@@ -14,6 +13,6 @@ pub mod pool;
 pub mod stages;
 mod state;
 
-pub use cpu::{CpuError, CpuPool};
+pub use crate::cpu::{CpuError, CpuPool};
 pub use events::{EventSink, NoEvents, Stage, StageState};
 pub use execute::{Artifact, RunError, RunOutput, Runner, ARTIFACT_NAMES};

@@ -26,9 +26,10 @@ pub async fn run_command(args: RunArgs) -> anyhow::Result<()> {
     let limits = DecodeLimits {
         max_pixels: args.max_frame_pixels,
     };
+    let cpu = CpuPool::per_core();
     let runner = Runner::new(
-        crate::backends::build(&args.backends)?,
-        CpuPool::per_core(),
+        crate::backends::build(&args.backends, &cpu)?,
+        cpu,
         args.backends.pad_prompt.clone(),
     );
 

@@ -193,7 +193,7 @@ async fn dispatch(
             let id = job.id;
             // A panic anywhere in the run ends the run, not the pool, and not silently.
             if let Err(panic) = AssertUnwindSafe(run_job(&context, job)).catch_unwind().await {
-                let text = super::cpu::panic_message(panic);
+                let text = crate::cpu::panic_message(panic);
                 tracing::error!(run_id = %id, panic = %text, "the run task panicked");
                 if context.hub.is_active(id) {
                     let failure = RunFailure::new("internal", format!("the run stopped on an internal error: {text}"));
@@ -307,7 +307,7 @@ async fn execute(context: &Context, job: Job) -> RunOutcome {
         Ok(Err(error)) => RunOutcome::Failed(RunFailure::new("internal", error.to_string())),
         Err(error) => {
             let message = if error.is_panic() {
-                let text = super::cpu::panic_message(error.into_panic());
+                let text = crate::cpu::panic_message(error.into_panic());
                 format!("the run stopped on an internal error: {text}")
             } else {
                 "the run was stopped".to_string()

@@ -28,6 +28,14 @@ impl<'a> RunState<'a> {
         self.warnings.push(Warning::new(code, message));
     }
 
+    /// [`RunState::warn`], unless the same warning was given already (by an earlier round).
+    pub fn warn_once(&mut self, code: WarningCode, message: impl Into<String>) {
+        let warning = Warning::new(code, message);
+        if !self.warnings.contains(&warning) {
+            self.warnings.push(warning);
+        }
+    }
+
     /// Runs one stage, sending its events and adding its wall time (a stage
     /// that runs in several rounds adds up).
     pub async fn timed<T>(&mut self, stage: Stage, work: impl Future<Output = T>) -> T {

@@ -51,6 +51,9 @@ impl Server {
             .arg(data_dir)
             .args(args)
             .env_remove("SEESAY_API_KEYS")
+            // No local detector unless a test asks (`SEESAY_DETECTOR` in `env`): with
+            // ORT_DYLIB_PATH set the default would load YOLOX into every server.
+            .env("SEESAY_DETECTOR", "none")
             .env("RUST_LOG", if logged { "trace" } else { "warn" })
             .stdout(Stdio::piped())
             .stderr(if logged { Stdio::piped() } else { Stdio::inherit() });

@@ -127,35 +127,88 @@ pub(super) fn walker_at(layout: &Layout, w: &Walker, frames_before_end: f64) -> 
     )
 }
 
+/// Trousers and hair, chosen from the shirt so the scene's random sequence (and so
+/// every layout) does not depend on them.
+const TROUSERS: [[f64; 3]; 4] = [
+    [42.0, 50.0, 88.0],
+    [70.0, 62.0, 50.0],
+    [35.0, 35.0, 38.0],
+    [95.0, 100.0, 110.0],
+];
+const HAIR: [[f64; 3]; 3] = [[55.0, 38.0, 22.0], [25.0, 22.0, 20.0], [150.0, 110.0, 60.0]];
+const SHOES: [f64; 3] = [30.0, 30.0, 32.0];
+
+/// Which part of a standing figure a point is, in head units `u` (the figure is 8.6 `u`
+/// tall) from the point between its feet, `up` upwards: legs with a gap between them and
+/// shoes, a torso with arms beside it and hands below, a neck, a head with hair on top.
+fn figure_part(dx: f64, up: f64) -> Option<FigurePart> {
+    let ellipse = |cx: f64, cy: f64, rx: f64, ry: f64| ((dx - cx) / rx).powi(2) + ((up - cy) / ry).powi(2) <= 1.0;
+    let side = dx.abs();
+    if ellipse(0.0, 8.2, 0.62, 0.4) && up > 7.9 {
+        Some(FigurePart::Hair)
+    } else if ellipse(0.0, 7.85, 0.6, 0.7) || (side <= 0.25 && (6.8..7.3).contains(&up)) {
+        Some(FigurePart::Skin)
+    } else if side <= 1.1 && (3.8..6.9).contains(&up) || (1.1..1.6).contains(&side) && (4.2..6.8).contains(&up) {
+        Some(FigurePart::Shirt)
+    } else if ellipse(1.35, 3.9, 0.3, 0.35) || ellipse(-1.35, 3.9, 0.3, 0.35) {
+        Some(FigurePart::Skin)
+    } else if (0.1..1.0).contains(&side) && (0.0..0.3).contains(&up) {
+        Some(FigurePart::Shoe)
+    } else if (0.1..0.9).contains(&side) && (0.2..4.0).contains(&up) {
+        Some(FigurePart::Trousers)
+    } else {
+        None
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum FigurePart {
+    Hair,
+    Skin,
+    Shirt,
+    Trousers,
+    Shoe,
+}
+
+/// A person standing at `foot`: seen obliquely, an upright figure about 1 m of ground
+/// tall in the image and half a metre wide, each point as high above the ground as it
+/// is up the figure (to 1.75 m at the top of the head), shaded round at its sides.
 pub(super) fn person(layout: &Layout, w: &Walker, foot: (f64, f64), canvas: &mut Canvas) {
     let cam = layout.camera;
     let ppm = cam.px_per_m(foot.1);
-    // Seen obliquely, a standing person is a blob leaning up the image.
-    let (rx, ry) = ((0.25 * ppm).max(1.5), (0.5 * ppm).max(2.0));
-    let (cx, cy) = (foot.0, foot.1 - ry * 0.8);
-    let head = (cx, cy - ry * 0.55, (0.12 * ppm).max(1.0));
-    for y in (cy - ry).floor() as i64..=(cy + ry).ceil() as i64 {
-        for x in (cx - rx).floor() as i64..=(cx + rx).ceil() as i64 {
-            let (dx, dy) = ((x as f64 - cx) / rx, (y as f64 - cy) / ry);
-            let d2 = dx * dx + dy * dy;
-            if d2 > 1.0 {
-                continue;
-            }
-            let hx = x as f64 - head.0;
-            let hy = y as f64 - head.1;
-            let h2 = (hx * hx + hy * hy) / (head.2 * head.2);
-            // A torso sloping from 0.5 m at its rim to 1.4 m, the gaps beside the arms lower,
-            // the head a separate bump up to 1.75 m: a person is not flat.
-            let arm_gap = (0.55..0.7).contains(&dx.abs());
-            let (z, rgb) = if h2 <= 1.0 {
-                (1.55 + 0.2 * (1.0 - h2).sqrt(), w.skin)
-            } else {
-                let torso = (0.5 + 0.9 * (1.0 - d2.sqrt())) * if arm_gap { 0.8 } else { 1.0 };
-                (torso, if arm_gap { shade(w.shirt, 0.75) } else { w.shirt })
+    let u = (ppm / 8.6).max(0.35);
+    let pick = (w.shirt[0] + w.shirt[1] * 3.0 + w.shirt[2] * 7.0) as usize;
+    let (trousers, hair) = (TROUSERS[pick % TROUSERS.len()], HAIR[pick / 3 % HAIR.len()]);
+    let (x0, x1) = ((foot.0 - 1.7 * u).floor() as i64, (foot.0 + 1.7 * u).ceil() as i64);
+    let (y0, y1) = ((foot.1 - 8.7 * u).floor() as i64, foot.1.ceil() as i64);
+    let mut drawn: Option<[i64; 4]> = None;
+    for y in y0..=y1 {
+        for x in x0..=x1 {
+            // The pixel's centre, in head units from the feet.
+            let dx = (x as f64 + 0.5 - foot.0) / u;
+            let up = (foot.1 - (y as f64 + 0.5)) / u;
+            let Some(part) = figure_part(dx, up) else { continue };
+            let colour = match part {
+                FigurePart::Hair => hair,
+                FigurePart::Skin => w.skin,
+                FigurePart::Shirt => w.shirt,
+                FigurePart::Trousers => trousers,
+                FigurePart::Shoe => SHOES,
             };
-            let disparity = cam.disparity(foot.1, z);
-            canvas.put(x, y, disparity, rgb, Surface::Person);
+            let round = 0.78 + 0.22 * (1.0 - (dx / 1.6).powi(2)).max(0.0);
+            let z = (1.75 * up / 8.6).clamp(0.02, 1.75);
+            if canvas.put(x, y, cam.disparity(foot.1, z), shade(colour, round), Surface::Person) {
+                drawn = Some(match drawn {
+                    None => [x, y, x, y],
+                    Some(b) => [b[0].min(x), b[1].min(y), b[2].max(x), b[3].max(y)],
+                });
+            }
         }
+    }
+    if let Some([x0, y0, x1, y1]) = drawn {
+        canvas
+            .people
+            .push([x0 as f64, y0 as f64, (x1 - x0 + 1) as f64, (y1 - y0 + 1) as f64]);
     }
 }
 
@@ -210,6 +263,7 @@ pub(super) fn render_frame(layout: &Layout, frame: usize, frames: usize) -> Canv
         rgb: vec![[0.0; 3]; width * height],
         disparity: vec![0.0; width * height],
         surface: vec![Surface::Lawn; width * height],
+        people: Vec::new(),
     };
     ground(layout, &mut canvas);
     pad(layout, &mut canvas);

@@ -117,6 +117,9 @@ pub struct SceneLabel {
     pub camera: crate::pipeline::camera::Camera,
     /// How the depth maps are written (the run option `depth_convention`).
     pub depth_convention: DepthConvention,
+    /// The boxes `[x, y, w, h]` of the people in view in the decision frame (the pixels
+    /// each is drawn on), for checking a detector.
+    pub people: Vec<[f64; 4]>,
 }
 
 /// One generated batch, in memory.
@@ -235,6 +238,7 @@ pub fn generate_batch(
             objects: layout.objects,
             camera: layout.camera.option(),
             depth_convention: convention,
+            people: last.people.clone(),
         },
     }
 }

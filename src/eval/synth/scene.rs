@@ -71,6 +71,8 @@ pub(super) struct Canvas {
     pub(super) rgb: Vec<[f64; 3]>,
     pub(super) disparity: Vec<f64>,
     pub(super) surface: Vec<Surface>,
+    /// The box `[x, y, w, h]` of the pixels each person was drawn on (the people in view).
+    pub(super) people: Vec<[f64; 4]>,
 }
 
 impl Canvas {
@@ -80,13 +82,16 @@ impl Canvas {
     }
 
     /// Paints a pixel if it is nearer than what is there (a z-buffer).
-    pub(super) fn put(&mut self, x: i64, y: i64, disparity: f64, rgb: [f64; 3], surface: Surface) {
-        if let Some(i) = self.index(x, y) {
-            if disparity >= self.disparity[i] {
+    /// Draws a pixel unless something nearer is there; whether it was drawn.
+    pub(super) fn put(&mut self, x: i64, y: i64, disparity: f64, rgb: [f64; 3], surface: Surface) -> bool {
+        match self.index(x, y) {
+            Some(i) if disparity >= self.disparity[i] => {
                 self.disparity[i] = disparity;
                 self.rgb[i] = rgb;
                 self.surface[i] = surface;
+                true
             }
+            _ => false,
         }
     }
 }

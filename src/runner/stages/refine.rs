@@ -26,6 +26,8 @@ pub struct Refined {
     pub prompts: Option<Vec<String>>,
     /// The prompts of the last refined detection that answered (empty: nothing left to detect).
     pub vocabulary: Option<Vec<String>>,
+    /// The prompts of that detection outside the detector's vocabulary.
+    pub outside_vocabulary: Vec<String>,
     /// Agent 1's last verdict and the share of samples agreeing with it.
     pub assessment: Option<(PadAssessment, f64)>,
     pub pad_bbox: Option<[f64; 4]>,
@@ -56,6 +58,7 @@ pub async fn refine(
         unsafe_mask: None,
         prompts: None,
         vocabulary: None,
+        outside_vocabulary: Vec::new(),
         assessment: None,
         pad_bbox: input.pad_bbox,
     };
@@ -112,6 +115,8 @@ pub async fn refine(
         refined.prompts = Some(prompts.clone());
         refined.assessment = Some((answer, agreement));
         let client = input.client_hazards.clone();
+        let mut looked_for = prompts.clone();
+        let mut outside_vocabulary = Vec::new();
         let mask = if prompts.is_empty() {
             // Nothing left to detect: the refined semantic map is empty.
             runner
@@ -124,12 +129,14 @@ pub async fn refine(
                 pass_prompts.push(runner.pad_prompt.clone());
             }
             match detect(runner, Stage::DetectRefined, &decision, &pass_prompts, run).await {
-                Ok(detections) => {
+                Ok(detected) => {
+                    looked_for = detected.looked_for(&prompts);
+                    outside_vocabulary = detected.outside_vocabulary;
                     // The pad stays a hazard when agent 1 listed it.
                     let (pad, hazards) = if lists_pad(&runner.pad_prompt, &prompts) {
-                        (None, detections)
+                        (None, detected.detections)
                     } else {
-                        split_pad(&runner.pad_prompt, detections)
+                        split_pad(&runner.pad_prompt, detected.detections)
                     };
                     refined.pad_bbox = refined.pad_bbox.or(pad);
                     runner
@@ -152,7 +159,8 @@ pub async fn refine(
             .cpu(fusing(input.gradient_unsafe.clone(), Some(mask.clone()), width, height))
             .await?;
         refined.unsafe_mask = Some(mask);
-        refined.vocabulary = Some(prompts.clone());
+        refined.vocabulary = Some(looked_for);
+        refined.outside_vocabulary = outside_vocabulary;
     }
     Ok(refined)
 }

@@ -6,6 +6,7 @@ use std::sync::Arc;
 
 use image::RgbImage;
 
+use crate::backends::detections::label;
 use crate::pipeline::hazards::{self, Detection};
 use crate::pipeline::result::{SemanticSource, WarningCode};
 use crate::pipeline::Mask;
@@ -30,6 +31,26 @@ pub struct SemanticHazards {
     pub source: Option<SemanticSource>,
     /// The prompts the detector answered (detector sources only).
     pub vocabulary: Option<Vec<String>>,
+    /// The prompts it has no class for (a closed vocabulary).
+    pub outside_vocabulary: Vec<String>,
+}
+
+/// One detection pass that answered.
+pub struct Detected {
+    pub detections: Vec<Detection>,
+    /// The hazard prompts the detector has no class for (the pad's is said apart).
+    pub outside_vocabulary: Vec<String>,
+}
+
+impl Detected {
+    /// `prompts` without those outside the vocabulary: what the pass looked for.
+    pub fn looked_for(&self, prompts: &[String]) -> Vec<String> {
+        prompts
+            .iter()
+            .filter(|p| !self.outside_vocabulary.iter().any(|o| o == p.trim()))
+            .cloned()
+            .collect()
+    }
 }
 
 /// The run's semantic hazards from `source`. `prompts` are the initial ones; the pad
@@ -49,6 +70,7 @@ pub async fn hazards(
         pad_bbox,
         source: client_hazards.is_some().then_some(SemanticSource::ClientMask),
         vocabulary: None,
+        outside_vocabulary: Vec::new(),
     };
     match source {
         Semantic::None => {}
@@ -58,11 +80,12 @@ pub async fn hazards(
                 pass_prompts.push(runner.pad_prompt.clone());
             }
             match detect(runner, Stage::Detect, decision, &pass_prompts, run).await {
-                Ok(detections) => {
-                    let (pad, hazards) = split_pad(&runner.pad_prompt, detections);
+                Ok(detected) => {
+                    found.vocabulary = Some(detected.looked_for(prompts));
+                    found.outside_vocabulary = detected.outside_vocabulary;
+                    let (pad, hazards) = split_pad(&runner.pad_prompt, detected.detections);
                     found.pad_bbox = pad_bbox.or(pad);
                     found.source = Some(SemanticSource::Detector);
-                    found.vocabulary = Some(prompts.to_vec());
                     found.unsafe_mask = Some(
                         runner
                             .cpu(move || {
@@ -78,9 +101,13 @@ pub async fn hazards(
         Semantic::FlatGround => {
             let prompts = [FLAT_GROUND_PROMPT.to_string()];
             match detect(runner, Stage::Detect, decision, &prompts, run).await {
-                Ok(detections) => {
+                Ok(Detected {
+                    detections,
+                    outside_vocabulary,
+                }) => {
                     found.source = Some(SemanticSource::FlatGround);
                     found.vocabulary = Some(prompts.to_vec());
+                    found.outside_vocabulary = outside_vocabulary;
                     found.unsafe_mask = Some(
                         runner
                             .cpu(move || {
@@ -137,15 +164,17 @@ pub async fn hazards(
     Ok(found)
 }
 
-/// One detection pass as `stage`; the pass's own warnings join the run's.
-/// Err is the warning to give: the pass found nothing usable.
+/// One detection pass as `stage`; the pass's own warnings join the run's, and a
+/// closed-vocabulary detector's are said: which detector it is, and each prompt
+/// (the pad's apart) it cannot see. Err is the warning to give: the pass found
+/// nothing usable.
 pub async fn detect(
     runner: &Runner,
     stage: Stage,
     frame: &Arc<RgbImage>,
     prompts: &[String],
     run: &mut RunState<'_>,
-) -> Result<Vec<Detection>, String> {
+) -> Result<Detected, String> {
     let detector = runner.backends.detector.clone().ok_or("no detector is configured")?;
     let report = run
         .timed(stage, detector.detect_reporting(frame.clone(), prompts))
@@ -153,6 +182,34 @@ pub async fn detect(
         .map_err(|e| format!("the detector failed ({e}); its hazards are missing from this pass"))?;
     for warning in report.warnings {
         run.warn(WarningCode::DetectorPartial, warning);
+    }
+    let mut outside_vocabulary = Vec::new();
+    if let Some(vocabulary) = detector.closed_vocabulary() {
+        run.warn_once(
+            WarningCode::ClosedVocabulary,
+            format!(
+                "semantic hazards came from the local detector ({}): it sees only its classes, and from above \
+                 it misses some people; an open-vocabulary detector (--detector dinox) sees more",
+                detector.describe()
+            ),
+        );
+        for prompt in report.unseen {
+            if label(&prompt) == label(&runner.pad_prompt) {
+                run.warn_once(
+                    WarningCode::OutsideVocabulary,
+                    format!(
+                        "the {vocabulary} vocabulary has no landing pad ({prompt:?}): the pad is unknown unless the \
+                         options give pad_bbox"
+                    ),
+                );
+            } else {
+                run.warn_once(
+                    WarningCode::OutsideVocabulary,
+                    format!("'{prompt}' is not in the {vocabulary} vocabulary: it was not looked for"),
+                );
+                outside_vocabulary.push(prompt);
+            }
+        }
     }
     let mut detections = report.detections;
     if detections.len() > MAX_DETECTIONS {
@@ -166,12 +223,15 @@ pub async fn detect(
         detections.sort_by(|a, b| b.score.total_cmp(&a.score));
         detections.truncate(MAX_DETECTIONS);
     }
-    Ok(detections)
+    Ok(Detected {
+        detections,
+        outside_vocabulary,
+    })
 }
 
 /// Separates the pad from the hazards: the best-scoring pad box `[x, y, w, h]`.
 pub fn split_pad(pad_prompt: &str, detections: Vec<Detection>) -> (Option<[f64; 4]>, Vec<Detection>) {
-    let pad_label = pad_prompt.trim().to_lowercase();
+    let pad_label = label(pad_prompt);
     let (pads, hazards): (Vec<Detection>, Vec<Detection>) = detections.into_iter().partition(|d| d.label == pad_label);
     let best = pads.into_iter().max_by(|a, b| a.score.total_cmp(&b.score));
     (
@@ -182,8 +242,8 @@ pub fn split_pad(pad_prompt: &str, detections: Vec<Detection>) -> (Option<[f64; 
 
 /// Whether `prompts` name the pad (the VLM lists it when it is unsafe).
 pub fn lists_pad(pad_prompt: &str, prompts: &[String]) -> bool {
-    let pad_label = pad_prompt.trim().to_lowercase();
-    prompts.iter().any(|p| p.trim().to_lowercase() == pad_label)
+    let pad_label = label(pad_prompt);
+    prompts.iter().any(|p| label(p) == pad_label)
 }
 
 /// `mask ∨ other` when there is another.
