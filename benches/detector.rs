@@ -126,11 +126,11 @@ fn main() {
         "one {}×{} YOLOX-nano inference, {THREADS} thread(s), median of {RUNS}, best of {ROUNDS} rounds:",
         input.0, input.1
     );
-    println!("  ort (Rust)            {rust_best:8.2} ms");
+    println!("  {:<30}{rust_best:8.2} ms", "ort (Rust)");
     match &python_best {
         Ok((python, version)) => {
-            println!("  onnxruntime {version} (Python) {python:8.2} ms");
-            println!("  ratio ort / Python    {:8.3}", rust_best / python);
+            println!("  {:<30}{python:8.2} ms", format!("onnxruntime {version} (Python)"));
+            println!("  {:<30}{:8.3}", "ratio ort / Python", rust_best / python);
         }
         Err(why) => println!("  Python side skipped: {why}"),
     }

@@ -255,6 +255,49 @@ fn a_class_list_of_another_length_is_a_start_up_error() {
     );
 }
 
+#[test]
+fn an_export_of_another_input_size_and_class_list_decodes_through_inference() {
+    let Some(library) = onnx::runtime_library() else { return };
+    // A 64×64 input has 8² + 4² + 2² = 84 rows; two classes make 7 columns.
+    let mut values = vec![0f32; 84 * 7];
+    // Row 9: stride 8, cell (1, 1): centre (12, 10), 8 × 16 input pixels, class 1 at 0.8.
+    values[9 * 7..10 * 7].copy_from_slice(&[0.5, 0.25, 0.0, 2f32.ln(), 1.0, 0.1, 0.8]);
+    let dir = tempfile::tempdir().unwrap();
+    let model = dir.path().join("yolox_tiny_64.onnx");
+    std::fs::write(&model, onnx::constant_yolox_model(64, 64, 84, 7, &values)).unwrap();
+    let classes = dir.path().join("classes.txt");
+    std::fs::write(&classes, "garden hose\nsports ball\n").unwrap();
+    let detector = YoloxDetector::load(
+        &YoloxConfig {
+            model_path: Some(model),
+            classes_path: Some(classes),
+            ..config(library, 0.25, 0)
+        },
+        CpuPool::new(1),
+    )
+    .unwrap();
+    assert_eq!(detector.input_size(), (64, 64));
+    let description = detector.describe();
+    assert!(
+        description.contains("64×64") && description.contains("2 classes"),
+        "{description}"
+    );
+    // A 128×128 frame is halved into the input: boxes come back doubled.
+    let frame = RgbImage::new(128, 128);
+    let report = detector
+        .detect_blocking(&frame, &["ball".to_string(), "hose".into(), "person".into()])
+        .unwrap();
+    assert_eq!(report.detections.len(), 1, "{:?}", report.detections);
+    let ball = &report.detections[0];
+    assert_eq!(ball.label, "ball");
+    assert!((ball.score - 0.8).abs() < 1e-6);
+    for (a, b) in ball.bbox.iter().zip([16.0, 4.0, 32.0, 36.0]) {
+        assert!((a - b).abs() < 1e-4, "{:?}", ball.bbox);
+    }
+    // "hose" is not "garden hose"; this class list has no person.
+    assert_eq!(report.unseen, ["hose", "person"]);
+}
+
 #[derive(Parser)]
 struct Flags {
     #[command(flatten)]
@@ -275,7 +318,7 @@ fn the_default_detector_is_yolox_when_onnx_runtime_is_found() {
     let Some(library) = onnx::runtime_library() else { return };
     let found = build(&["--ort-lib", library.to_str().unwrap()]);
     let description = found.detector.expect("auto loads the local detector").describe();
-    assert!(description.starts_with("yolox"), "{description}");
+    assert!(description.starts_with("YOLOX"), "{description}");
 }
 
 #[test]

@@ -59,7 +59,7 @@ async fn with_onnx_runtime_the_defaults_detect_with_the_shipped_yolox() {
     assert_eq!(status, 200);
     let detector = ready["backends"]["detector"].as_str().unwrap_or_default();
     assert!(
-        detector.starts_with("yolox") && detector.contains("yolox_nano.onnx"),
+        detector.starts_with("YOLOX") && detector.contains("yolox_nano.onnx"),
         "{ready}"
     );
     assert_eq!(ready["default_method"], "detector+geometry");

@@ -122,7 +122,7 @@ impl YoloxDetector {
             side => format!("tiles of {side} px"),
         };
         let description = format!(
-            "yolox {name}, {}×{} input, {classes}, {tiles}, on ONNX Runtime {}",
+            "YOLOX {name}, {}×{} input, {classes}, {tiles}, on ONNX Runtime {}",
             input.0, input.1, rt.version
         );
         Ok(Self {

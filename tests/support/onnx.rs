@@ -234,3 +234,28 @@ pub fn rank3_input_model() -> Vec<u8> {
         )],
     )
 }
+
+/// A raw-YOLOX-shaped model whose output does not depend on its image: input
+/// `images [1,3,height,width]`, output `output [1,rows,columns]` = `values` (a
+/// `Constant` node), for decoding through real inference at sizes and class counts
+/// the shipped model does not have.
+pub fn constant_yolox_model(height: i64, width: i64, rows: i64, columns: i64, values: &[f32]) -> Vec<u8> {
+    assert_eq!(values.len() as i64, rows * columns);
+    let raw: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+    let tensor = [1, rows, columns]
+        .iter()
+        .fold(Message::default(), |t, &d| t.int(1, d))
+        .int(2, FLOAT)
+        .bytes(9, &raw);
+    // AttributeProto of type TENSOR (4): the tensor is field 5.
+    let value = Message::default().string(1, "value").message(5, tensor).int(20, 4);
+    model(
+        vec![node("Constant", &[], &["output"], vec![value])],
+        vec![tensor_info(
+            "images",
+            FLOAT,
+            &[Fixed(1), Fixed(3), Fixed(height), Fixed(width)],
+        )],
+        vec![tensor_info("output", FLOAT, &[Fixed(1), Fixed(rows), Fixed(columns)])],
+    )
+}
