@@ -197,6 +197,10 @@ pub struct ServeArgs {
     /// The most pixels one frame may have.
     #[arg(long, env = "SEESAY_MAX_FRAME_PIXELS", default_value_t = 40_000_000)]
     pub max_frame_pixels: u64,
+    /// Memory the posted bodies and the runs under way may hold (e.g. 1GiB); default a
+    /// quarter of the machine's or the cgroup's memory, at least 256MiB.
+    #[arg(long, env = "SEESAY_MEMORY_BUDGET", value_parser = parse_size)]
+    pub memory_budget: Option<usize>,
     /// Comma-separated API keys; none: the API is open.
     #[arg(long, env = "SEESAY_API_KEYS", hide_env_values = true)]
     pub api_keys: Option<Secret>,

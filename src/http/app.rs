@@ -16,6 +16,7 @@ use tokio::task::JoinHandle;
 use super::{auth, listen, prometheus, retention, router, AppState, Shared};
 use crate::config::{EagerArtifacts, ServeArgs};
 use crate::pipeline::decode::DecodeLimits;
+use crate::runner::budget::{self, MemoryBudget};
 use crate::runner::coverage::ConfiguredCoverage;
 use crate::runner::pool::{Job, Pool, PoolConfig};
 use crate::runner::{CpuPool, Runner};
@@ -52,6 +53,10 @@ impl App {
         });
         let limits = DecodeLimits {
             max_pixels: args.max_frame_pixels,
+        };
+        let budget = match args.memory_budget {
+            Some(bytes) => bytes as u64,
+            None => budget::default_total().unwrap_or(budget::MIN_DEFAULT_BYTES),
         };
         let (stop, shutdown) = watch::channel(false);
         let recovery = store.recover().await.context("recovering runs from the database")?;
@@ -104,6 +109,7 @@ impl App {
             body_read_timeout: args.body_read_timeout,
             max_body: args.max_body,
             decoding: tokio::sync::Semaphore::new(1),
+            budget: MemoryBudget::new(budget),
             keys: auth::ApiKeys::parse(args.api_keys.as_ref().map(Secret::expose)),
             metrics,
             shutdown,
@@ -112,6 +118,7 @@ impl App {
         tracing::info!(
             workers,
             run_slots,
+            memory_budget_mib = budget >> 20,
             queue_capacity = args.queue_capacity,
             api_keys = state.keys.count(),
             "seesay is set up"

@@ -34,6 +34,9 @@ pub enum ApiError {
     InvalidOptions(String),
     #[error("the run queue is full ({capacity} runs accepted and not finished); retry after {retry_after_s} s")]
     QueueFull { capacity: usize, retry_after_s: u64 },
+    /// The memory budget is taken by the runs under way (`detail` says how much).
+    #[error("{detail}; retry after {retry_after_s} s")]
+    MemoryFull { detail: String, retry_after_s: u64 },
     #[error("{0}")]
     NotReady(String),
     /// A bug or a broken disk: logged in full, answered in general terms.
@@ -64,7 +67,7 @@ impl ApiError {
             ApiError::PayloadTooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
             ApiError::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             ApiError::InvalidOptions(_) => StatusCode::UNPROCESSABLE_ENTITY,
-            ApiError::QueueFull { .. } => StatusCode::TOO_MANY_REQUESTS,
+            ApiError::QueueFull { .. } | ApiError::MemoryFull { .. } => StatusCode::TOO_MANY_REQUESTS,
             ApiError::NotReady(_) => StatusCode::SERVICE_UNAVAILABLE,
             ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
@@ -81,6 +84,7 @@ impl ApiError {
             ApiError::UnsupportedMediaType(_) => "unsupported-media-type",
             ApiError::InvalidOptions(_) => "invalid-options",
             ApiError::QueueFull { .. } => "queue-full",
+            ApiError::MemoryFull { .. } => "memory-full",
             ApiError::NotReady(_) => "not-ready",
             ApiError::Internal(_) => "internal",
         }
@@ -129,7 +133,7 @@ impl IntoResponse for ApiError {
             HeaderValue::from_static("application/problem+json"),
         );
         match &self {
-            ApiError::QueueFull { retry_after_s, .. } => {
+            ApiError::QueueFull { retry_after_s, .. } | ApiError::MemoryFull { retry_after_s, .. } => {
                 headers.insert(header::RETRY_AFTER, HeaderValue::from(*retry_after_s));
             }
             ApiError::Unauthorized => {

@@ -40,6 +40,8 @@ use crate::store::Store;
 #[derive(Clone)]
 struct AppState(Arc<Shared>);
 
+use crate::runner::budget::MemoryBudget;
+
 struct Shared {
     store: Store,
     pool: Arc<Pool>,
@@ -52,6 +54,8 @@ struct Shared {
     /// One posted batch decodes at a time: each already spreads over every core, and
     /// more at once only crowd out the runs (`seesay-load`, README).
     decoding: tokio::sync::Semaphore,
+    /// `--memory-budget`: the bytes posted bodies and runs under way may hold.
+    budget: MemoryBudget,
     keys: auth::ApiKeys,
     metrics: PrometheusHandle,
     /// Turns true when the service begins to shut down.

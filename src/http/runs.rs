@@ -18,9 +18,10 @@ use uuid::Uuid;
 use super::run_view::Run;
 use super::{ApiError, AppState, Problem};
 use crate::domain::RunStatus;
-use crate::pipeline::decode::{check_counts, Batch, EncodedBatch};
+use crate::pipeline::decode::{batch_cost, check_counts, Batch, EncodedBatch};
 use crate::pipeline::options::RunOptions;
-use crate::runner::admission::Permit;
+use crate::runner::admission::{Permit, QueueFull};
+use crate::runner::budget::{Lease, OverBudget};
 use crate::runner::pool::Job;
 use crate::runner::stages::decode::{decode, Decoded};
 use crate::runner::stages::pictures::StoredImages;
@@ -112,10 +113,10 @@ pub struct RunList {
         (status = 400, description = "Malformed batch", body = Problem, content_type = "application/problem+json"),
         (status = 401, description = "Missing or wrong key", body = Problem, content_type = "application/problem+json"),
         (status = 408, description = "Body not sent within --body-read-timeout", body = Problem, content_type = "application/problem+json"),
-        (status = 413, description = "Body larger than --max-body", body = Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body larger than --max-body, or a batch needing more memory than --memory-budget", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "Neither multipart nor JSON", body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "Invalid options", body = Problem, content_type = "application/problem+json"),
-        (status = 429, description = "Queue full", body = Problem, content_type = "application/problem+json",
+        (status = 429, description = "Queue full, or the memory budget taken by the runs under way", body = Problem, content_type = "application/problem+json",
             headers(("Retry-After" = u64, description = "Seconds to wait"))),
     ),
     security((), ("bearer" = []))
@@ -136,6 +137,26 @@ pub async fn create_run(
             "the service is shutting down; retry on another instance".into(),
         ));
     }
+    // A full queue answers before the body is read, and the body's bytes of the memory
+    // budget are taken before it is: a full service holds no body. (The place itself is
+    // taken once the body is in: a client that never finishes its body holds none.)
+    let queue_full = |full: QueueFull| ApiError::QueueFull {
+        capacity: full.capacity,
+        retry_after_s: RETRY_AFTER_S,
+    };
+    state.pool.admission().check_room().map_err(queue_full)?;
+    // Reading holds the body and the parts joined (or base64-decoded) from it: twice it.
+    let body_bytes = 2 * request
+        .headers()
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok())
+        .unwrap_or(state.max_body as u64)
+        .min(state.max_body as u64);
+    let mut lease = state
+        .budget
+        .try_lease(body_bytes)
+        .map_err(|over| over_budget(over, "its request body"))?;
     let timeout = state.body_read_timeout;
     let (batch, options) = tokio::time::timeout(timeout, read_batch(&state, request))
         .await
@@ -155,20 +176,26 @@ pub async fn create_run(
     let mut options = options.unwrap_or_default();
     options.method = Some(options.method.unwrap_or_else(|| state.runner.default_method()));
 
+    let permit = state.pool.admission().try_reserve().map_err(queue_full)?;
+    // What decoding and running it will hold, from the headers; a batch whose headers do
+    // not read is refused by the decode, before it allocates.
+    check_counts(&batch)?;
+    let reads = state.runner.reads(&options, batch.frames.len());
+    let running_bytes = match batch_cost(&batch, state.limits, &reads) {
+        Ok(cost) => {
+            lease
+                .try_grow(cost.decoding)
+                .map_err(|over| over_budget(over, "decoding and running it"))?;
+            cost.running
+        }
+        Err(_) => 0,
+    };
     let id = Uuid::now_v7();
-    let permit = state
-        .pool
-        .admission()
-        .try_reserve()
-        .map_err(|full| ApiError::QueueFull {
-            capacity: full.capacity,
-            retry_after_s: RETRY_AFTER_S,
-        })?;
     // Admission runs to its end in a task of its own: a client that hangs up while its
     // batch decodes leaves neither its place taken nor half-stored files behind.
     let admitting = tokio::spawn({
         let state = state.clone();
-        async move { admit(&state, id, permit, batch, options).await }
+        async move { admit(&state, id, (permit, lease, running_bytes), batch, options).await }
     });
     let run = admitting
         .await
@@ -192,19 +219,20 @@ pub async fn create_run(
     Ok((status, headers, Json(run)).into_response())
 }
 
-/// Decodes and checks the batch, stores it and queues it with its place in the queue,
-/// `permit`; when the batch is refused, its files are removed and the place given back.
+/// Decodes and checks the batch, stores it and queues it with its place in the queue
+/// and its lease of the memory budget, kept at the run's `running` bytes once the body
+/// is stored; when the batch is refused, its files are removed and both given back.
 async fn admit(
     state: &AppState,
     id: Uuid,
-    permit: Permit,
+    (mut permit, mut lease, running): (Permit, Lease, u64),
     batch: EncodedBatch,
     options: RunOptions,
 ) -> Result<Run, ApiError> {
-    // A batch of the wrong shape is refused before anything is written.
-    check_counts(&batch)?;
     match store_decoded(state, id, &batch, &options).await {
         Ok((run, decoded, decode_ms)) => {
+            lease.shrink_to(running);
+            permit.hold(lease);
             state.pool.enqueue(
                 permit,
                 Job {
@@ -649,6 +677,30 @@ fn picture(png: Bytes, etag: &str, request_headers: &HeaderMap) -> Response {
 }
 
 /// `64 MiB`, `1.5 MiB`, `900 bytes`.
+/// A post the memory budget cannot take: 413 when it never could, 429 while other runs
+/// hold the budget. `what` names what needed the bytes.
+fn over_budget(over: OverBudget, what: &str) -> ApiError {
+    let size = |bytes: u64| byte_size(bytes as usize);
+    match over {
+        OverBudget::NeverFits { need, total } => ApiError::PayloadTooLarge(format!(
+            "this batch needs {} of memory for {what}, more than the whole memory budget of {} \
+             (--memory-budget); send smaller or fewer images",
+            size(need),
+            size(total)
+        )),
+        OverBudget::NotNow { need, free, total } => ApiError::MemoryFull {
+            detail: format!(
+                "the memory budget is taken by the runs under way: {what} needs {}, {} of {} is free \
+                 (--memory-budget)",
+                size(need),
+                size(free),
+                size(total)
+            ),
+            retry_after_s: RETRY_AFTER_S,
+        },
+    }
+}
+
 fn byte_size(bytes: usize) -> String {
     match bytes {
         b if b >= 1 << 20 => format!("{} MiB", trim_float(b as f64 / (1 << 20) as f64)),

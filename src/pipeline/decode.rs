@@ -234,6 +234,42 @@ fn size_mismatch(what: String, size: (usize, usize), expected_what: String, expe
     }
 }
 
+/// Bytes a run holds per pixel of its frames besides its decoded images: the method's
+/// planes and masks, and the pictures drawn at its end (a bound, not a measure).
+pub const WORKING_BYTES_PER_PIXEL: u64 = 32;
+
+/// What a batch will hold in memory, costed from its decision frame's header before
+/// anything is decoded (the memory budget admits it against this).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct BatchCost {
+    /// While it decodes: the images it reads, each through a decoder's buffer of up to
+    /// 8 bytes a pixel, and the run's working set.
+    pub decoding: u64,
+    /// Once decoded, until its run ends: the images kept (RGB frames 3 bytes a pixel,
+    /// depth planes 4, the hazard mask 1) and the working set.
+    pub running: u64,
+}
+
+/// The [`BatchCost`] of `input` when `reads` are decoded; an error when its counts or
+/// its decision frame's header are wrong (as decoding would say).
+pub fn batch_cost(input: &EncodedBatch, limits: DecodeLimits, reads: &Reads) -> Result<BatchCost, PipelineError> {
+    check_counts(input)?;
+    let count = input.frames.len();
+    let (_, decoder) = checked_decoder(&input.frames[count - 1], &format!("frame {count}"), limits)?;
+    let (width, height) = decoder.dimensions();
+    let pixels = width as u64 * height as u64;
+    let frames = if reads.every_frame { count as u64 } else { 1 };
+    let depth = if input.depth.is_empty() {
+        0
+    } else {
+        reads.depth_of.len() as u64
+    };
+    let mask = u64::from(input.hazard_mask.is_some());
+    let running = pixels * (3 * frames + 4 * depth + mask + WORKING_BYTES_PER_PIXEL);
+    let decoding = running + pixels * BYTES_PER_PIXEL_BUDGET * (frames + depth + mask);
+    Ok(BatchCost { decoding, running })
+}
+
 /// Checks a batch's image counts, before anything is decoded: 1 to 16 frames,
 /// and none or one depth map per frame.
 pub fn check_counts(input: &EncodedBatch) -> Result<(), PipelineError> {

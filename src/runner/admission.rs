@@ -9,6 +9,8 @@
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 
+use super::budget::Lease;
+
 /// The run queue was full.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct QueueFull {
@@ -28,11 +30,13 @@ pub struct Admission {
     places: Arc<Places>,
 }
 
-/// One run's place in the queue, given back when dropped.
+/// One run's place in the queue, given back when dropped, with the bytes of the
+/// memory budget the run holds (given back with it).
 #[derive(Debug)]
 #[must_use = "dropping a permit gives its place back at once"]
 pub struct Permit {
     places: Arc<Places>,
+    lease: Option<Lease>,
 }
 
 impl Admission {
@@ -56,6 +60,17 @@ impl Admission {
         self.places.taken.load(Ordering::Acquire)
     }
 
+    /// Whether a place is free now (taking none): a full queue refuses a post before its
+    /// body is read.
+    pub fn check_room(&self) -> Result<(), QueueFull> {
+        let capacity = self.places.capacity;
+        if self.in_flight() < capacity {
+            Ok(())
+        } else {
+            Err(QueueFull { capacity })
+        }
+    }
+
     /// Takes a place for a run about to be stored, unless the queue is full.
     pub fn try_reserve(&self) -> Result<Permit, QueueFull> {
         let capacity = self.places.capacity;
@@ -68,6 +83,7 @@ impl Admission {
         self.update_gauge();
         Ok(Permit {
             places: self.places.clone(),
+            lease: None,
         })
     }
 
@@ -77,11 +93,19 @@ impl Admission {
         self.update_gauge();
         Permit {
             places: self.places.clone(),
+            lease: None,
         }
     }
 
     fn update_gauge(&self) {
         metrics::gauge!("seesay_runs_in_flight").set(self.in_flight() as f64);
+    }
+}
+
+impl Permit {
+    /// Makes the run hold `lease` for as long as its place.
+    pub fn hold(&mut self, lease: Lease) {
+        self.lease = Some(lease);
     }
 }
 
@@ -102,7 +126,9 @@ mod tests {
         let first = admission.try_reserve().unwrap();
         let _second = admission.try_reserve().unwrap();
         assert_eq!(admission.try_reserve().unwrap_err(), QueueFull { capacity: 2 });
+        assert_eq!(admission.check_room().unwrap_err(), QueueFull { capacity: 2 });
         drop(first);
+        assert!(admission.check_room().is_ok());
         assert_eq!(admission.in_flight(), 1);
         assert!(admission.try_reserve().is_ok());
     }

@@ -3,6 +3,7 @@
 //! admission, the event fan-out and the dispatch of queued runs.
 
 pub mod admission;
+pub mod budget;
 pub mod coverage;
 pub mod events;
 mod execute;

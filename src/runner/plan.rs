@@ -61,7 +61,8 @@ impl Plan {
         let depth_frames = match (geometry || agents, agents) {
             (false, _) => Vec::new(),
             (true, true) => (0..frame_count).collect(),
-            (true, false) => vec![frame_count - 1],
+            // The decision frame's (none of a batch without frames, which decoding refuses).
+            (true, false) => frame_count.checked_sub(1).into_iter().collect(),
         };
         let semantic = match method {
             Method::Detector | Method::DetectorGradient | Method::DetectorGeometry | Method::Seesay => {
