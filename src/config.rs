@@ -197,6 +197,9 @@ pub struct ServeArgs {
     /// The most pixels one frame may have.
     #[arg(long, env = "SEESAY_MAX_FRAME_PIXELS", default_value_t = 40_000_000)]
     pub max_frame_pixels: u64,
+    /// The most pixels the frames of one batch may have together.
+    #[arg(long, env = "SEESAY_MAX_BATCH_PIXELS", default_value_t = crate::pipeline::decode::DEFAULT_MAX_BATCH_PIXELS)]
+    pub max_batch_pixels: u64,
     /// Memory the posted bodies and the runs under way may hold (e.g. 1GiB); default a
     /// quarter of the machine's or the cgroup's memory, at least 256MiB.
     #[arg(long, env = "SEESAY_MEMORY_BUDGET", value_parser = parse_size)]
@@ -210,6 +213,12 @@ pub struct ServeArgs {
     /// How long running stages may finish after SIGTERM or Ctrl-C.
     #[arg(long, env = "SEESAY_SHUTDOWN_GRACE", value_parser = humantime::parse_duration, default_value = "10s")]
     pub shutdown_grace: Duration,
+    /// The most client connections open at once; one more is answered 503 and closed.
+    #[arg(long, env = "SEESAY_MAX_CONNECTIONS", default_value_t = 1024)]
+    pub max_connections: usize,
+    /// The most WebSocket subscribers at once; one more upgrade is answered 503.
+    #[arg(long, env = "SEESAY_MAX_SUBSCRIBERS", default_value_t = 256)]
+    pub max_subscribers: usize,
     /// A client that has not sent its request headers within this is disconnected.
     #[arg(long, env = "SEESAY_HEADER_READ_TIMEOUT", value_parser = humantime::parse_duration, default_value = "30s")]
     pub header_read_timeout: Duration,
@@ -249,6 +258,9 @@ pub struct RunArgs {
     /// The most pixels one frame may have.
     #[arg(long, env = "SEESAY_MAX_FRAME_PIXELS", default_value_t = 40_000_000)]
     pub max_frame_pixels: u64,
+    /// The most pixels the frames of one batch may have together.
+    #[arg(long, env = "SEESAY_MAX_BATCH_PIXELS", default_value_t = crate::pipeline::decode::DEFAULT_MAX_BATCH_PIXELS)]
+    pub max_batch_pixels: u64,
     #[command(flatten)]
     pub backends: BackendArgs,
 }

@@ -29,6 +29,7 @@ pub struct App {
     stop: watch::Sender<bool>,
     dispatcher: JoinHandle<()>,
     header_read_timeout: Duration,
+    max_connections: usize,
     shutdown_grace: Duration,
 }
 
@@ -53,6 +54,7 @@ impl App {
         });
         let limits = DecodeLimits {
             max_pixels: args.max_frame_pixels,
+            max_batch_pixels: args.max_batch_pixels,
         };
         let budget = match args.memory_budget {
             Some(bytes) => bytes as u64,
@@ -110,6 +112,8 @@ impl App {
             max_body: args.max_body,
             decoding: tokio::sync::Semaphore::new(1),
             budget: MemoryBudget::new(budget),
+            subscribers: Arc::new(tokio::sync::Semaphore::new(args.max_subscribers.max(1))),
+            max_subscribers: args.max_subscribers.max(1),
             keys: auth::ApiKeys::parse(args.api_keys.as_ref().map(Secret::expose)),
             metrics,
             shutdown,
@@ -131,6 +135,7 @@ impl App {
             stop,
             dispatcher,
             header_read_timeout: args.header_read_timeout,
+            max_connections: args.max_connections,
             shutdown_grace: args.shutdown_grace,
         })
     }
@@ -149,7 +154,10 @@ impl App {
         listen::serve(
             listener,
             self.router,
-            self.header_read_timeout,
+            listen::ConnectionLimits {
+                header_read_timeout: self.header_read_timeout,
+                max_connections: self.max_connections,
+            },
             self.shutdown_grace,
             signal,
         )

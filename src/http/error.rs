@@ -39,6 +39,9 @@ pub enum ApiError {
     MemoryFull { detail: String, retry_after_s: u64 },
     #[error("{0}")]
     NotReady(String),
+    /// A limit on connections or subscribers is reached (`detail` names the flag).
+    #[error("{0}")]
+    AtLimit(String),
     /// A bug or a broken disk: logged in full, answered in general terms.
     #[error("{0}")]
     Internal(String),
@@ -68,7 +71,7 @@ impl ApiError {
             ApiError::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             ApiError::InvalidOptions(_) => StatusCode::UNPROCESSABLE_ENTITY,
             ApiError::QueueFull { .. } | ApiError::MemoryFull { .. } => StatusCode::TOO_MANY_REQUESTS,
-            ApiError::NotReady(_) => StatusCode::SERVICE_UNAVAILABLE,
+            ApiError::NotReady(_) | ApiError::AtLimit(_) => StatusCode::SERVICE_UNAVAILABLE,
             ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }
@@ -86,6 +89,7 @@ impl ApiError {
             ApiError::QueueFull { .. } => "queue-full",
             ApiError::MemoryFull { .. } => "memory-full",
             ApiError::NotReady(_) => "not-ready",
+            ApiError::AtLimit(_) => "at-limit",
             ApiError::Internal(_) => "internal",
         }
     }
@@ -136,6 +140,9 @@ impl IntoResponse for ApiError {
             ApiError::QueueFull { retry_after_s, .. } | ApiError::MemoryFull { retry_after_s, .. } => {
                 headers.insert(header::RETRY_AFTER, HeaderValue::from(*retry_after_s));
             }
+            ApiError::AtLimit(_) => {
+                headers.insert(header::RETRY_AFTER, HeaderValue::from(1u64));
+            }
             ApiError::Unauthorized => {
                 headers.insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
             }
@@ -149,6 +156,7 @@ impl From<PipelineError> for ApiError {
     fn from(error: PipelineError) -> Self {
         match error {
             PipelineError::InvalidOptions(message) => ApiError::InvalidOptions(message),
+            too_large @ PipelineError::BatchTooLarge { .. } => ApiError::PayloadTooLarge(too_large.to_string()),
             other => ApiError::BadRequest(other.to_string()),
         }
     }

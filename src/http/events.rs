@@ -22,6 +22,7 @@ use crate::domain::{RunEvent, RunStatus, SentEvent};
         (status = 101, description = "WebSocket; one JSON EventMessage per text message", body = crate::domain::EventMessage),
         (status = 400, description = "Not a WebSocket upgrade", body = Problem, content_type = "application/problem+json"),
         (status = 401, description = "Missing or wrong key", body = Problem, content_type = "application/problem+json"),
+        (status = 503, description = "--max-subscribers WebSocket subscribers are open", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such run", body = Problem, content_type = "application/problem+json"),
     ),
     security((), ("bearer" = []))
@@ -36,7 +37,11 @@ pub async fn run_events(
         return Err(no_run(id));
     }
     let upgrade = upgrade.map_err(not_a_websocket)?;
-    Ok(upgrade.on_upgrade(move |socket| follow_run(state, id, socket)))
+    let subscriber = subscriber(&state)?;
+    Ok(upgrade.on_upgrade(move |socket| async move {
+        let _subscriber = subscriber;
+        follow_run(state, id, socket).await
+    }))
 }
 
 /// Every run's live events over WebSocket, for dashboards.
@@ -49,6 +54,7 @@ pub async fn run_events(
         (status = 101, description = "WebSocket; one JSON EventMessage per text message", body = crate::domain::EventMessage),
         (status = 400, description = "Not a WebSocket upgrade", body = Problem, content_type = "application/problem+json"),
         (status = 401, description = "Missing or wrong key", body = Problem, content_type = "application/problem+json"),
+        (status = 503, description = "--max-subscribers WebSocket subscribers are open", body = Problem, content_type = "application/problem+json"),
     ),
     security((), ("bearer" = []))
 )]
@@ -57,7 +63,34 @@ pub async fn all_events(
     upgrade: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
 ) -> Result<Response, ApiError> {
     let upgrade = upgrade.map_err(not_a_websocket)?;
-    Ok(upgrade.on_upgrade(move |socket| follow_all(state, socket)))
+    let subscriber = subscriber(&state)?;
+    Ok(upgrade.on_upgrade(move |socket| async move {
+        let _subscriber = subscriber;
+        follow_all(state, socket).await
+    }))
+}
+
+/// A subscriber's place under `--max-subscribers`, held while its socket is open.
+struct Subscriber {
+    _place: tokio::sync::OwnedSemaphorePermit,
+}
+
+impl Drop for Subscriber {
+    fn drop(&mut self) {
+        metrics::gauge!("seesay_ws_subscribers").decrement(1.0);
+    }
+}
+
+fn subscriber(state: &AppState) -> Result<Subscriber, ApiError> {
+    let permit = state.subscribers.clone().try_acquire_owned().map_err(|_| {
+        metrics::counter!("seesay_ws_subscribers_refused_total").increment(1);
+        ApiError::AtLimit(format!(
+            "the service holds its limit of {} WebSocket subscribers (--max-subscribers); retry later",
+            state.max_subscribers
+        ))
+    })?;
+    metrics::gauge!("seesay_ws_subscribers").increment(1.0);
+    Ok(Subscriber { _place: permit })
 }
 
 /// The events of a run from `after` on: from the hub while it is active, else from the store

@@ -56,6 +56,9 @@ struct Shared {
     decoding: tokio::sync::Semaphore,
     /// `--memory-budget`: the bytes posted bodies and runs under way may hold.
     budget: MemoryBudget,
+    /// `--max-subscribers`: a WebSocket subscriber holds a permit while it is open.
+    subscribers: Arc<tokio::sync::Semaphore>,
+    max_subscribers: usize,
     keys: auth::ApiKeys,
     metrics: PrometheusHandle,
     /// Turns true when the service begins to shut down.

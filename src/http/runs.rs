@@ -20,6 +20,7 @@ use super::{ApiError, AppState, Problem};
 use crate::domain::RunStatus;
 use crate::pipeline::decode::{batch_cost, check_counts, Batch, EncodedBatch};
 use crate::pipeline::options::RunOptions;
+use crate::pipeline::PipelineError;
 use crate::runner::admission::{Permit, QueueFull};
 use crate::runner::budget::{Lease, OverBudget};
 use crate::runner::pool::Job;
@@ -188,6 +189,7 @@ pub async fn create_run(
                 .map_err(|over| over_budget(over, "decoding and running it"))?;
             cost.running
         }
+        Err(too_large @ PipelineError::BatchTooLarge { .. }) => return Err(too_large.into()),
         Err(_) => 0,
     };
     let id = Uuid::now_v7();

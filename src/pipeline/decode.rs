@@ -18,11 +18,19 @@ pub const MAX_FRAMES: usize = 16;
 pub struct DecodeLimits {
     /// The most pixels one image may have (API.md default 40 M).
     pub max_pixels: u64,
+    /// The most pixels the frames of one batch may have together.
+    pub max_batch_pixels: u64,
 }
+
+/// The default of `--max-batch-pixels`: five frames at the largest frame size.
+pub const DEFAULT_MAX_BATCH_PIXELS: u64 = 200_000_000;
 
 impl Default for DecodeLimits {
     fn default() -> Self {
-        Self { max_pixels: 40_000_000 }
+        Self {
+            max_pixels: 40_000_000,
+            max_batch_pixels: DEFAULT_MAX_BATCH_PIXELS,
+        }
     }
 }
 
@@ -253,10 +261,8 @@ pub struct BatchCost {
 /// The [`BatchCost`] of `input` when `reads` are decoded; an error when its counts or
 /// its decision frame's header are wrong (as decoding would say).
 pub fn batch_cost(input: &EncodedBatch, limits: DecodeLimits, reads: &Reads) -> Result<BatchCost, PipelineError> {
-    check_counts(input)?;
+    let (width, height) = checked_frame_size(input, limits)?;
     let count = input.frames.len();
-    let (_, decoder) = checked_decoder(&input.frames[count - 1], &format!("frame {count}"), limits)?;
-    let (width, height) = decoder.dimensions();
     let pixels = width as u64 * height as u64;
     let frames = if reads.every_frame { count as u64 } else { 1 };
     let depth = if input.depth.is_empty() {
@@ -268,6 +274,26 @@ pub fn batch_cost(input: &EncodedBatch, limits: DecodeLimits, reads: &Reads) -> 
     let running = pixels * (3 * frames + 4 * depth + mask + WORKING_BYTES_PER_PIXEL);
     let decoding = running + pixels * BYTES_PER_PIXEL_BUDGET * (frames + depth + mask);
     Ok(BatchCost { decoding, running })
+}
+
+/// The counts of `input` and its decision frame's size, checked against the limits (one
+/// frame's and the batch's pixels) from the header alone.
+fn checked_frame_size(input: &EncodedBatch, limits: DecodeLimits) -> Result<(u32, u32), PipelineError> {
+    check_counts(input)?;
+    let count = input.frames.len();
+    let (_, decoder) = checked_decoder(&input.frames[count - 1], &format!("frame {count}"), limits)?;
+    let (width, height) = decoder.dimensions();
+    let pixels = width as u64 * height as u64 * count as u64;
+    if pixels > limits.max_batch_pixels {
+        return Err(PipelineError::BatchTooLarge {
+            frames: count,
+            width,
+            height,
+            pixels,
+            limit: limits.max_batch_pixels,
+        });
+    }
+    Ok((width, height))
 }
 
 /// Checks a batch's image counts, before anything is decoded: 1 to 16 frames,
@@ -296,6 +322,11 @@ pub fn check_counts(input: &EncodedBatch) -> Result<(), PipelineError> {
 /// "depth 2" the depth map of the second.
 pub fn decode_batch(input: &EncodedBatch, limits: DecodeLimits, reads: &Reads) -> Result<Batch, PipelineError> {
     check_counts(input)?;
+    // The batch's pixels, from the decision frame's header, before any frame decodes (a
+    // header that does not read is said below, in batch order).
+    if let Err(error @ PipelineError::BatchTooLarge { .. }) = checked_frame_size(input, limits) {
+        return Err(error);
+    }
     let count = input.frames.len();
     // Every image decodes on its own core; the checks below then run in
     // batch order, so the first problem reported is the same as in a
@@ -511,7 +542,10 @@ mod tests {
                 limit: 40_000_000
             }
         );
-        let tight = DecodeLimits { max_pixels: 99 };
+        let tight = DecodeLimits {
+            max_pixels: 99,
+            ..DecodeLimits::default()
+        };
         assert!(matches!(
             decode_depth(&gray_png(10, 10, 0), "depth 1", tight),
             Err(PipelineError::TooLarge { .. })
@@ -570,6 +604,49 @@ mod tests {
 
     fn decode_all(input: &EncodedBatch) -> Result<Batch, PipelineError> {
         decode_batch(input, limits(), &Reads::everything(input.frames.len()))
+    }
+
+    #[test]
+    fn a_batch_over_its_pixel_limit_is_refused_from_a_header_before_decoding() {
+        let limits = DecodeLimits {
+            max_batch_pixels: 100,
+            ..DecodeLimits::default()
+        };
+        // Two 10×6 frames: 120 pixels. The first does not decode: the limit is found first.
+        let input = batch(vec![Bytes::from_static(b"not an image"), rgb_png(10, 6)], vec![], None);
+        let expected = PipelineError::BatchTooLarge {
+            frames: 2,
+            width: 10,
+            height: 6,
+            pixels: 120,
+            limit: 100,
+        };
+        assert_eq!(
+            decode_batch(&input, limits, &Reads::everything(2)).unwrap_err(),
+            expected
+        );
+        assert_eq!(batch_cost(&input, limits, &Reads::everything(2)).unwrap_err(), expected);
+        assert!(expected.to_string().contains("--max-batch-pixels"));
+        let one = batch(vec![rgb_png(10, 6)], vec![], None);
+        assert!(batch_cost(&one, limits, &Reads::everything(1)).is_ok());
+    }
+
+    #[test]
+    fn the_cost_counts_what_the_method_reads_and_its_working_set() {
+        let input = batch(
+            vec![rgb_png(10, 10), rgb_png(10, 10)],
+            vec![gray_png(10, 10, 1), gray_png(10, 10, 2)],
+            None,
+        );
+        let lean = Reads {
+            every_frame: false,
+            depth_of: vec![1],
+        };
+        let cost = batch_cost(&input, limits(), &lean).unwrap();
+        assert_eq!(cost.running, 100 * (3 + 4 + WORKING_BYTES_PER_PIXEL));
+        assert_eq!(cost.decoding, cost.running + 100 * BYTES_PER_PIXEL_BUDGET * 2);
+        let everything = batch_cost(&input, limits(), &Reads::everything(2)).unwrap();
+        assert_eq!(everything.running, 100 * (6 + 8 + WORKING_BYTES_PER_PIXEL));
     }
 
     #[test]

@@ -14,6 +14,15 @@ pub enum PipelineError {
         height: u32,
         limit: u64,
     },
+    /// A batch whose frames hold more pixels together than the configured limit.
+    #[error("the batch's {frames} frames of {width}x{height} hold {pixels} pixels, more than the limit of {limit} pixels a batch (--max-batch-pixels); send fewer or smaller frames")]
+    BatchTooLarge {
+        frames: usize,
+        width: u32,
+        height: u32,
+        pixels: u64,
+        limit: u64,
+    },
     /// Images of one batch with different sizes.
     #[error("{what} is {width}x{height}, but {expected_what} is {expected_width}x{expected_height}; all images of a batch must have one size")]
     SizeMismatch {

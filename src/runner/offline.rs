@@ -25,6 +25,7 @@ pub async fn run_command(args: RunArgs) -> anyhow::Result<()> {
     };
     let limits = DecodeLimits {
         max_pixels: args.max_frame_pixels,
+        max_batch_pixels: args.max_batch_pixels,
     };
     let cpu = CpuPool::per_core();
     let runner = Runner::new(

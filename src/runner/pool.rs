@@ -467,7 +467,10 @@ mod tests {
         PoolConfig {
             queue_capacity: 2,
             run_slots: 1,
-            limits: DecodeLimits { max_pixels: 1_000_000 },
+            limits: DecodeLimits {
+                max_pixels: 1_000_000,
+                ..DecodeLimits::default()
+            },
             shutdown_grace: Duration::from_secs(1),
         }
     }

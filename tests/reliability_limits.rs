@@ -1,0 +1,188 @@
+//! The limits on what clients may hold, against the real server: the memory
+//! budget (a batch that can never fit is `413` with the numbers, one that does
+//! not fit while other runs hold the budget is `429` with `Retry-After`, and
+//! the bytes come back when the runs end), the pixels of a batch, open
+//! connections and WebSocket subscribers (`503` past the limit, room again
+//! once one closes), each in `/metrics`.
+
+mod service_support;
+mod support;
+
+use std::time::Duration;
+
+use serde_json::{json, Value};
+use service_support::*;
+use support::dinox;
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+
+#[tokio::test]
+async fn a_batch_larger_than_the_whole_budget_is_413_with_the_numbers() {
+    let server = Server::start(&["--memory-budget", "8MiB"], &[]);
+    // 640×360 with depth: 230 400 px × (3 + 4 + 32) bytes once decoded, more while decoding.
+    let (status, headers, body) = post_batch(&server, "", &batch_parts(2, 640, 360, &gradient_options()), None).await;
+    assert_problem(status, &headers, &body, 413);
+    let detail = body["detail"].as_str().unwrap();
+    assert!(
+        detail.contains("--memory-budget") && detail.contains("8 MiB") && detail.contains("MiB of memory"),
+        "{detail}"
+    );
+    // A batch that fits runs.
+    let (status, _, run) = post_batch(&server, "?wait=30", &batch_parts(2, 64, 48, &gradient_options()), None).await;
+    assert_eq!(status, 200, "{run}");
+    assert_eq!(run["status"], "succeeded");
+    let (_, ready) = get_json(&server, "/readyz").await;
+    assert_eq!(ready["queue"]["in_flight"], 0);
+}
+
+#[tokio::test]
+async fn a_batch_that_does_not_fit_beside_the_runs_under_way_is_429_until_they_end() {
+    // The first run waits on a slow detector (a DINO-X task polled every 0.5 s), holding
+    // its share of the budget: 76 800 px × 39 bytes ≈ 3 MiB of 6 MiB.
+    let detector = dinox::server(vec![dinox::task_created()], vec![dinox::success(vec![])]).await;
+    let server = Server::start(
+        &[
+            "--memory-budget",
+            "6MiB",
+            "--detector",
+            "dinox",
+            "--detector-url",
+            &detector.base_url,
+        ],
+        &[("DINOX_API_TOKEN", "memory-test-token")],
+    );
+    let options = json!({"method": "detector+gradient", "radius_px": 6});
+    let (status, _, first) = post_batch(&server, "", &batch_parts(1, 320, 240, &options), None).await;
+    assert_eq!(status, 202, "{first}");
+    let (status, headers, body) = post_batch(&server, "", &batch_parts(1, 320, 240, &options), None).await;
+    assert_problem(status, &headers, &body, 429);
+    assert_eq!(body["type"], "urn:seesay:problem:memory-full");
+    assert!(headers.get("retry-after").is_some());
+    assert!(body["detail"].as_str().unwrap().contains("free"), "{body}");
+    let done = wait_until_final(&server, first["id"].as_str().unwrap(), Duration::from_secs(20)).await;
+    assert_eq!(done["status"], "succeeded", "{done}");
+    // The bytes came back: the same batch is accepted now.
+    let (status, _, again) = post_batch(&server, "", &batch_parts(1, 320, 240, &options), None).await;
+    assert_eq!(status, 202, "{again}");
+    wait_until_final(&server, again["id"].as_str().unwrap(), Duration::from_secs(20)).await;
+    let metrics = client()
+        .get(server.url("/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(metrics.contains("seesay_memory_budget_bytes 6291456"), "{metrics}");
+    assert!(metrics.contains("seesay_memory_leased_bytes"), "{metrics}");
+}
+
+#[tokio::test]
+async fn a_batch_of_more_pixels_than_its_limit_is_413_naming_the_flag() {
+    let server = Server::start(&["--max-batch-pixels", "100000"], &[]);
+    // Three 200×200 frames: 120 000 pixels.
+    let (status, headers, body) = post_batch(&server, "", &batch_parts(3, 200, 200, &gradient_options()), None).await;
+    assert_problem(status, &headers, &body, 413);
+    let detail = body["detail"].as_str().unwrap();
+    assert!(
+        detail.contains("--max-batch-pixels") && detail.contains("120000"),
+        "{detail}"
+    );
+    let (status, _, run) = post_batch(
+        &server,
+        "?wait=30",
+        &batch_parts(2, 200, 200, &gradient_options()),
+        None,
+    )
+    .await;
+    assert_eq!(status, 200, "{run}");
+}
+
+/// What a raw connection is answered, up to its close.
+async fn answer_of(mut stream: tokio::net::TcpStream) -> String {
+    let mut text = Vec::new();
+    tokio::time::timeout(Duration::from_secs(5), stream.read_to_end(&mut text))
+        .await
+        .expect("the connection was answered and closed")
+        .unwrap();
+    String::from_utf8_lossy(&text).into_owned()
+}
+
+#[tokio::test]
+async fn connections_over_the_limit_are_answered_503_and_closed() {
+    let server = Server::start(&["--max-connections", "3"], &[]);
+    let address = server.base.trim_start_matches("http://").to_string();
+    let mut idle = Vec::new();
+    for _ in 0..3 {
+        let mut stream = tokio::net::TcpStream::connect(&address).await.unwrap();
+        stream.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n").await.unwrap();
+        idle.push(stream);
+    }
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let mut fourth = tokio::net::TcpStream::connect(&address).await.unwrap();
+    fourth
+        .write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+        .await
+        .unwrap();
+    let answer = answer_of(fourth).await;
+    assert!(answer.starts_with("HTTP/1.1 503"), "{answer}");
+    assert!(
+        answer.contains("application/problem+json") && answer.contains("--max-connections"),
+        "{answer}"
+    );
+    let body: Value = serde_json::from_str(answer.split("\r\n\r\n").nth(1).unwrap()).unwrap();
+    assert_eq!(body["status"], 503);
+    // Once they close, there is room again.
+    drop(idle);
+    let deadline = std::time::Instant::now() + Duration::from_secs(5);
+    let metrics = loop {
+        if let Ok(response) = client().get(server.url("/metrics")).send().await {
+            break response.text().await.unwrap();
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "no room after the idle connections closed"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    };
+    assert!(metrics.contains("seesay_connections_refused_total"), "{metrics}");
+}
+
+#[tokio::test]
+async fn websocket_subscribers_over_the_limit_are_answered_503() {
+    let server = Server::start(&["--max-subscribers", "1"], &[]);
+    let (first, _) = tokio_tungstenite::connect_async(server.ws_url("/v1/events"))
+        .await
+        .unwrap();
+    match tokio_tungstenite::connect_async(server.ws_url("/v1/events")).await {
+        Err(tokio_tungstenite::tungstenite::Error::Http(response)) => {
+            assert_eq!(response.status().as_u16(), 503);
+            let body = String::from_utf8_lossy(response.body().as_deref().unwrap_or_default()).into_owned();
+            assert!(body.contains("--max-subscribers"), "{body}");
+        }
+        other => panic!("expected a 503 answer, got {:?}", other.map(|(_, r)| r.status())),
+    }
+    drop(first);
+    let deadline = std::time::Instant::now() + Duration::from_secs(5);
+    loop {
+        if tokio_tungstenite::connect_async(server.ws_url("/v1/events"))
+            .await
+            .is_ok()
+        {
+            break;
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "the closed subscriber's place did not come back"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let metrics = client()
+        .get(server.url("/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(metrics.contains("seesay_ws_subscribers_refused_total 1"), "{metrics}");
+}
