@@ -77,6 +77,88 @@ async fn a_batch_that_does_not_fit_beside_the_runs_under_way_is_429_until_they_e
 }
 
 #[tokio::test]
+async fn a_picture_drawn_while_the_budget_is_taken_is_429_until_it_frees() {
+    let detector = dinox::server(vec![dinox::task_created()], vec![dinox::success(vec![])]).await;
+    let server = Server::start(
+        &[
+            "--memory-budget",
+            "6MiB",
+            "--detector",
+            "dinox",
+            "--detector-url",
+            &detector.base_url,
+        ],
+        &[("DINOX_API_TOKEN", "memory-test-token")],
+    );
+    let (status, _, drawn_later) = post_batch(
+        &server,
+        "?wait=30",
+        &batch_parts(1, 360, 270, &gradient_options()),
+        None,
+    )
+    .await;
+    assert_eq!(drawn_later["status"], "succeeded", "{status} {drawn_later}");
+    let overlay = format!("/v1/runs/{}/artifacts/overlay", drawn_later["id"].as_str().unwrap());
+    // A run waiting on the slow detector holds 97 200 px × 39 bytes ≈ 3.6 MiB of 6 MiB;
+    // drawing the overlay needs 97 200 px × 32 bytes ≈ 3 MiB.
+    let options = json!({"method": "detector+gradient", "radius_px": 6});
+    let (status, _, slow) = post_batch(&server, "", &batch_parts(1, 360, 270, &options), None).await;
+    assert_eq!(status, 202, "{slow}");
+    let refused = client().get(server.url(&overlay)).send().await.unwrap();
+    let (status, headers) = (refused.status().as_u16(), refused.headers().clone());
+    let body: serde_json::Value = refused.json().await.unwrap();
+    assert_problem(status, &headers, &body, 429);
+    assert_eq!(body["type"], "urn:seesay:problem:memory-full");
+    assert!(
+        body["detail"].as_str().unwrap().contains("drawing overlay needs"),
+        "{body}"
+    );
+    assert!(headers.get("retry-after").is_some());
+    wait_until_final(&server, slow["id"].as_str().unwrap(), Duration::from_secs(20)).await;
+    let drawn = client().get(server.url(&overlay)).send().await.unwrap();
+    assert_eq!(drawn.status(), 200);
+    assert_eq!(drawn.headers()["content-type"], "image/png");
+}
+
+#[tokio::test]
+async fn a_post_refused_before_its_body_is_read_still_gets_its_answer() {
+    // The one place of the queue is held by a run waiting on a slow detector.
+    let detector = dinox::server(vec![dinox::task_created()], vec![dinox::success(vec![])]).await;
+    let server = Server::start(
+        &[
+            "--queue-capacity",
+            "1",
+            "--detector",
+            "dinox",
+            "--detector-url",
+            &detector.base_url,
+        ],
+        &[("DINOX_API_TOKEN", "memory-test-token")],
+    );
+    let options = json!({"method": "detector+gradient", "radius_px": 6});
+    let (status, _, first) = post_batch(&server, "", &batch_parts(1, 64, 48, &options), None).await;
+    assert_eq!(status, 202, "{first}");
+    // Eight posts of 24 MB at once, far more than the socket buffers: answered and closed
+    // unread, their clients were reset in the middle of sending and never read the 429.
+    let (content_type, body) = multipart(&[Part::png("frame", vec![7; 24 << 20])]);
+    let body = bytes::Bytes::from(body);
+    let posts = (0..8).map(|_| {
+        let request = client()
+            .post(server.url("/v1/runs"))
+            .header("content-type", content_type.clone())
+            .body(body.clone());
+        async move {
+            let answer = request.send().await.expect("the refusal reaches the client");
+            assert_eq!(answer.status(), 429);
+            let problem: serde_json::Value = answer.json().await.unwrap();
+            assert_eq!(problem["type"], "urn:seesay:problem:queue-full", "{problem}");
+        }
+    });
+    futures_util::future::join_all(posts).await;
+    wait_until_final(&server, first["id"].as_str().unwrap(), Duration::from_secs(20)).await;
+}
+
+#[tokio::test]
 async fn a_batch_of_more_pixels_than_its_limit_is_413_naming_the_flag() {
     let server = Server::start(&["--max-batch-pixels", "100000"], &[]);
     // Three 200×200 frames: 120 000 pixels.

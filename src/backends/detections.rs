@@ -3,7 +3,7 @@
 
 use image::RgbImage;
 
-use super::{images, BackendError};
+use super::{images, BackendError, Detection, DetectionReport};
 use crate::pipeline::Mask;
 
 /// A prompt as a detector label: trimmed and lower-cased.
@@ -49,6 +49,73 @@ pub async fn prepare_image(frame: std::sync::Arc<RgbImage>, max_edge: u32) -> Re
     })
     .await
     .map_err(|e| BackendError::Inference(format!("image encoding stopped: {e}")))?
+}
+
+/// The most detections of one answer that keep a mask (each is as large as the frame);
+/// the others keep their box. (How many detections a run keeps is the semantic stage's
+/// bound: boxes are small.)
+pub const MAX_MASKS: usize = 32;
+/// The most warnings about single objects one answer adds; the rest are counted.
+pub const MAX_OBJECT_WARNINGS: usize = 8;
+/// The largest mask read from an answer, in frame pixels: masks come at the size of
+/// the image sent, which is at most the frame's.
+pub const MASK_PIXELS_PER_FRAME_PIXEL: usize = 4;
+
+/// One answer's detections, gathered within the bounds above: an upstream that answers
+/// a million masked objects (its body may be 64 MiB) costs boxes and a warning, not
+/// gigabytes of masks.
+#[derive(Debug, Default)]
+pub struct Gathered {
+    report: DetectionReport,
+    masks: usize,
+    masks_as_boxes: usize,
+    warnings_over: usize,
+}
+
+impl Gathered {
+    /// Whether another mask may be kept; when not, it is counted as kept as its box.
+    pub fn has_room_for_a_mask(&mut self) -> bool {
+        let room = self.masks < MAX_MASKS;
+        if !room {
+            self.masks_as_boxes += 1;
+        }
+        room
+    }
+
+    pub fn push(&mut self, detection: Detection) {
+        self.masks += usize::from(detection.mask.is_some());
+        self.report.detections.push(detection);
+    }
+
+    pub fn warn(&mut self, warning: String) {
+        if self.report.warnings.len() < MAX_OBJECT_WARNINGS {
+            self.report.warnings.push(warning);
+        } else {
+            self.warnings_over += 1;
+        }
+    }
+
+    /// The report, with what did not fit said once.
+    pub fn finish(mut self, service: &str) -> DetectionReport {
+        if self.warnings_over > 0 {
+            self.report.warnings.push(format!(
+                "{service}: {} more objects had problems like these",
+                self.warnings_over
+            ));
+        }
+        if self.masks_as_boxes > 0 {
+            self.report.warnings.push(format!(
+                "{service}: {} masks beyond the {MAX_MASKS} a detection pass keeps were taken as their boxes",
+                self.masks_as_boxes
+            ));
+        }
+        self.report
+    }
+}
+
+/// The largest mask an answer about a `width × height` frame may hold.
+pub fn max_mask_pixels(width: u32, height: u32) -> usize {
+    (width as usize * height as usize).saturating_mul(MASK_PIXELS_PER_FRAME_PIXEL)
 }
 
 /// A box `[xmin, ymin, xmax, ymax]` scaled to the frame and clipped to it; `None` when not a box.

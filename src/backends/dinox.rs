@@ -310,12 +310,11 @@ pub fn decode_objects(
         .get("objects")
         .and_then(Value::as_array)
         .ok_or_else(|| invalid("the result has no objects list"))?;
-    let mut report = DetectionReport::default();
+    let mut gathered = detections::Gathered::default();
+    let max_mask_pixels = detections::max_mask_pixels(frame_width, frame_height);
     for (i, object) in objects.iter().enumerate() {
         let Some(category) = object.get("category").and_then(Value::as_str) else {
-            report
-                .warnings
-                .push(format!("{SERVICE}: object {i} has no category; skipped"));
+            gathered.warn(format!("{SERVICE}: object {i} has no category; skipped"));
             continue;
         };
         let label = detections::label(category);
@@ -333,35 +332,34 @@ pub fn decode_objects(
             })
             .and_then(|b| detections::frame_box(b, sent.scale_x, sent.scale_y, frame_width, frame_height));
         let Some(bbox) = bbox else {
-            report
-                .warnings
-                .push(format!("{SERVICE}: object {i} ({label:?}) has no usable bbox; skipped"));
+            gathered.warn(format!("{SERVICE}: object {i} ({label:?}) has no usable bbox; skipped"));
             continue;
         };
         let mask = match object.get("mask") {
             None | Some(Value::Null) => None,
-            Some(rle_object) => match rle::decode(rle_object) {
+            Some(_) if !gathered.has_room_for_a_mask() => None,
+            Some(rle_object) => match rle::decode(rle_object, max_mask_pixels) {
                 Ok(mask) => Some(detections::resize_mask(
                     &mask,
                     frame_width as usize,
                     frame_height as usize,
                 )),
                 Err(e) => {
-                    report.warnings.push(format!(
+                    gathered.warn(format!(
                         "{SERVICE}: the mask of {label:?} (object {i}) does not decode ({e}); its box is used"
                     ));
                     None
                 }
             },
         };
-        report.detections.push(Detection {
+        gathered.push(Detection {
             label,
             score,
             bbox,
             mask,
         });
     }
-    Ok(report)
+    Ok(gathered.finish(SERVICE))
 }
 
 #[async_trait]

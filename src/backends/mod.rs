@@ -2,6 +2,8 @@
 //! detection and the VLM agents. Each is optional; the runner falls back
 //! when one is absent or fails.
 
+#[cfg(test)]
+mod answers_fuzz;
 pub mod detections;
 pub mod dinox;
 pub mod images;

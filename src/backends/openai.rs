@@ -512,14 +512,7 @@ impl Vlm for OpenAiVlm {
             "pad_assessment",
             pad_assessment_schema(request.single_frame()),
         );
-        let answer: PadAssessmentAnswer = serde_json::from_value(self.complete(&body).await?)
-            .map_err(|e| self.invalid(format!("the pad assessment does not match its schema: {e}")))?;
-        Ok(PadAssessment {
-            landing_pad_safe: answer.landing_pad_safe,
-            reasoning: answer.reasoning.trim().to_string(),
-            future_prediction: answer.future_prediction.trim().to_string(),
-            updated_prompt_list: normalise_prompts(&answer.updated_prompt_list),
-        })
+        pad_assessment_from(self.complete(&body).await?).map_err(|e| self.invalid(e))
     }
 
     async fn rank_zones(&self, request: &RankingRequest) -> Result<Vec<(usize, String)>, BackendError> {
@@ -548,13 +541,8 @@ impl Vlm for OpenAiVlm {
         );
         let content = self.user_content(text, pictures).await?;
         let body = self.body(&ranking_instructions(n), content, "zone_ranking", ranking_schema());
-        let answer: RankingAnswer = serde_json::from_value(self.complete(&body).await?)
-            .map_err(|e| self.invalid(format!("the ranking does not match its schema: {e}")))?;
-        Ok(answer
-            .ranked
-            .into_iter()
-            .filter_map(|r| usize::try_from(r.index).ok().map(|i| (i, r.reason.trim().to_string())))
-            .collect())
+        let shown: Vec<usize> = request.candidates.iter().map(|c| c.index).collect();
+        ranking_from(self.complete(&body).await?, &shown).map_err(|e| self.invalid(e))
     }
 
     async fn unsafe_boxes(&self, frame: Arc<RgbImage>) -> Result<Vec<UnsafeBox>, BackendError> {
@@ -569,25 +557,64 @@ impl Vlm for OpenAiVlm {
             "unsafe_boxes",
             unsafe_boxes_schema(),
         );
-        let answer: UnsafeBoxesAnswer = serde_json::from_value(self.complete(&body).await?)
-            .map_err(|e| self.invalid(format!("the boxes do not match their schema: {e}")))?;
-        let mut boxes = Vec::new();
-        for b in answer.boxes {
-            let coords = [b.xmin, b.ymin, b.xmax, b.ymax];
-            // A little overshoot is rounding; anything else is not a fraction at all.
-            if coords.iter().any(|c| !c.is_finite() || *c < -0.05 || *c > 1.05) || b.xmin >= b.xmax || b.ymin >= b.ymax
-            {
-                tracing::warn!(service = %self.service, label = %b.label, ?coords, "VLM box dropped: not a box in fractions of the image");
-                continue;
-            }
-            let c = coords.map(|v| v.clamp(0.0, 1.0));
-            boxes.push(UnsafeBox {
-                label: b.label.trim().to_lowercase(),
-                bbox: [c[0] * w, c[1] * h, c[2] * w, c[3] * h],
-            });
+        let (boxes, dropped) = unsafe_boxes_from(self.complete(&body).await?, w, h).map_err(|e| self.invalid(e))?;
+        if dropped > 0 {
+            tracing::warn!(service = %self.service, dropped, "VLM boxes dropped: not boxes in fractions of the image");
         }
         Ok(boxes)
     }
+}
+
+/// The most characters of a reason or a prediction kept from a VLM's answer.
+pub const MAX_REASON_CHARS: usize = 2_000;
+
+/// Agent 1's answer (the content's JSON object) as a pad assessment.
+pub fn pad_assessment_from(content: Value) -> Result<PadAssessment, String> {
+    let answer: PadAssessmentAnswer =
+        serde_json::from_value(content).map_err(|e| format!("the pad assessment does not match its schema: {e}"))?;
+    Ok(PadAssessment {
+        landing_pad_safe: answer.landing_pad_safe,
+        reasoning: retry::excerpt(answer.reasoning.trim(), MAX_REASON_CHARS),
+        future_prediction: retry::excerpt(answer.future_prediction.trim(), MAX_REASON_CHARS),
+        updated_prompt_list: normalise_prompts(&answer.updated_prompt_list),
+    })
+}
+
+/// Agent 2's answer as (candidate index, reason), only of the candidates it was `shown`.
+pub fn ranking_from(content: Value, shown: &[usize]) -> Result<Vec<(usize, String)>, String> {
+    let answer: RankingAnswer =
+        serde_json::from_value(content).map_err(|e| format!("the ranking does not match its schema: {e}"))?;
+    Ok(answer
+        .ranked
+        .into_iter()
+        .filter_map(|r| usize::try_from(r.index).ok().map(|i| (i, r.reason)))
+        .filter(|(i, _)| shown.contains(i))
+        .take(shown.len())
+        .map(|(i, reason)| (i, retry::excerpt(reason.trim(), MAX_REASON_CHARS)))
+        .collect())
+}
+
+/// The unsafe-boxes baseline's answer as boxes in the pixels of a `w × h` frame, and
+/// how many were dropped (not boxes in fractions of the image).
+pub fn unsafe_boxes_from(content: Value, w: f64, h: f64) -> Result<(Vec<UnsafeBox>, usize), String> {
+    let answer: UnsafeBoxesAnswer =
+        serde_json::from_value(content).map_err(|e| format!("the boxes do not match their schema: {e}"))?;
+    let mut boxes = Vec::new();
+    let mut dropped = 0;
+    for b in answer.boxes {
+        let coords = [b.xmin, b.ymin, b.xmax, b.ymax];
+        // A little overshoot is rounding; anything else is not a fraction at all.
+        if coords.iter().any(|c| !c.is_finite() || *c < -0.05 || *c > 1.05) || b.xmin >= b.xmax || b.ymin >= b.ymax {
+            dropped += 1;
+            continue;
+        }
+        let c = coords.map(|v| v.clamp(0.0, 1.0));
+        boxes.push(UnsafeBox {
+            label: retry::excerpt(&b.label.trim().to_lowercase(), MAX_PROMPT_LEN),
+            bbox: [c[0] * w, c[1] * h, c[2] * w, c[3] * h],
+        });
+    }
+    Ok((boxes, dropped))
 }
 
 fn frame_caption(kind: &str, i: usize, n: usize) -> String {

@@ -11,7 +11,8 @@ use thiserror::Error;
 use crate::pipeline::Mask;
 
 /// The largest mask decoded, in pixels: a bound so a hostile `size` cannot
-/// make the client allocate gigabytes.
+/// make the client allocate gigabytes. Callers pass a tighter one (a few times the
+/// frame) to [`decode`].
 pub const MAX_MASK_PIXELS: usize = 100_000_000;
 
 /// Why an RLE could not be decoded.
@@ -19,8 +20,10 @@ pub const MAX_MASK_PIXELS: usize = 100_000_000;
 pub enum RleError {
     #[error("RLE is not an object with \"size\" [h, w] and \"counts\"")]
     Shape,
-    #[error("RLE size {height}x{width} is larger than {MAX_MASK_PIXELS} pixels")]
-    TooLarge { height: u64, width: u64 },
+    #[error("RLE size {height}x{width} is larger than {limit} pixels")]
+    TooLarge { height: u64, width: u64, limit: usize },
+    #[error("RLE has more counts than its {pixels} pixels")]
+    TooManyCounts { pixels: usize },
     #[error("RLE counts string has a character {0:?} outside the alphabet")]
     BadCharacter(char),
     #[error("RLE counts string ends inside a value")]
@@ -33,8 +36,58 @@ pub enum RleError {
     WrongSum { sum: u128, expected: usize },
 }
 
-/// Decodes `{"size": [h, w], "counts": "..." | [..]}` into a mask of `w × h`.
-pub fn decode(rle: &Value) -> Result<Mask, RleError> {
+/// Decodes `{"size": [h, w], "counts": "..." | [..]}` into a mask of `w × h`, of at
+/// most `max_pixels` (and [`MAX_MASK_PIXELS`]). The size is checked before the counts
+/// are read, and no more counts are read than the mask has pixels (and one), so what
+/// it allocates is bounded by `max_pixels`, whatever the answer holds.
+pub fn decode(rle: &Value, max_pixels: usize) -> Result<Mask, RleError> {
+    let (height, width, counts) = read(rle, max_pixels)?;
+    mask_from_counts(height, width, &counts)
+}
+
+/// The box of an RLE's set pixels, in the pixels of its mask.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RunsBox {
+    /// `[xmin, ymin, xmax, ymax]`, pixel edges.
+    pub bbox: [f64; 4],
+    /// The mask's `(width, height)`.
+    pub mask_size: (usize, usize),
+}
+
+/// The box of the set pixels of an RLE, from its runs, without making the mask; None
+/// when no pixel is set. Bounded as [`decode`] is.
+pub fn bounding_box(rle: &Value, max_pixels: usize) -> Result<Option<RunsBox>, RleError> {
+    let (height, width, counts) = read(rle, max_pixels)?;
+    check_sum(height, width, &counts)?;
+    let h = height as usize;
+    let (mut x0, mut y0, mut x1, mut y1) = (usize::MAX, usize::MAX, 0, 0);
+    let mut position = 0usize;
+    for (index, &run) in counts.iter().enumerate() {
+        let run = run as usize;
+        if index % 2 == 1 && run > 0 {
+            let (first, last) = (position, position + run - 1);
+            let (first_x, last_x) = (first / h, last / h);
+            x0 = x0.min(first_x);
+            x1 = x1.max(last_x + 1);
+            // A run that goes on into the next column passes through every row.
+            let (top, bottom) = if first_x == last_x {
+                (first % h, last % h)
+            } else {
+                (0, h - 1)
+            };
+            y0 = y0.min(top);
+            y1 = y1.max(bottom + 1);
+        }
+        position += run;
+    }
+    Ok((x0 != usize::MAX).then_some(RunsBox {
+        bbox: [x0 as f64, y0 as f64, x1 as f64, y1 as f64],
+        mask_size: (width as usize, h),
+    }))
+}
+
+/// The size and counts of an RLE object, the size checked before the counts are read.
+fn read(rle: &Value, max_pixels: usize) -> Result<(u64, u64, Vec<i64>), RleError> {
     let object = rle.as_object().ok_or(RleError::Shape)?;
     let size = object.get("size").and_then(Value::as_array).ok_or(RleError::Shape)?;
     if size.len() != 2 {
@@ -42,8 +95,11 @@ pub fn decode(rle: &Value) -> Result<Mask, RleError> {
     }
     let height = size[0].as_u64().ok_or(RleError::Shape)?;
     let width = size[1].as_u64().ok_or(RleError::Shape)?;
+    let pixels = checked_pixels(height, width, max_pixels)?;
+    let most_counts = pixels + 1;
     let counts = match object.get("counts").ok_or(RleError::Shape)? {
-        Value::String(text) => decode_counts_string(text)?,
+        Value::String(text) => decode_counts_string_at_most(text, most_counts)?,
+        Value::Array(items) if items.len() > most_counts => return Err(RleError::TooManyCounts { pixels }),
         Value::Array(items) => items
             .iter()
             .map(|item| {
@@ -54,26 +110,23 @@ pub fn decode(rle: &Value) -> Result<Mask, RleError> {
             .collect::<Result<Vec<i64>, _>>()?,
         _ => return Err(RleError::Shape),
     };
-    mask_from_counts(height, width, &counts)
+    Ok((height, width, counts))
+}
+
+/// `height × width`, unless more than `max_pixels` (or [`MAX_MASK_PIXELS`]).
+fn checked_pixels(height: u64, width: u64, max_pixels: usize) -> Result<usize, RleError> {
+    let limit = max_pixels.min(MAX_MASK_PIXELS);
+    height
+        .checked_mul(width)
+        .filter(|&n| n <= limit as u64)
+        .map(|n| n as usize)
+        .ok_or(RleError::TooLarge { height, width, limit })
 }
 
 /// Builds the mask from run lengths (column-major, 0-run first).
 pub fn mask_from_counts(height: u64, width: u64, counts: &[i64]) -> Result<Mask, RleError> {
-    let pixels = height
-        .checked_mul(width)
-        .filter(|&n| n <= MAX_MASK_PIXELS as u64)
-        .ok_or(RleError::TooLarge { height, width })? as usize;
+    check_sum(height, width, counts)?;
     let (h, w) = (height as usize, width as usize);
-    let mut sum: u128 = 0;
-    for (index, &value) in counts.iter().enumerate() {
-        if value < 0 {
-            return Err(RleError::Negative { index, value });
-        }
-        sum += value as u128;
-    }
-    if sum != pixels as u128 {
-        return Err(RleError::WrongSum { sum, expected: pixels });
-    }
     let mut mask = Mask::empty(w, h);
     let mut position = 0usize;
     for (index, &run) in counts.iter().enumerate() {
@@ -90,8 +143,29 @@ pub fn mask_from_counts(height: u64, width: u64, counts: &[i64]) -> Result<Mask,
     Ok(mask)
 }
 
+/// Checks that the counts are not negative and cover the `height × width` pixels exactly.
+fn check_sum(height: u64, width: u64, counts: &[i64]) -> Result<(), RleError> {
+    let pixels = checked_pixels(height, width, MAX_MASK_PIXELS)?;
+    let mut sum: u128 = 0;
+    for (index, &value) in counts.iter().enumerate() {
+        if value < 0 {
+            return Err(RleError::Negative { index, value });
+        }
+        sum += value as u128;
+    }
+    if sum != pixels as u128 {
+        return Err(RleError::WrongSum { sum, expected: pixels });
+    }
+    Ok(())
+}
+
 /// Decodes pycocotools' compressed counts string into run lengths.
 pub fn decode_counts_string(text: &str) -> Result<Vec<i64>, RleError> {
+    decode_counts_string_at_most(text, usize::MAX)
+}
+
+/// [`decode_counts_string`], refusing more than `most` counts.
+fn decode_counts_string_at_most(text: &str, most: usize) -> Result<Vec<i64>, RleError> {
     let bytes = text.as_bytes();
     let mut counts: Vec<i64> = Vec::new();
     let mut p = 0;
@@ -119,6 +193,9 @@ pub fn decode_counts_string(text: &str) -> Result<Vec<i64>, RleError> {
         }
         if counts.len() > 2 {
             value = value.checked_add(counts[counts.len() - 2]).ok_or(RleError::Overflow)?;
+        }
+        if counts.len() == most {
+            return Err(RleError::TooManyCounts { pixels: most - 1 });
         }
         counts.push(value);
     }
@@ -182,6 +259,10 @@ pub fn encode(mask: &Mask) -> Value {
 mod tests {
     use super::*;
     use proptest::prelude::*;
+
+    fn decode(rle: &Value) -> Result<Mask, RleError> {
+        super::decode(rle, MAX_MASK_PIXELS)
+    }
 
     fn mask_from_rows(rows: &[&[u8]]) -> Mask {
         let h = rows.len();
@@ -271,6 +352,33 @@ mod tests {
     }
 
     #[test]
+    fn the_callers_limit_is_checked_before_the_counts_are_read() {
+        // Counts that are not even valid: the size alone refuses it.
+        let err = super::decode(&json!({"size": [100, 100], "counts": "\u{1}"}), 9_999).unwrap_err();
+        assert_eq!(
+            err,
+            RleError::TooLarge {
+                height: 100,
+                width: 100,
+                limit: 9_999
+            }
+        );
+        assert!(super::decode(&json!({"size": [100, 100], "counts": [10_000]}), 10_000).is_ok());
+    }
+
+    #[test]
+    fn no_more_counts_are_read_than_the_mask_has_pixels() {
+        let long_string = "1".repeat(1_000);
+        let err = decode(&json!({"size": [2, 2], "counts": long_string})).unwrap_err();
+        assert_eq!(err, RleError::TooManyCounts { pixels: 4 });
+        let long_list = vec![0; 1_000];
+        let err = decode(&json!({"size": [2, 2], "counts": long_list})).unwrap_err();
+        assert_eq!(err, RleError::TooManyCounts { pixels: 4 });
+        // As many counts as pixels and one (a leading empty 0-run) still decode.
+        assert!(decode(&json!({"size": [2, 2], "counts": [0, 1, 1, 1, 1]})).is_ok());
+    }
+
+    #[test]
     fn malformed_objects_are_shape_errors() {
         for bad in [
             json!(null),
@@ -294,6 +402,21 @@ mod tests {
             }).collect();
             let mask = Mask::from_vec(w, h, data);
             prop_assert_eq!(decode(&encode(&mask)).unwrap(), mask);
+        }
+
+        #[test]
+        fn the_box_from_the_runs_is_the_box_of_the_decoded_mask(w in 1usize..12, h in 1usize..12, seed in any::<u64>()) {
+            let mut state = seed | 1;
+            let data = (0..w * h).map(|_| {
+                state ^= state << 13; state ^= state >> 7; state ^= state << 17;
+                u8::from(state >> 62 == 0)
+            }).collect();
+            let mask = Mask::from_vec(w, h, data);
+            let from_runs = bounding_box(&encode(&mask), MAX_MASK_PIXELS).unwrap();
+            prop_assert_eq!(from_runs.map(|r| r.bbox), crate::backends::detections::mask_box(&mask));
+            if let Some(runs) = from_runs {
+                prop_assert_eq!(runs.mask_size, (w, h));
+            }
         }
 
         #[test]

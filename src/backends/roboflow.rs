@@ -168,11 +168,12 @@ impl RoboflowDetector {
             .get("prompt_results")
             .and_then(Value::as_array)
             .ok_or_else(|| self.invalid("the answer has no prompt_results".into()))?;
-        let mut report = DetectionReport::default();
+        let mut gathered = detections::Gathered::default();
+        let max_mask_pixels = detections::max_mask_pixels(width, height);
         for result in results {
             let index = result.get("prompt_index").and_then(Value::as_u64).map(|i| i as usize);
             let Some(prompt) = index.and_then(|i| prompts.get(i)) else {
-                report.warnings.push(format!(
+                gathered.warn(format!(
                     "{}: a result names no prompt sent ({:?}); skipped",
                     self.service(),
                     index
@@ -196,11 +197,34 @@ impl RoboflowDetector {
                     None => Vec::new(),
                 };
                 for rle_object in masks {
-                    let mask = match rle::decode(rle_object) {
+                    // SAM3 gives no box beside a mask: past the masks kept, the box of its runs.
+                    if !gathered.has_room_for_a_mask() {
+                        match rle::bounding_box(rle_object, max_mask_pixels) {
+                            Ok(Some(runs)) => {
+                                let (mask_width, mask_height) = runs.mask_size;
+                                let scale_x = width as f64 / mask_width as f64;
+                                let scale_y = height as f64 / mask_height as f64;
+                                if let Some(bbox) = detections::frame_box(runs.bbox, scale_x, scale_y, width, height) {
+                                    gathered.push(Detection {
+                                        label: label.clone(),
+                                        score,
+                                        bbox,
+                                        mask: None,
+                                    });
+                                }
+                            }
+                            Ok(None) => {}
+                            Err(e) => gathered.warn(format!(
+                                "{}: a mask of {label:?} does not decode ({e}); skipped",
+                                self.service()
+                            )),
+                        }
+                        continue;
+                    }
+                    let mask = match rle::decode(rle_object, max_mask_pixels) {
                         Ok(m) => detections::resize_mask(&m, width as usize, height as usize),
                         Err(e) => {
-                            // SAM3 gives no box beside the mask: nothing is left to use.
-                            report.warnings.push(format!(
+                            gathered.warn(format!(
                                 "{}: a mask of {label:?} does not decode ({e}); skipped",
                                 self.service()
                             ));
@@ -208,7 +232,7 @@ impl RoboflowDetector {
                         }
                     };
                     if let Some(bbox) = detections::mask_box(&mask) {
-                        report.detections.push(Detection {
+                        gathered.push(Detection {
                             label: label.clone(),
                             score,
                             bbox,
@@ -218,7 +242,7 @@ impl RoboflowDetector {
                 }
             }
         }
-        Ok(report)
+        Ok(gathered.finish(self.service()))
     }
 
     /// Grounding DINO's centre-format boxes as `xyxy` detections in frame pixels.
@@ -246,7 +270,7 @@ impl RoboflowDetector {
             width as f64 / seen("width", sent.width),
             height as f64 / seen("height", sent.height),
         );
-        let mut report = DetectionReport::default();
+        let mut gathered = detections::Gathered::default();
         for (i, p) in predictions.iter().enumerate() {
             let number = |k: &str| p.get(k).and_then(Value::as_f64);
             let score = number("confidence").unwrap_or(1.0) as f32;
@@ -260,9 +284,7 @@ impl RoboflowDetector {
                 (Some(class), _) if !class.trim().is_empty() => detections::label(class),
                 (_, Some(id)) if (id as usize) < prompts.len() => detections::label(&prompts[id as usize]),
                 _ => {
-                    report
-                        .warnings
-                        .push(format!("{}: prediction {i} has no class; skipped", self.service()));
+                    gathered.warn(format!("{}: prediction {i} has no class; skipped", self.service()));
                     continue;
                 }
             };
@@ -277,19 +299,19 @@ impl RoboflowDetector {
                 _ => None,
             };
             match bbox {
-                Some(bbox) => report.detections.push(Detection {
+                Some(bbox) => gathered.push(Detection {
                     label,
                     score,
                     bbox,
                     mask: None,
                 }),
-                None => report.warnings.push(format!(
+                None => gathered.warn(format!(
                     "{}: prediction {i} ({label:?}) has no usable box; skipped",
                     self.service()
                 )),
             }
         }
-        Ok(report)
+        Ok(gathered.finish(self.service()))
     }
 }
 

@@ -8,13 +8,15 @@
 //! target/release/seesay-load --url http://127.0.0.1:8080 --concurrency 1,2,4,8 --server-pid $!
 //! ```
 
+mod client;
+
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
 use bytes::Bytes;
 use clap::Parser;
-use image::{DynamicImage, ImageBuffer, Luma, Rgb, RgbImage};
+use client::{make_batch, multipart, peak_memory_kib, percentile};
 use seesay::backends::Backends;
 use seesay::pipeline::decode::{DecodeLimits, EncodedBatch};
 use seesay::pipeline::options::RunOptions;
@@ -88,7 +90,7 @@ async fn main() -> anyhow::Result<()> {
     } else {
         Some(in_process(&batch, workers, args.duration).await?)
     };
-    let (content_type, body) = multipart(&batch);
+    let (content_type, body) = multipart(&batch, r#"{"method": "gradient"}"#);
     let client = reqwest::Client::new();
     if !args.warm_up.is_zero() {
         run_level(&client, &args, 1, args.warm_up, &content_type, body.clone()).await?;
@@ -322,16 +324,6 @@ async fn poll(client: &reqwest::Client, url: &str, key: Option<&str>, id: &str) 
     }
 }
 
-fn percentile(values: &[f64], q: f64) -> f64 {
-    if values.is_empty() {
-        return f64::NAN;
-    }
-    let mut sorted = values.to_vec();
-    sorted.sort_by(|a, b| a.total_cmp(b));
-    let rank = ((sorted.len() - 1) as f64 * q).round() as usize;
-    sorted[rank]
-}
-
 /// User and system CPU time of a process, all its threads (Linux, 100 ticks a second).
 fn cpu_seconds(pid: u32) -> Option<f64> {
     let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
@@ -339,72 +331,4 @@ fn cpu_seconds(pid: u32) -> Option<f64> {
     let fields: Vec<&str> = stat.rsplit_once(')')?.1.split_whitespace().collect();
     let ticks: u64 = fields.get(11)?.parse::<u64>().ok()? + fields.get(12)?.parse::<u64>().ok()?;
     Some(ticks as f64 / 100.0)
-}
-
-fn peak_memory_kib(pid: u32) -> Option<u64> {
-    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
-    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
-    line.split_whitespace().nth(1)?.parse().ok()
-}
-
-/// Frames with texture and a dark square; depth with flat ground and a raised box.
-fn make_batch(frames: usize, width: u32, height: u32) -> EncodedBatch {
-    let png = |image: DynamicImage| {
-        let mut out = std::io::Cursor::new(Vec::new());
-        image
-            .write_to(&mut out, image::ImageFormat::Png)
-            .expect("PNG encoding of an in-memory image");
-        Bytes::from(out.into_inner())
-    };
-    let frame = |shift: u32| {
-        let image: RgbImage = ImageBuffer::from_fn(width, height, |x, y| {
-            let noise = ((x.wrapping_mul(31) ^ y.wrapping_mul(17)).wrapping_add(shift * 7) % 23) as u8;
-            Rgb([
-                ((x * 200) / width) as u8 + noise,
-                ((y * 200) / height) as u8 + noise,
-                90 + noise,
-            ])
-        });
-        png(DynamicImage::ImageRgb8(image))
-    };
-    let depth: ImageBuffer<Luma<u16>, Vec<u16>> = ImageBuffer::from_fn(width, height, |x, y| {
-        let raised = x > width / 2 && x < 3 * width / 4 && y > height / 2 && y < 3 * height / 4;
-        Luma([if raised { 40_000 } else { 10_000 + (y * 8) as u16 }])
-    });
-    let depth = png(DynamicImage::ImageLuma16(depth));
-    EncodedBatch {
-        frames: (0..frames).map(|i| frame(i as u32)).collect(),
-        depth: vec![depth; frames],
-        hazard_mask: None,
-    }
-}
-
-/// The batch as a multipart body: (content type, bytes).
-fn multipart(batch: &EncodedBatch) -> (String, Bytes) {
-    let boundary = "seesay-load-7c1e9";
-    let mut body = Vec::new();
-    let parts = batch
-        .frames
-        .iter()
-        .map(|b| ("frame", b))
-        .chain(batch.depth.iter().map(|b| ("depth", b)));
-    for (i, (name, bytes)) in parts.enumerate() {
-        body.extend_from_slice(
-            format!(
-                "--{boundary}\r\nContent-Disposition: form-data; name=\"{name}\"; filename=\"{name}{i}.png\"\r\n\
-                 Content-Type: image/png\r\n\r\n"
-            )
-            .as_bytes(),
-        );
-        body.extend_from_slice(bytes);
-        body.extend_from_slice(b"\r\n");
-    }
-    body.extend_from_slice(
-        format!(
-            "--{boundary}\r\nContent-Disposition: form-data; name=\"options\"\r\nContent-Type: application/json\r\n\r\n\
-             {{\"method\": \"gradient\"}}\r\n--{boundary}--\r\n"
-        )
-        .as_bytes(),
-    );
-    (format!("multipart/form-data; boundary={boundary}"), Bytes::from(body))
 }

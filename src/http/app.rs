@@ -56,10 +56,10 @@ impl App {
             max_pixels: args.max_frame_pixels,
             max_batch_pixels: args.max_batch_pixels,
         };
-        let budget = match args.memory_budget {
+        let budget = MemoryBudget::new(match args.memory_budget {
             Some(bytes) => bytes as u64,
             None => budget::default_total().unwrap_or(budget::MIN_DEFAULT_BYTES),
-        };
+        });
         let (stop, shutdown) = watch::channel(false);
         let recovery = store.recover().await.context("recovering runs from the database")?;
         for id in &recovery.failed {
@@ -83,6 +83,7 @@ impl App {
                 run_slots,
                 limits,
                 shutdown_grace: args.shutdown_grace,
+                budget: Some(budget.clone()),
             },
             shutdown.clone(),
         );
@@ -111,7 +112,7 @@ impl App {
             body_read_timeout: args.body_read_timeout,
             max_body: args.max_body,
             decoding: tokio::sync::Semaphore::new(1),
-            budget: MemoryBudget::new(budget),
+            budget: budget.clone(),
             subscribers: Arc::new(tokio::sync::Semaphore::new(args.max_subscribers.max(1))),
             max_subscribers: args.max_subscribers.max(1),
             keys: auth::ApiKeys::parse(args.api_keys.as_ref().map(Secret::expose)),
@@ -122,7 +123,7 @@ impl App {
         tracing::info!(
             workers,
             run_slots,
-            memory_budget_mib = budget >> 20,
+            memory_budget_mib = budget.total() >> 20,
             queue_capacity = args.queue_capacity,
             api_keys = state.keys.count(),
             "seesay is set up"

@@ -117,7 +117,10 @@ impl ApiError {
             )),
             StatusCode::UNSUPPORTED_MEDIA_TYPE => ApiError::UnsupportedMediaType(text),
             StatusCode::UNPROCESSABLE_ENTITY => ApiError::InvalidOptions(text),
-            status if status.is_server_error() => ApiError::Internal(text),
+            // axum says 500 when the body stops short: the client hung up or broke its framing.
+            status if status.is_server_error() => ApiError::BadRequest(format!(
+                "the request body could not be read to its end (the connection closed, or its framing broke): {text}"
+            )),
             _ => ApiError::BadRequest(text),
         }
     }
@@ -202,6 +205,18 @@ from_rejection!(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_body_that_stops_short_is_the_clients_fault_not_the_services() {
+        let error = ApiError::from_rejection(StatusCode::INTERNAL_SERVER_ERROR, "failed to read stream".into());
+        let problem = error.problem();
+        assert_eq!(problem.status, 400);
+        assert!(
+            problem.detail.contains("could not be read to its end"),
+            "{}",
+            problem.detail
+        );
+    }
 
     #[test]
     fn internal_errors_do_not_leak_their_message() {

@@ -1,16 +1,24 @@
 //! Progress over WebSocket: one run's events (replay, then live), or every run's live events.
 
+use std::time::Duration;
+
 use axum::extract::rejection::PathRejection;
 use axum::extract::ws::rejection::WebSocketUpgradeRejection;
 use axum::extract::ws::{close_code, CloseFrame, Message, Utf8Bytes, WebSocket, WebSocketUpgrade};
 use axum::extract::{Path, State};
 use axum::response::Response;
 use tokio::sync::broadcast::error::RecvError;
+use tokio::sync::broadcast::Receiver;
 use uuid::Uuid;
 
 use super::runs::{no_run, run_id};
 use super::{ApiError, AppState, Problem};
 use crate::domain::{RunEvent, RunStatus, SentEvent};
+use crate::runner::hub::HeldEvent;
+
+/// How long one message may take to reach a subscriber. One that reads slower is
+/// disconnected: it would hold its place and the events it has not read for good.
+const SEND_TIMEOUT: Duration = Duration::from_secs(30);
 
 /// A run's events over WebSocket: what happened, then live, closing after `result` or `error`.
 #[utoipa::path(
@@ -95,10 +103,7 @@ fn subscriber(state: &AppState) -> Result<Subscriber, ApiError> {
 
 /// The events of a run from `after` on: from the hub while it is active, else from the store
 /// with the final event rebuilt from the run.
-async fn history(
-    state: &AppState,
-    id: Uuid,
-) -> Result<(Vec<SentEvent>, Option<tokio::sync::broadcast::Receiver<SentEvent>>), ApiError> {
+async fn history(state: &AppState, id: Uuid) -> Result<(Vec<SentEvent>, Option<Receiver<HeldEvent>>), ApiError> {
     if let Some(subscription) = state.hub().subscribe(id) {
         return Ok((subscription.replay, Some(subscription.live)));
     }
@@ -147,7 +152,7 @@ async fn follow_run(state: AppState, id: Uuid, mut socket: WebSocket) {
                 if event.seq <= sent {
                     continue;
                 }
-                if socket.send(Message::Text(Utf8Bytes::from(&*event.json))).await.is_err() {
+                if !send(&mut socket, &event.json).await {
                     return;
                 }
                 sent = event.seq;
@@ -214,13 +219,12 @@ async fn follow_all(state: AppState, mut socket: WebSocket) {
         tokio::select! {
             received = live.recv() => match received {
                 Ok(event) => {
-                    if socket.send(Message::Text(Utf8Bytes::from(&*event.json))).await.is_err() {
+                    if !send(&mut socket, &event.json).await {
                         return;
                     }
                 }
                 Err(RecvError::Lagged(missed)) => {
-                    let notice = format!(r#"{{"type":"lagged","missed":{missed}}}"#);
-                    if socket.send(Message::Text(notice.into())).await.is_err() {
+                    if !send(&mut socket, &format!(r#"{{"type":"lagged","missed":{missed}}}"#)).await {
                         return;
                     }
                 }
@@ -234,6 +238,18 @@ async fn follow_all(state: AppState, mut socket: WebSocket) {
                 close(&mut socket, close_code::AWAY, "the service is shutting down").await;
                 return;
             }
+        }
+    }
+}
+
+/// Sends one text message; false when the subscriber is gone or reads too slowly.
+async fn send(socket: &mut WebSocket, text: &str) -> bool {
+    let sending = socket.send(Message::Text(Utf8Bytes::from(text)));
+    match tokio::time::timeout(SEND_TIMEOUT, sending).await {
+        Ok(sent) => sent.is_ok(),
+        Err(_) => {
+            metrics::counter!("seesay_ws_slow_subscribers_closed_total").increment(1);
+            false
         }
     }
 }

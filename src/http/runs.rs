@@ -36,6 +36,11 @@ pub const MAX_LIMIT: u32 = 500;
 /// What a full queue tells a client to wait before retrying.
 const RETRY_AFTER_S: u64 = 1;
 
+/// What drawing a picture holds a pixel at most: the decision frame and its depth as
+/// decoded, the masks, the picture and its PNG (no more than a run's share of a pixel,
+/// so a picture of a run that fitted fits).
+const PICTURE_BYTES_PER_PIXEL: u64 = 32;
+
 /// `?wait=` of `POST /v1/runs`.
 #[derive(Debug, Default, Deserialize, IntoParams)]
 #[serde(deny_unknown_fields)]
@@ -145,7 +150,9 @@ pub async fn create_run(
         capacity: full.capacity,
         retry_after_s: RETRY_AFTER_S,
     };
-    state.pool.admission().check_room().map_err(queue_full)?;
+    if let Err(full) = state.pool.admission().check_room() {
+        return Err(refused_unread(request, queue_full(full)).await);
+    }
     // Reading holds the body and the parts joined (or base64-decoded) from it: twice it.
     let body_bytes = 2 * request
         .headers()
@@ -154,10 +161,10 @@ pub async fn create_run(
         .and_then(|v| v.parse::<u64>().ok())
         .unwrap_or(state.max_body as u64)
         .min(state.max_body as u64);
-    let mut lease = state
-        .budget
-        .try_lease(body_bytes)
-        .map_err(|over| over_budget(over, "its request body"))?;
+    let mut lease = match state.budget.try_lease(body_bytes) {
+        Ok(lease) => lease,
+        Err(over) => return Err(refused_unread(request, over_budget(over, "its request body")).await),
+    };
     let timeout = state.body_read_timeout;
     let (batch, options) = tokio::time::timeout(timeout, read_batch(&state, request))
         .await
@@ -315,6 +322,20 @@ async fn current(state: &AppState, id: Uuid) -> Result<Option<Run>, ApiError> {
         }
     }
     Ok(Some(run))
+}
+
+/// How long a refused post's body is read (and dropped) before the answer goes out.
+const DRAIN_TIMEOUT: Duration = Duration::from_secs(5);
+
+/// `error`, for a post refused before its body was read: the body is read and dropped
+/// first (within [`DRAIN_TIMEOUT`] and `--max-body`), since a connection closed with a
+/// body still arriving is reset, and the client would see a broken connection instead
+/// of the answer. Nothing of it is kept.
+async fn refused_unread(request: Request, error: ApiError) -> ApiError {
+    use futures_util::StreamExt;
+    let mut body = request.into_body().into_data_stream();
+    let _ = tokio::time::timeout(DRAIN_TIMEOUT, async { while let Some(Ok(_)) = body.next().await {} }).await;
+    error
 }
 
 /// Reads a multipart or JSON body into an encoded batch and its parsed options.
@@ -569,6 +590,11 @@ pub async fn delete_run(
         (status = 401, description = "Missing or wrong key", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such run, name, or picture of this run", body = Problem,
             content_type = "application/problem+json"),
+        (status = 429, description = "Drawing the picture does not fit in the memory budget now", body = Problem,
+            content_type = "application/problem+json",
+            headers(("Retry-After" = u64, description = "Seconds to wait before retrying"))),
+        (status = 503, description = "Drawing the picture needs more than the whole memory budget", body = Problem,
+            content_type = "application/problem+json"),
     ),
     security((), ("bearer" = []))
 )]
@@ -596,7 +622,7 @@ pub async fn get_artifact(
         .map(|r| r.artifacts.into_iter().map(|a| a.name).collect())
         .unwrap_or_default();
     if run.status == RunStatus::Succeeded && made.iter().any(|m| m == name) {
-        if let Some(png) = draw_picture(&state, id, run.frames.count as usize, name).await? {
+        if let Some(png) = draw_picture(&state, id, &run.frames, name).await? {
             return Ok(picture(png, &etag, &request_headers));
         }
     }
@@ -608,14 +634,24 @@ pub async fn get_artifact(
 }
 
 /// Draws picture `name` of the finished run `id` from what it stored, and keeps it;
-/// None when the run stored nothing to draw it from.
+/// None when the run stored nothing to draw it from. Drawing holds its share of the
+/// memory budget, like a run.
 async fn draw_picture(
     state: &AppState,
     id: Uuid,
-    frame_count: usize,
+    frames: &FrameInfo,
     name: &'static str,
 ) -> Result<Option<Bytes>, ApiError> {
-    let Some(ingredients) = state.store.picture_ingredients(id, frame_count, name).await? else {
+    let need = frames.width as u64 * frames.height as u64 * PICTURE_BYTES_PER_PIXEL;
+    let _lease = state.budget.try_lease(need).map_err(|over| match over {
+        OverBudget::NeverFits { need, total } => ApiError::AtLimit(format!(
+            "drawing {name} needs {} of memory, more than the whole memory budget of {} (--memory-budget)",
+            byte_size(need as usize),
+            byte_size(total as usize)
+        )),
+        not_now => over_budget(not_now, &format!("drawing {name}")),
+    })?;
+    let Some(ingredients) = state.store.picture_ingredients(id, frames.count as usize, name).await? else {
         return Ok(None);
     };
     let limits = state.limits;
@@ -679,8 +715,8 @@ fn picture(png: Bytes, etag: &str, request_headers: &HeaderMap) -> Response {
 }
 
 /// `64 MiB`, `1.5 MiB`, `900 bytes`.
-/// A post the memory budget cannot take: 413 when it never could, 429 while other runs
-/// hold the budget. `what` names what needed the bytes.
+/// A request the memory budget cannot take: 413 when it never could, 429 while the runs
+/// under way hold the budget. `what` names what needed the bytes.
 fn over_budget(over: OverBudget, what: &str) -> ApiError {
     let size = |bytes: u64| byte_size(bytes as usize);
     match over {

@@ -780,6 +780,193 @@ mod tests {
         assert!(err.to_string().starts_with("depth 1 is not a decodable"), "{err}");
     }
 
+    fn jpeg(width: u32, height: u32) -> Vec<u8> {
+        let data: Vec<u8> = (0..width * height * 3).map(|i| (i * 7 % 251) as u8).collect();
+        let mut out = Vec::new();
+        JpegEncoder::new(&mut out)
+            .write_image(&data, width, height, ExtendedColorType::Rgb8)
+            .unwrap();
+        out
+    }
+
+    fn webp(width: u32, height: u32) -> Vec<u8> {
+        let data: Vec<u8> = (0..width * height * 3).map(|i| (i * 5 % 253) as u8).collect();
+        let mut out = Vec::new();
+        WebPEncoder::new_lossless(&mut out)
+            .write_image(&data, width, height, ExtendedColorType::Rgb8)
+            .unwrap();
+        out
+    }
+
+    fn depth16_png(width: u32, height: u32) -> Vec<u8> {
+        let samples: Vec<u8> = (0..width * height)
+            .flat_map(|i| ((i * 977) as u16).to_ne_bytes())
+            .collect();
+        png(width, height, ExtendedColorType::L16, &samples).to_vec()
+    }
+
+    /// A small real JPEG whose frame header (SOF0) is changed to claim `width × height`.
+    fn jpeg_header_only(width: u16, height: u16) -> Vec<u8> {
+        let mut out = jpeg(16, 12);
+        let sof = out.windows(2).position(|w| w == [0xff, 0xc0]).unwrap();
+        out[sof + 5..sof + 7].copy_from_slice(&height.to_be_bytes());
+        out[sof + 7..sof + 9].copy_from_slice(&width.to_be_bytes());
+        out
+    }
+
+    /// A lossless WebP whose header claims `width × height` (at most 16384 a side).
+    fn webp_header_only(width: u32, height: u32) -> Vec<u8> {
+        let bits = (width - 1) | (height - 1) << 14;
+        let mut chunk = vec![0x2f];
+        chunk.extend_from_slice(&bits.to_le_bytes());
+        chunk.extend_from_slice(&[0; 8]);
+        let mut out = b"RIFF".to_vec();
+        out.extend_from_slice(&(4 + 8 + chunk.len() as u32).to_le_bytes());
+        out.extend_from_slice(b"WEBPVP8L");
+        out.extend_from_slice(&(chunk.len() as u32).to_le_bytes());
+        out.extend_from_slice(&chunk);
+        out
+    }
+
+    #[test]
+    fn a_bomb_of_each_format_is_refused_from_its_header() {
+        // Each claims more pixels than --max-frame-pixels in a few dozen bytes.
+        for (format, bytes) in [
+            ("png", png_header_only(60_000, 60_000)),
+            ("jpeg", jpeg_header_only(60_000, 60_000)),
+            ("webp", webp_header_only(16_384, 16_384)),
+        ] {
+            let err = decode_frame(&bytes, "frame 1", limits()).unwrap_err();
+            assert!(matches!(err, PipelineError::TooLarge { .. }), "{format}: {err}");
+            let input = batch(vec![Bytes::from(bytes.clone())], vec![], None);
+            let err = batch_cost(&input, limits(), &Reads::everything(1)).unwrap_err();
+            assert!(matches!(err, PipelineError::TooLarge { .. }), "{format}: {err}");
+        }
+    }
+
+    #[test]
+    fn a_bomb_within_the_pixel_limit_is_costed_from_its_header_at_its_decoded_size() {
+        // 6000×6000 of one colour: a few dozen kilobytes that decode to 108 MB.
+        let solid = png(6_000, 6_000, ExtendedColorType::L8, &vec![0; 36_000_000]);
+        assert!(solid.len() < 200_000, "{} bytes", solid.len());
+        let input = batch(vec![solid.clone(); 16], vec![], None);
+        let cost = batch_cost(&input, limits(), &Reads::everything(16)).unwrap_err();
+        assert!(
+            matches!(
+                cost,
+                PipelineError::BatchTooLarge {
+                    pixels: 576_000_000,
+                    ..
+                }
+            ),
+            "{cost}"
+        );
+        let input = batch(vec![solid; 2], vec![], None);
+        let cost = batch_cost(&input, limits(), &Reads::everything(2)).unwrap();
+        assert!(cost.running >= 2 * 108_000_000, "{cost:?}");
+        assert!(cost.decoding > cost.running);
+    }
+
+    /// One change to an image's bytes: a byte overwritten, a cut, or bytes put in.
+    #[derive(Debug, Clone)]
+    enum Mutation {
+        Set(usize, u8),
+        Truncate(usize),
+        Insert(usize, Vec<u8>),
+    }
+
+    fn mutation() -> impl proptest::strategy::Strategy<Value = Mutation> {
+        use proptest::prelude::*;
+        prop_oneof![
+            4 => (any::<usize>(), any::<u8>()).prop_map(|(at, byte)| Mutation::Set(at, byte)),
+            1 => any::<usize>().prop_map(Mutation::Truncate),
+            1 => (any::<usize>(), proptest::collection::vec(any::<u8>(), 1..16)).prop_map(|(at, b)| Mutation::Insert(at, b)),
+        ]
+    }
+
+    fn mutated(mut bytes: Vec<u8>, mutations: &[Mutation]) -> Vec<u8> {
+        for m in mutations {
+            let len = bytes.len().max(1);
+            match m {
+                Mutation::Set(at, byte) if !bytes.is_empty() => bytes[at % len] = *byte,
+                Mutation::Set(..) => {}
+                Mutation::Truncate(at) => bytes.truncate(at % len),
+                Mutation::Insert(at, inserted) => {
+                    let at = at % len;
+                    bytes.splice(at.min(bytes.len())..at.min(bytes.len()), inserted.iter().copied());
+                }
+            }
+        }
+        bytes
+    }
+
+    /// Every reader of outside image bytes, on `bytes` as frame 1 and depth 1 of a batch
+    /// beside a good frame: none panics, each error names the image, and what decodes
+    /// keeps to the limits.
+    fn every_reader_copes_with(bytes: &[u8]) -> Result<(), proptest::test_runner::TestCaseError> {
+        use proptest::prop_assert;
+        let tight = DecodeLimits {
+            max_pixels: 4_096,
+            max_batch_pixels: 8_192,
+        };
+        let named = |result: Result<(), PipelineError>, what: &str| match result {
+            Ok(()) => Ok(()),
+            Err(e) => {
+                prop_assert!(e.to_string().contains(what), "{e} does not name {what}");
+                Ok(())
+            }
+        };
+        named(
+            decode_frame(bytes, "frame 1", tight).map(|f| assert!(f.len() <= 3 * 4_096)),
+            "frame 1",
+        )?;
+        named(
+            decode_depth(bytes, "depth 1", tight).map(|d| assert!(d.data.len() <= 4_096)),
+            "depth 1",
+        )?;
+        named(decode_mask(bytes, "hazard mask", tight).map(drop), "hazard mask")?;
+        let good = rgb_png(16, 12);
+        let frames = batch(vec![Bytes::copy_from_slice(bytes), good.clone()], vec![], None);
+        named(batch_cost(&frames, tight, &Reads::everything(2)).map(drop), "frame")?;
+        named(decode_batch(&frames, tight, &Reads::everything(2)).map(drop), "frame 1")?;
+        let depth = batch(vec![good], vec![Bytes::copy_from_slice(bytes)], None);
+        named(decode_batch(&depth, tight, &Reads::everything(1)).map(drop), "depth 1")?;
+        Ok(())
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(192))]
+
+        #[test]
+        fn mutated_images_of_every_format_are_decoded_or_refused_by_name(
+            format in 0usize..5,
+            mutations in proptest::collection::vec(mutation(), 1..6),
+        ) {
+            let base = match format {
+                0 => rgb_png(16, 12).to_vec(),
+                1 => depth16_png(16, 12),
+                2 => jpeg(16, 12),
+                3 => webp(16, 12),
+                _ => png_header_only(16, 12),
+            };
+            every_reader_copes_with(&mutated(base, &mutations))?;
+        }
+
+        #[test]
+        fn bytes_behind_a_real_signature_are_decoded_or_refused_by_name(
+            signature in proptest::sample::select(vec![
+                b"\x89PNG\r\n\x1a\n".to_vec(),
+                vec![0xff, 0xd8, 0xff],
+                b"RIFF\0\0\0\0WEBPVP8L".to_vec(),
+                b"RIFF\0\0\0\0WEBPVP8 ".to_vec(),
+                Vec::new(),
+            ]),
+            tail in proptest::collection::vec(proptest::prelude::any::<u8>(), 0..200),
+        ) {
+            every_reader_copes_with(&[signature, tail].concat())?;
+        }
+    }
+
     #[test]
     fn the_first_problem_in_batch_order_is_reported() {
         let frames = vec![rgb_png(6, 4), Bytes::from_static(b"junk"), rgb_png(6, 4)];

@@ -71,6 +71,17 @@ impl MemoryBudget {
         Ok(lease)
     }
 
+    /// A lease of `bytes` that is taken even when they do not fit, for memory that is
+    /// held already (an event made): the budget then reads fuller, and new requests wait.
+    pub fn lease_anyway(&self, bytes: u64) -> Lease {
+        self.bytes.used.fetch_add(bytes, Ordering::AcqRel);
+        self.update_gauge();
+        Lease {
+            bytes: self.bytes.clone(),
+            held: bytes,
+        }
+    }
+
     fn update_gauge(&self) {
         metrics::gauge!("seesay_memory_leased_bytes").set(self.used() as f64);
     }
@@ -170,6 +181,17 @@ mod tests {
         assert_eq!(budget.used(), 0);
         assert!(budget.try_lease(100).is_ok());
         assert_eq!(budget.used(), 0, "the lease above was dropped at once");
+    }
+
+    #[test]
+    fn a_lease_taken_anyway_may_pass_the_total_and_makes_others_wait() {
+        let budget = MemoryBudget::new(100);
+        let events = budget.lease_anyway(150);
+        assert_eq!(budget.used(), 150);
+        assert!(matches!(budget.try_lease(1), Err(OverBudget::NotNow { free: 0, .. })));
+        drop(events);
+        assert_eq!(budget.used(), 0);
+        assert!(budget.try_lease(100).is_ok());
     }
 
     #[test]

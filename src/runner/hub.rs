@@ -4,20 +4,48 @@
 //!
 //! An entry opens when a stored run is queued and closes when it has ended;
 //! it holds the run's [`Permit`], so closing gives its queue place back.
+//!
+//! The events held (histories, and the rings that slow subscribers read behind) count
+//! against the memory budget for as long as anything holds them.
 
 use std::collections::HashMap;
+use std::ops::Deref;
 use std::sync::{Arc, Mutex, MutexGuard};
 
 use tokio::sync::{broadcast, watch, Notify};
 use uuid::Uuid;
 
 use super::admission::Permit;
+use super::budget::{Lease, MemoryBudget};
 use crate::domain::{Progress, RunEvent, SentEvent};
+
+/// Events the ring of every run's events keeps for its subscribers.
+const GLOBAL_RING: usize = 4096;
+/// Events the ring of one run keeps for its subscribers.
+const RUN_RING: usize = 256;
+/// What an event holds beside its JSON text (the struct, the ring's slot, the lease).
+const EVENT_OVERHEAD_BYTES: usize = 128;
+
+/// An event as the hub holds it: its bytes are leased from the memory budget until the
+/// last ring, history or subscriber lets go of it.
+#[derive(Debug, Clone)]
+pub struct HeldEvent {
+    event: SentEvent,
+    _bytes: Option<Arc<Lease>>,
+}
+
+impl Deref for HeldEvent {
+    type Target = SentEvent;
+
+    fn deref(&self) -> &SentEvent {
+        &self.event
+    }
+}
 
 struct ActiveRun {
     /// Every event so far, in order (the replay of a late subscriber).
-    log: Vec<SentEvent>,
-    live: broadcast::Sender<SentEvent>,
+    log: Vec<HeldEvent>,
+    live: broadcast::Sender<HeldEvent>,
     progress: Progress,
     started: bool,
     canceled: bool,
@@ -30,26 +58,23 @@ struct ActiveRun {
 /// A late subscriber's view: what happened, then what happens.
 pub struct Subscription {
     pub replay: Vec<SentEvent>,
-    pub live: broadcast::Receiver<SentEvent>,
+    pub live: broadcast::Receiver<HeldEvent>,
 }
 
 /// The runs queued or running, with their events.
 pub struct EventHub {
     runs: Mutex<HashMap<Uuid, ActiveRun>>,
-    global: broadcast::Sender<SentEvent>,
-}
-
-impl Default for EventHub {
-    fn default() -> Self {
-        Self::new()
-    }
+    global: broadcast::Sender<HeldEvent>,
+    /// Where the events' bytes are leased from (none: not counted).
+    budget: Option<MemoryBudget>,
 }
 
 impl EventHub {
-    pub fn new() -> Self {
+    pub fn new(budget: Option<MemoryBudget>) -> Self {
         let hub = Self {
             runs: Mutex::new(HashMap::new()),
-            global: broadcast::channel(4096).0,
+            global: broadcast::channel(GLOBAL_RING).0,
+            budget,
         };
         hub.update_gauges();
         hub
@@ -82,10 +107,19 @@ impl EventHub {
             };
         }
         let sent = SentEvent::new(id, run.log.len() as u64 + 1, event);
-        run.log.push(sent.clone());
+        // Taken even past the budget: the event exists already, and new requests wait instead.
+        let bytes = self
+            .budget
+            .as_ref()
+            .map(|budget| Arc::new(budget.lease_anyway((sent.json.len() + EVENT_OVERHEAD_BYTES) as u64)));
+        let held = HeldEvent {
+            event: sent.clone(),
+            _bytes: bytes,
+        };
+        run.log.push(held.clone());
         // No receivers is fine: nobody is watching.
-        let _ = run.live.send(sent.clone());
-        let _ = self.global.send(sent.clone());
+        let _ = run.live.send(held.clone());
+        let _ = self.global.send(held);
         Some(sent)
     }
 
@@ -94,19 +128,22 @@ impl EventHub {
         let runs = self.lock();
         let run = runs.get(&id)?;
         Some(Subscription {
-            replay: run.log.clone(),
+            replay: run.log.iter().map(|held| held.event.clone()).collect(),
             live: run.live.subscribe(),
         })
     }
 
     /// Live events of every run.
-    pub fn subscribe_all(&self) -> broadcast::Receiver<SentEvent> {
+    pub fn subscribe_all(&self) -> broadcast::Receiver<HeldEvent> {
         self.global.subscribe()
     }
 
     /// The events so far (what the journal stores at the end).
     pub fn history(&self, id: Uuid) -> Vec<SentEvent> {
-        self.lock().get(&id).map(|r| r.log.clone()).unwrap_or_default()
+        self.lock()
+            .get(&id)
+            .map(|r| r.log.iter().map(|held| held.event.clone()).collect())
+            .unwrap_or_default()
     }
 
     /// Progress of an active run.
@@ -184,7 +221,7 @@ impl ActiveRun {
     fn new(permit: Permit) -> Self {
         Self {
             log: Vec::new(),
-            live: broadcast::channel(256).0,
+            live: broadcast::channel(RUN_RING).0,
             progress: Progress {
                 stage: None,
                 fraction: 0.0,
@@ -220,8 +257,32 @@ mod tests {
     }
 
     #[test]
+    fn the_events_held_count_against_the_budget_until_nothing_holds_them() {
+        let budget = MemoryBudget::new(1 << 20);
+        let hub = EventHub::new(Some(budget.clone()));
+        let admission = Admission::new(1);
+        let id = opened(&hub, &admission);
+        let mut subscriber = hub.subscribe_all();
+        let sent = [Stage::Decode, Stage::Depth].map(|stage| hub.publish(id, stage_event(stage)).unwrap());
+        let held = |event: &SentEvent| (event.json.len() + EVENT_OVERHEAD_BYTES) as u64;
+        assert_eq!(budget.used(), held(&sent[0]) + held(&sent[1]));
+        hub.close(id);
+        assert_eq!(
+            budget.used(),
+            held(&sent[0]) + held(&sent[1]),
+            "the ring still holds them"
+        );
+        let read = subscriber.try_recv().unwrap();
+        assert_eq!(read.seq, 1);
+        drop((hub, subscriber));
+        assert_eq!(budget.used(), held(&sent[0]), "the event read is held by its reader");
+        drop(read);
+        assert_eq!(budget.used(), 0);
+    }
+
+    #[test]
     fn closing_a_run_gives_its_place_back() {
-        let (hub, admission) = (EventHub::new(), Admission::new(1));
+        let (hub, admission) = (EventHub::new(None), Admission::new(1));
         let id = opened(&hub, &admission);
         assert!(admission.try_reserve().is_err());
         hub.close(id);
@@ -230,7 +291,7 @@ mod tests {
 
     #[test]
     fn a_late_subscriber_gets_the_history_then_only_newer_events() {
-        let (hub, admission) = (EventHub::new(), Admission::new(4));
+        let (hub, admission) = (EventHub::new(None), Admission::new(4));
         let id = opened(&hub, &admission);
         hub.publish(id, stage_event(Stage::Decode));
         hub.publish(id, stage_event(Stage::Depth));
@@ -263,7 +324,7 @@ mod tests {
 
     #[test]
     fn canceling_a_queued_run_ends_it_with_a_canceled_error() {
-        let (hub, admission) = (EventHub::new(), Admission::new(2));
+        let (hub, admission) = (EventHub::new(None), Admission::new(2));
         let id = opened(&hub, &admission);
         let mut sub = hub.subscribe(id).unwrap();
         assert!(hub.cancel(id));
@@ -275,7 +336,7 @@ mod tests {
 
     #[test]
     fn stage_events_move_the_progress() {
-        let (hub, admission) = (EventHub::new(), Admission::new(1));
+        let (hub, admission) = (EventHub::new(None), Admission::new(1));
         let id = opened(&hub, &admission);
         hub.publish(
             id,

@@ -19,10 +19,11 @@ use tracing::Instrument;
 use uuid::Uuid;
 
 use super::admission::{Admission, Permit};
+use super::budget::{Lease, MemoryBudget};
 use super::hub::EventHub;
 use super::{EventSink, RunError, RunOutput, Runner, Stage, StageState};
 use crate::domain::{RunEvent, RunFailure, RunStatus, SentEvent};
-use crate::pipeline::decode::{Batch, DecodeLimits, EncodedBatch};
+use crate::pipeline::decode::{batch_cost, Batch, DecodeLimits, EncodedBatch};
 use crate::pipeline::options::RunOptions;
 
 /// What a run task came to.
@@ -90,11 +91,12 @@ struct Context {
     runner: Arc<Runner>,
     journal: Arc<dyn RunJournal>,
     limits: DecodeLimits,
+    budget: Option<MemoryBudget>,
     shutdown: watch::Receiver<bool>,
 }
 
 /// How the pool is set up.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct PoolConfig {
     /// Runs accepted and not finished (`--queue-capacity`).
     pub queue_capacity: usize,
@@ -104,6 +106,9 @@ pub struct PoolConfig {
     pub limits: DecodeLimits,
     /// How long running runs may finish after shutdown begins.
     pub shutdown_grace: Duration,
+    /// What the events held for subscribers, and the runs queued again after a restart,
+    /// lease their bytes from (none: not counted).
+    pub budget: Option<MemoryBudget>,
 }
 
 impl Pool {
@@ -118,12 +123,13 @@ impl Pool {
     ) -> (Arc<Pool>, tokio::task::JoinHandle<()>) {
         let (queue, jobs) = mpsc::unbounded_channel();
         let run_slots = config.run_slots.max(1);
-        let hub = Arc::new(EventHub::new());
+        let hub = Arc::new(EventHub::new(config.budget.clone()));
         let context = Arc::new(Context {
             hub: hub.clone(),
             runner,
             journal,
             limits: config.limits,
+            budget: config.budget,
             shutdown: shutdown.clone(),
         });
         let handle = tokio::spawn(dispatch(context, jobs, run_slots, config.shutdown_grace, shutdown));
@@ -285,10 +291,15 @@ async fn run_job(context: &Context, job: Job) {
 }
 
 async fn execute(context: &Context, job: Job) -> RunOutcome {
+    // A run queued again after a restart was admitted before it: it holds its share anyway.
+    let mut _recovered_share = None;
     let (batch, decode_ms) = match job.decoded {
         Some(decoded) => decoded,
         None => match decode_stored(context, job.id, &job.options).await {
-            Ok(decoded) => decoded,
+            Ok((decoded, share)) => {
+                _recovered_share = share;
+                decoded
+            }
             Err(failure) => return RunOutcome::Failed(failure),
         },
     };
@@ -317,14 +328,26 @@ async fn execute(context: &Context, job: Job) -> RunOutcome {
     }
 }
 
-async fn decode_stored(context: &Context, id: Uuid, options: &RunOptions) -> Result<(Arc<Batch>, f64), RunFailure> {
+/// The stored batch of run `id`, decoded, and the share of the budget it holds.
+async fn decode_stored(
+    context: &Context,
+    id: Uuid,
+    options: &RunOptions,
+) -> Result<((Arc<Batch>, f64), Option<Lease>), RunFailure> {
     let encoded = context
         .journal
         .load_batch(id)
         .await
         .map_err(|e| RunFailure::new("storage", e.to_string()))?;
-    match context.runner.decode(encoded, context.limits, options).await {
-        Ok(decoded) => Ok((decoded.batch, decoded.decode_ms)),
+    let reads = context.runner.reads(options, encoded.frames.len().max(1));
+    let (decoding, running) = batch_cost(&encoded, context.limits, &reads).map_or((0, 0), |c| (c.decoding, c.running));
+    let mut share = context.budget.as_ref().map(|budget| budget.lease_anyway(decoding));
+    let decoded = context.runner.decode(encoded, context.limits, options).await;
+    if let Some(share) = &mut share {
+        share.shrink_to(running);
+    }
+    match decoded {
+        Ok(decoded) => Ok(((decoded.batch, decoded.decode_ms), share)),
         Err(RunError::Invalid(error)) => Err(RunFailure::new("invalid_batch", error.to_string())),
         Err(error) => Err(RunFailure::new("internal", error.to_string())),
     }
@@ -472,6 +495,7 @@ mod tests {
                 ..DecodeLimits::default()
             },
             shutdown_grace: Duration::from_secs(1),
+            budget: None,
         }
     }
 
