@@ -20,6 +20,7 @@ use seesay::pipeline::flatness::{
     close, flat_by_window, gaussian_smooth, geometric_hazards, open, remove_small_flat_components, sub_threshold_mask,
 };
 use seesay::pipeline::ground_candidates::{feasible_ground_candidates, pad_ground};
+use seesay::pipeline::motion::{find_motion, MotionParams};
 use seesay::pipeline::options::{DepthConvention, ElevationParams, GradientParams};
 use seesay::pipeline::ranking::heuristic_zones;
 use seesay::pipeline::render::{
@@ -320,11 +321,48 @@ fn bench_ground<M: Measurement>(c: &mut Criterion<M>) {
     group.finish();
 }
 
+/// Five frames of a textured yard with a block walking 30 px a frame, drifting 3 px.
+fn walking_frames(w: usize, h: usize) -> Vec<image::RgbImage> {
+    (0..5u32)
+        .map(|f| {
+            let drift = 3.0 * f as f64;
+            image::RgbImage::from_fn(w as u32, h as u32, |x, y| {
+                let walker = (x as i64 - 30 * f as i64 - 100).rem_euclid(w as i64) < 40 && (200..280).contains(&y);
+                if walker {
+                    return image::Rgb([220, 30, 40]);
+                }
+                let (u, v) = (x as f64 - drift, y as f64);
+                let g = 120.0 + 40.0 * (u / 13.0).sin() * (v / 17.0).cos() + 20.0 * ((u + v) / 7.0).sin();
+                image::Rgb([(g * 0.6) as u8, g as u8, (g * 0.4) as u8])
+            })
+        })
+        .collect()
+}
+
+fn bench_motion<M: Measurement>(c: &mut Criterion<M>) {
+    let mut group = c.benchmark_group("motion");
+    let params = MotionParams::default();
+    for (w, h) in SIZES {
+        let frames = walking_frames(w, h);
+        let refs: Vec<&image::RgbImage> = frames.iter().collect();
+        assert_eq!(
+            find_motion(&refs, &params, None, None).tracks.len(),
+            1,
+            "the walker is found"
+        );
+        group.bench_function(BenchmarkId::new("five_frames", format!("{w}x{h}")), |b| {
+            b.iter(|| find_motion(&refs, &params, None, None))
+        });
+    }
+    group.finish();
+}
+
 fn run<M: Measurement>(mut c: Criterion<M>) {
     bench_core(&mut c);
     bench_ground(&mut c);
     bench_steps(&mut c);
     bench_render(&mut c);
+    bench_motion(&mut c);
 }
 
 fn main() {

@@ -19,6 +19,7 @@ pub enum Stage {
     Detect,
     Refine,
     DetectRefined,
+    Motion,
     Fuse,
     Zones,
     Rank,
@@ -26,7 +27,7 @@ pub enum Stage {
 }
 
 impl Stage {
-    pub const ALL: [Stage; 11] = [
+    pub const ALL: [Stage; 12] = [
         Stage::Decode,
         Stage::Depth,
         Stage::Gradient,
@@ -34,6 +35,7 @@ impl Stage {
         Stage::Detect,
         Stage::Refine,
         Stage::DetectRefined,
+        Stage::Motion,
         Stage::Fuse,
         Stage::Zones,
         Stage::Rank,
@@ -50,6 +52,7 @@ impl Stage {
             Stage::Detect => "detect",
             Stage::Refine => "refine",
             Stage::DetectRefined => "detect_refined",
+            Stage::Motion => "motion",
             Stage::Fuse => "fuse",
             Stage::Zones => "zones",
             Stage::Rank => "rank",

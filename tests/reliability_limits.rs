@@ -244,13 +244,14 @@ async fn websocket_subscribers_over_the_limit_are_answered_503() {
         other => panic!("expected a 503 answer, got {:?}", other.map(|(_, r)| r.status())),
     }
     drop(first);
+    // Until the server has seen the close, a new subscriber is still refused: counted too.
+    let mut refused = 1;
     let deadline = std::time::Instant::now() + Duration::from_secs(5);
     loop {
-        if tokio_tungstenite::connect_async(server.ws_url("/v1/events"))
-            .await
-            .is_ok()
-        {
-            break;
+        match tokio_tungstenite::connect_async(server.ws_url("/v1/events")).await {
+            Ok(_) => break,
+            Err(tokio_tungstenite::tungstenite::Error::Http(response)) if response.status() == 503 => refused += 1,
+            Err(other) => panic!("expected a place or a 503, got {other}"),
         }
         assert!(
             std::time::Instant::now() < deadline,
@@ -266,5 +267,8 @@ async fn websocket_subscribers_over_the_limit_are_answered_503() {
         .text()
         .await
         .unwrap();
-    assert!(metrics.contains("seesay_ws_subscribers_refused_total 1"), "{metrics}");
+    assert!(
+        metrics.contains(&format!("seesay_ws_subscribers_refused_total {refused}")),
+        "{refused} refused: {metrics}"
+    );
 }

@@ -49,8 +49,9 @@ pub struct EncodedBatch {
 /// decision frame alone does not pay for the frames around it.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Reads {
-    /// Every frame (a VLM sees them all), else the decision frame only.
-    pub every_frame: bool,
+    /// How many of the last frames are decoded (the decision frame and those before it):
+    /// all of them when a VLM sees them, the few that motion compares, else 1.
+    pub recent_frames: usize,
     /// The positions (from 0) of the frames whose depth map is read.
     pub depth_of: Vec<usize>,
 }
@@ -59,7 +60,7 @@ impl Reads {
     /// Every image of a batch of `count` frames.
     pub fn everything(count: usize) -> Self {
         Self {
-            every_frame: true,
+            recent_frames: count,
             depth_of: (0..count).collect(),
         }
     }
@@ -264,7 +265,7 @@ pub fn batch_cost(input: &EncodedBatch, limits: DecodeLimits, reads: &Reads) -> 
     let (width, height) = checked_frame_size(input, limits)?;
     let count = input.frames.len();
     let pixels = width as u64 * height as u64;
-    let frames = if reads.every_frame { count as u64 } else { 1 };
+    let frames = reads.recent_frames.clamp(1, count) as u64;
     let depth = if input.depth.is_empty() {
         0
     } else {
@@ -333,7 +334,7 @@ pub fn decode_batch(input: &EncodedBatch, limits: DecodeLimits, reads: &Reads) -
     // one-by-one decode.
     let mut jobs: Vec<(ImageKind, String, &[u8])> = Vec::with_capacity(2 * count + 1);
     jobs.extend(input.frames.iter().enumerate().map(|(i, b)| {
-        let read = reads.every_frame || i + 1 == count;
+        let read = i + reads.recent_frames.max(1) >= count;
         (ImageKind::Frame { read }, format!("frame {}", i + 1), &b[..])
     }));
     jobs.extend(input.depth.iter().enumerate().map(|(i, b)| {
@@ -639,7 +640,7 @@ mod tests {
             None,
         );
         let lean = Reads {
-            every_frame: false,
+            recent_frames: 1,
             depth_of: vec![1],
         };
         let cost = batch_cost(&input, limits(), &lean).unwrap();
@@ -657,7 +658,7 @@ mod tests {
             None,
         );
         let reads = Reads {
-            every_frame: false,
+            recent_frames: 1,
             depth_of: vec![2],
         };
         let b = decode_batch(&input, limits(), &reads).unwrap();
@@ -672,7 +673,7 @@ mod tests {
     #[test]
     fn images_not_read_are_still_checked_from_their_headers() {
         let decision_only = Reads {
-            every_frame: false,
+            recent_frames: 1,
             depth_of: vec![1],
         };
         let frames = |first: Bytes| vec![first, rgb_png(6, 4)];

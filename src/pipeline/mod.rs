@@ -13,6 +13,7 @@ pub mod flatness;
 pub mod font;
 pub mod ground_candidates;
 pub mod hazards;
+pub mod motion;
 pub mod options;
 pub mod parallel;
 pub mod ranking;

@@ -7,6 +7,7 @@ use utoipa::ToSchema;
 
 use super::camera::Camera;
 use super::candidates::{MAX_RADIUS_PX, MIN_RADIUS_PX};
+use super::motion::MotionParams;
 use super::PipelineError;
 
 /// The initial hazard vocabulary of METHOD.md: the VisDrone-10 classes.
@@ -277,6 +278,9 @@ pub struct RunOptions {
     pub drop_radius_m: Option<f64>,
     /// Which heights above or below the ground are hazards (needs `camera`).
     pub elevation: ElevationParams,
+    /// Motion within the batch: moving objects are hazards where they are and where they
+    /// are going.
+    pub motion: MotionParams,
 }
 
 impl Default for RunOptions {
@@ -298,6 +302,7 @@ impl Default for RunOptions {
             camera: None,
             drop_radius_m: None,
             elevation: ElevationParams::default(),
+            motion: MotionParams::default(),
         }
     }
 }
@@ -417,6 +422,7 @@ impl RunOptions {
             }
         }
         self.elevation.validate()?;
+        self.motion.check()?;
         Ok(())
     }
 

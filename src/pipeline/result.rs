@@ -8,6 +8,7 @@ use utoipa::ToSchema;
 use super::candidates::Candidate;
 use super::elevation::GroundFit;
 use super::ground_candidates::PadGround;
+use super::motion::MotionReport;
 use super::options::Method;
 use super::ranking::RankedZone;
 
@@ -19,6 +20,8 @@ pub enum PadSource {
     Vlm,
     /// Hazards covering the pad box in the final safety map.
     Geometry,
+    /// A moving object is predicted to reach the pad within the motion horizon.
+    Motion,
     /// No pad box and no VLM: nothing to judge.
     Unknown,
 }
@@ -83,6 +86,10 @@ pub struct RunResult {
     /// Ranked drop zones, at most `top_n`; empty when nothing is feasible.
     pub zones: Vec<RankedZone>,
     pub artifacts: Vec<ArtifactRef>,
+    /// What moved over the batch's last frames, where it is going, and the drift
+    /// (absent when motion was not looked for: disabled, or a batch of one frame).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub motion: Option<MotionReport>,
     /// Wall time of each stage that ran, and `total`, in milliseconds.
     pub timings_ms: BTreeMap<String, f64>,
     /// Which hazard sources this run looked with, and what that left unseen.

@@ -282,7 +282,21 @@ impl Runner {
         ));
         let checked = coverage.checked_anything();
 
-        // 6. Final fusion, the pad verdict (an unsafe pad joins the hazards), and the
+        // 6. Motion over the last frames: what moves is unsafe where it is and where it
+        // is going, and a pad it is about to reach is unsafe.
+        let motion = stages::motion::find(
+            self,
+            &batch,
+            plan.motion_frames,
+            options.motion,
+            camera,
+            refined.pad_bbox,
+            &mut run,
+        )
+        .await?;
+        let moving = motion.as_ref().filter(|m| !m.tracks.is_empty());
+
+        // 7. Final fusion, the pad verdict (an unsafe pad joins the hazards), and the
         // candidates; none where nothing was looked at.
         let fused = match &refined.unsafe_mask {
             Some(refined_unsafe) => {
@@ -295,13 +309,23 @@ impl Runner {
         let pad_ground = camera
             .zip(pad_bbox)
             .and_then(|(camera, bbox)| ground_candidates::pad_ground(&camera, bbox));
+        // The pad is judged on what stands in the frame; where walkers will be is motion's say.
         let pad = zones::pad_verdict(
             pad_bbox,
             refined.assessment.as_ref(),
+            moving.is_some_and(|m| m.tracks.iter().any(|t| t.reaches_pad)),
             &fused,
             options.eta,
             pad_ground.clone(),
         );
+        let fused = match moving {
+            Some(m) => {
+                let footprint = Arc::new(m.footprint.clone());
+                self.cpu(stages::fusing(Some(fused), Some(footprint), width, height))
+                    .await?
+            }
+            None => fused,
+        };
         let final_unsafe = zones::with_unsafe_pad(&fused, &pad);
         let zones = zones::feasible(
             self,
@@ -317,7 +341,7 @@ impl Runner {
         )
         .await?;
 
-        // 7. Ranking, then the pictures.
+        // 8. Ranking, then the pictures.
         let ranked = rank::rank(
             self,
             &batch,
@@ -382,6 +406,7 @@ impl Runner {
             radius_px: zones.radius,
             drop_radius_m: zones.radius_m,
             ground_fit: elevation.map(|e| e.fit),
+            motion: motion.map(|m| m.report(&options.motion)),
             candidates: zones.feasible,
             zones: ranked.zones,
             artifacts: names

@@ -36,6 +36,10 @@ pub struct Plan {
     pub refine_rounds: u32,
     /// Whether agent 2 ranks the zones (else the heuristic order).
     pub agent_ranking: bool,
+    /// How many of the last frames motion compares; 0: no motion (disabled, or one frame).
+    pub motion_frames: usize,
+    /// How many of the last frames are decoded.
+    pub frames_read: usize,
 }
 
 impl Plan {
@@ -72,25 +76,38 @@ impl Plan {
             Method::VlmBoxes => Semantic::VlmBoxes,
             Method::Gradient | Method::Geometry => Semantic::None,
         };
+        let refine_rounds = if agents { options.refine_rounds } else { 0 };
+        let motion_frames = match options.motion.frames.min(frame_count) {
+            n if options.motion.enabled && n >= 2 => n,
+            _ => 0,
+        };
+        // A VLM sees every frame; motion the last few; the rest the decision frame.
+        let frames_read = if refine_rounds > 0 || agents {
+            frame_count
+        } else {
+            motion_frames.max(1)
+        };
         let plan = Plan {
             method,
             depth_frames,
             geometry,
             elevation: method.measures_elevation() && options.elevation.enabled,
             semantic,
-            refine_rounds: if agents { options.refine_rounds } else { 0 },
+            refine_rounds,
             agent_ranking: agents,
+            motion_frames,
+            frames_read,
         };
         (plan, fallback)
     }
 }
 
 impl Plan {
-    /// The images of a batch this plan reads: every frame
-    /// when a VLM sees them, else the decision frame; the depth maps it uses.
+    /// The images of a batch this plan reads: every frame when a VLM sees them, the last
+    /// few when motion compares them, else the decision frame; the depth maps it uses.
     pub fn reads(&self) -> Reads {
         Reads {
-            every_frame: self.refine_rounds > 0 || self.agent_ranking,
+            recent_frames: self.frames_read,
             depth_of: self.depth_frames.clone(),
         }
     }

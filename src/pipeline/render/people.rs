@@ -335,6 +335,7 @@ pub fn pad_text(pad: &PadVerdict) -> String {
         (PadSource::Vlm, Some(share)) => format!("VLM, {:.0}% agree", share * 100.0),
         (PadSource::Vlm, None) => "VLM".to_string(),
         (PadSource::Geometry, _) => "geometry".to_string(),
+        (PadSource::Motion, _) => "motion".to_string(),
         (PadSource::Unknown, _) => "not judged".to_string(),
     };
     format!("pad: {verdict} ({source})")

@@ -7,6 +7,7 @@ pub mod decode;
 pub mod depth;
 pub mod elevation;
 pub mod geometry;
+pub mod motion;
 pub mod pictures;
 pub mod rank;
 pub mod refine;

@@ -123,11 +123,23 @@ pub async fn feasible(
 pub fn pad_verdict(
     pad_bbox: Option<[f64; 4]>,
     assessment: Option<&(PadAssessment, f64)>,
+    reached_by_motion: bool,
     final_unsafe: &Mask,
     eta: f64,
     ground: Option<PadGround>,
 ) -> PadVerdict {
     let verdict = judge_pad(pad_bbox, assessment, final_unsafe, eta);
+    // Someone walking onto the pad makes it unsafe whatever else said it was free (a VLM
+    // that saw it unsafe keeps its own verdict and reasons).
+    let verdict = match verdict.bbox {
+        Some(_) if reached_by_motion && verdict.safe != Some(false) => PadVerdict {
+            safe: Some(false),
+            source: PadSource::Motion,
+            confidence: None,
+            ..verdict
+        },
+        _ => verdict,
+    };
     PadVerdict {
         ground: verdict.bbox.and(ground),
         ..verdict
@@ -212,16 +224,31 @@ mod tests {
     fn a_pad_box_with_hazards_inside_is_unsafe_by_geometry() {
         let mut mask = Mask::empty(100, 100);
         mask.fill_box(10.0, 10.0, 20.0, 20.0);
-        let verdict = pad_verdict(Some([5.0, 5.0, 20.0, 20.0]), None, &mask, 0.95, None);
+        let verdict = pad_verdict(Some([5.0, 5.0, 20.0, 20.0]), None, false, &mask, 0.95, None);
         assert_eq!(verdict.safe, Some(false));
         assert_eq!(verdict.source, PadSource::Geometry);
-        let verdict = pad_verdict(Some([50.0, 50.0, 20.0, 20.0]), None, &mask, 0.95, None);
+        let verdict = pad_verdict(Some([50.0, 50.0, 20.0, 20.0]), None, false, &mask, 0.95, None);
         assert_eq!(verdict.safe, Some(true));
     }
 
     #[test]
+    fn a_pad_someone_is_walking_onto_is_unsafe_by_motion() {
+        let free = Mask::empty(100, 100);
+        let verdict = pad_verdict(Some([50.0, 50.0, 20.0, 20.0]), None, true, &free, 0.95, None);
+        assert_eq!((verdict.safe, verdict.source), (Some(false), PadSource::Motion));
+        // No pad box: nothing for motion to judge either.
+        let verdict = pad_verdict(None, None, true, &free, 0.95, None);
+        assert_eq!((verdict.safe, verdict.source), (None, PadSource::Unknown));
+        // Already unsafe by what covers it: that reason stands.
+        let mut covered = Mask::empty(100, 100);
+        covered.fill_box(50.0, 50.0, 70.0, 70.0);
+        let verdict = pad_verdict(Some([50.0, 50.0, 20.0, 20.0]), None, true, &covered, 0.95, None);
+        assert_eq!((verdict.safe, verdict.source), (Some(false), PadSource::Geometry));
+    }
+
+    #[test]
     fn without_a_pad_box_or_vlm_the_pad_is_unknown() {
-        let verdict = pad_verdict(None, None, &Mask::empty(10, 10), 0.95, None);
+        let verdict = pad_verdict(None, None, false, &Mask::empty(10, 10), 0.95, None);
         assert_eq!((verdict.safe, verdict.source), (None, PadSource::Unknown));
     }
 

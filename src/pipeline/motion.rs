@@ -1,0 +1,921 @@
+//! Motion within a batch: what moved between the last frames of a hovering drone,
+//! where it is going, and the ground it will cover over the next seconds.
+//!
+//! 1. **Cells.** Each frame is reduced to the mean grey of `CELL × CELL` pixel blocks:
+//!    sensor noise averages out, and the rest works on 1/16 of the pixels.
+//! 2. **Registration.** A hover drifts: each earlier frame's translation to the decision
+//!    frame is the shift that minimises the mean absolute difference of their overlap,
+//!    searched on blocks of 2 × 2 cells (±64 pixels), then refined by ±2 cells. Brightness is matched first (the frame scaled to the decision frame's
+//!    mean): a cloud or an exposure step changes every cell alike and is not motion.
+//! 3. **Foreground.** The background is the per-cell median of the registered frames; a
+//!    cell of a frame is foreground when it differs from it by more than
+//!    `max(FLOOR, K × the frame's median difference)`, so noise and texture raise the
+//!    bar instead of passing it. Cells that no earlier frame covers are never foreground.
+//! 4. **Objects and tracks.** 8-connected foreground components of at least
+//!    [`MIN_OBJECT_CELLS`] cells. Each object of the decision frame is followed back,
+//!    frame by frame, to the nearest object within a step of [`MAX_STEP_CELLS`]; it is a
+//!    track when it was found in at least two frames and its centroid moved at least
+//!    [`MIN_TRAVEL_CELLS`] cells (what stands still is for the geometry and the detector).
+//! 5. **Velocity and prediction.** From the first to the last position over the time
+//!    between them; the object's cells, swept along the velocity over `horizon_s` in steps
+//!    of at most half its size, are its footprint: unsafe now and in the seconds to come.
+//!    With a camera, positions are also on the ground (the foot point, the bottom centre
+//!    of the object's box) in metres, with speed and heading there.
+
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use super::camera::CameraModel;
+use super::Mask;
+use image::RgbImage;
+
+/// Pixels on a side of the cells motion is found on.
+pub const CELL: usize = 4;
+/// How much a coarse shift's misfit grows per block it moves (see [`best_shift`]).
+const COARSE_BIAS: f64 = 0.05;
+/// Pixels on a side of the cells of the registration's last step.
+const FINE: usize = 2;
+/// How many cells a block of the coarse level of the registration has on a side.
+const COARSE: usize = 2;
+/// The largest drift between two frames found, in blocks of the coarse level:
+/// ±(8 × 2 × 4) = ±64 pixels.
+pub const MAX_SHIFT_CELLS: i64 = 8;
+/// The smallest difference from the background that counts, grey levels (0-255).
+const FLOOR: f32 = 18.0;
+/// How many times a frame's median difference a cell must differ by.
+const K: f32 = 4.0;
+/// The smallest object, in cells (a person of ~0.5 m at 4 m: a few hundred pixels).
+pub const MIN_OBJECT_CELLS: usize = 6;
+/// The farthest an object may go between two frames and still be the same one, cells.
+pub const MAX_STEP_CELLS: f64 = 60.0;
+/// How far a track's centroid must have gone over the batch, cells.
+pub const MIN_TRAVEL_CELLS: f64 = 2.0;
+
+/// The `motion` run options.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct MotionParams {
+    /// Look for motion. Off by default: it decodes `frames` frames where a lean run
+    /// decodes one, and compares them (~29 ms at 1280×720 on the 2-core bench machine,
+    /// against a core of ~10 ms); off, each frame stands alone, as in the paper.
+    pub enabled: bool,
+    /// How many of the batch's last frames are compared (2 to 16; the decision frame is
+    /// the last). Each costs a decode; with fewer than 5, a walker slower than its own
+    /// width a frame leaves ghosts where it stood in two of three frames.
+    pub frames: usize,
+    /// Seconds between two frames of a batch.
+    pub frame_interval_s: f64,
+    /// How far ahead a moving object's footprint is unsafe, seconds.
+    pub horizon_s: f64,
+}
+
+impl Default for MotionParams {
+    fn default() -> Self {
+        Self {
+            enabled: false,
+            frames: 5,
+            frame_interval_s: 1.0,
+            horizon_s: 3.0,
+        }
+    }
+}
+
+impl MotionParams {
+    /// Checks every key; the message names the key and what is allowed.
+    pub fn check(&self) -> Result<(), String> {
+        if !(2..=16).contains(&self.frames) {
+            return Err(format!("motion.frames must be from 2 to 16, got {}", self.frames));
+        }
+        if !(self.frame_interval_s.is_finite() && self.frame_interval_s > 0.0 && self.frame_interval_s <= 60.0) {
+            return Err(format!(
+                "motion.frame_interval_s must be in (0, 60] seconds, got {}",
+                self.frame_interval_s
+            ));
+        }
+        if !(self.horizon_s.is_finite() && (0.0..=30.0).contains(&self.horizon_s)) {
+            return Err(format!(
+                "motion.horizon_s must be in [0, 30] seconds, got {}",
+                self.horizon_s
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// A moving object, in the decision frame's pixels (earlier frames registered to it).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Track {
+    /// From 1, in the order of the decision frame's objects (top to bottom).
+    pub id: usize,
+    /// Its centroid `[x, y]` in each frame it was found in, oldest first.
+    pub positions_px: Vec<[f64; 2]>,
+    /// Its box `[x0, y0, x1, y1]` in the decision frame.
+    pub bbox_px: [f64; 4],
+    /// `[vx, vy]`, pixels per second.
+    pub velocity_px_s: [f64; 2],
+    pub speed_px_s: f64,
+    /// Where it is going in the image, degrees clockwise from up.
+    pub heading_deg: f64,
+    /// Its centroid every second ahead, to the horizon.
+    pub predicted_px: Vec<[f64; 2]>,
+    /// Its foot point's path on the ground, with a camera.
+    pub ground: Option<TrackGround>,
+    /// Whether its footprint over the horizon reaches the pad's box.
+    pub reaches_pad: bool,
+}
+
+/// A track on the ground (the ground frame of the camera, metres).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct TrackGround {
+    /// `[right_m, forward_m]` of its foot point in each frame, oldest first.
+    pub positions_m: Vec<[f64; 2]>,
+    pub speed_m_s: f64,
+    /// Degrees clockwise from the camera's forward direction on the ground.
+    pub heading_deg: f64,
+}
+
+/// What motion found, as a run's result reports it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct MotionReport {
+    /// How many of the batch's last frames were compared.
+    pub frames: usize,
+    pub frame_interval_s: f64,
+    pub horizon_s: f64,
+    /// Each compared frame's translation `[dx, dy]` onto the decision frame, pixels,
+    /// oldest first (the drone's drift; the decision frame's is `[0, 0]`).
+    pub shifts_px: Vec<[f64; 2]>,
+    pub tracks: Vec<Track>,
+}
+
+/// What motion found in a batch.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Motion {
+    pub tracks: Vec<Track>,
+    /// Each compared frame's translation `[dx, dy]` (pixels) onto the decision frame,
+    /// oldest first; the decision frame's is `[0, 0]`.
+    pub shifts_px: Vec<[f64; 2]>,
+    /// Where moving objects are and will be within the horizon (frame-sized).
+    pub footprint: Mask,
+}
+
+impl Motion {
+    /// The report of it, for the run's result.
+    pub fn report(&self, params: &MotionParams) -> MotionReport {
+        MotionReport {
+            frames: self.shifts_px.len(),
+            frame_interval_s: params.frame_interval_s,
+            horizon_s: params.horizon_s,
+            shifts_px: self.shifts_px.clone(),
+            tracks: self.tracks.clone(),
+        }
+    }
+}
+
+/// Rec. 601 luma, as the grey of the gradient stage: what frames are registered on.
+/// (Moving is measured on the colour channels: a red shirt on a lawn differs in colour
+/// far more than in grey.)
+const LUMA: [f32; 3] = [0.299, 0.587, 0.114];
+
+/// A grid of cell means of one weighting of the channels.
+#[derive(Debug, Clone)]
+struct Grid {
+    width: usize,
+    height: usize,
+    data: Vec<f32>,
+}
+
+/// The channel sums of `FINE × FINE` pixel blocks of a frame: the one pass over its
+/// pixels, from which the luma it is registered on and the colours it is compared on
+/// are both read.
+#[derive(Debug, Clone)]
+struct Channels {
+    width: usize,
+    height: usize,
+    sums: [Vec<f32>; 3],
+}
+
+impl Channels {
+    fn of_frame(frame: &RgbImage) -> Channels {
+        let (w, h) = (frame.width() as usize, frame.height() as usize);
+        let (gw, gh) = (w / FINE, h / FINE);
+        let mut sums = [vec![0f32; gw * gh], vec![0f32; gw * gh], vec![0f32; gw * gh]];
+        let raw = frame.as_raw();
+        // A block's rows side by side, so each of its sums is written once.
+        let mut block_rows = vec![0u32; gw * 3];
+        for by in 0..gh {
+            block_rows.fill(0);
+            for y in by * FINE..(by + 1) * FINE {
+                let row = &raw[y * w * 3..y * w * 3 + gw * FINE * 3];
+                for (totals, block) in block_rows.chunks_exact_mut(3).zip(row.chunks_exact(3 * FINE)) {
+                    let [r, g, b] = channel_sums(block);
+                    totals[0] += r;
+                    totals[1] += g;
+                    totals[2] += b;
+                }
+            }
+            for (x, totals) in block_rows.chunks_exact(3).enumerate() {
+                for (sum, total) in sums.iter_mut().zip(totals) {
+                    sum[by * gw + x] = *total as f32;
+                }
+            }
+        }
+        Channels {
+            width: gw,
+            height: gh,
+            sums,
+        }
+    }
+
+    /// The mean luma of each block.
+    fn luma(&self) -> Grid {
+        let area = (FINE * FINE) as f32;
+        let [r, g, b] = &self.sums;
+        let data = r
+            .iter()
+            .zip(g)
+            .zip(b)
+            .map(|((r, g), b)| (LUMA[0] * r + LUMA[1] * g + LUMA[2] * b) / area)
+            .collect();
+        Grid {
+            width: self.width,
+            height: self.height,
+            data,
+        }
+    }
+
+    /// The mean of each channel over blocks of `factor × factor` of these blocks, moved
+    /// by `(dx, dy)` blocks (the cell at `x` reads the blocks at `x − dx`), times `gain`;
+    /// NaN where the moved blocks do not cover a whole cell.
+    fn moved(&self, factor: usize, (dx, dy): (i64, i64), gain: f32) -> [Vec<f32>; 3] {
+        let (gw, gh) = (self.width / factor, self.height / factor);
+        let scale = gain / (factor * factor * FINE * FINE) as f32;
+        // The cells whose moved blocks lie inside, along one axis.
+        let inside = |cells: usize, blocks: usize, d: i64| {
+            let first = (d.max(0) as usize).div_ceil(factor);
+            let end = ((blocks as i64 + d) / factor as i64).clamp(0, cells as i64) as usize;
+            first..end.max(first)
+        };
+        let (xs, ys) = (inside(gw, self.width, dx), inside(gh, self.height, dy));
+        self.sums.each_ref().map(|sums| {
+            let mut out = vec![f32::NAN; gw * gh];
+            let mut row_sums = vec![0f32; self.width];
+            for cy in ys.clone() {
+                let y0 = (cy * factor) as i64 - dy;
+                row_sums.fill(0.0);
+                for y in y0 as usize..y0 as usize + factor {
+                    let row = &sums[y * self.width..(y + 1) * self.width];
+                    row_sums.iter_mut().zip(row).for_each(|(total, v)| *total += v);
+                }
+                for cx in xs.clone() {
+                    let x0 = ((cx * factor) as i64 - dx) as usize;
+                    out[cy * gw + cx] = row_sums[x0..x0 + factor].iter().sum::<f32>() * scale;
+                }
+            }
+            out
+        })
+    }
+}
+
+impl Grid {
+    /// The mean of `factor × factor` blocks.
+    fn coarser(&self, factor: usize) -> Grid {
+        let (w, h) = ((self.width / factor).max(1), (self.height / factor).max(1));
+        let mut data = vec![0f32; w * h];
+        let span = factor.min(self.width);
+        for y in 0..(h * factor).min(self.height) {
+            let out = &mut data[(y / factor) * w..(y / factor) * w + w];
+            let row = &self.data[y * self.width..(y + 1) * self.width];
+            for (out, block) in out.iter_mut().zip(row.chunks_exact(span)) {
+                *out += block.iter().sum::<f32>();
+            }
+        }
+        let area = (factor.min(self.width) * factor.min(self.height)) as f32;
+        data.iter_mut().for_each(|v| *v /= area);
+        Grid {
+            width: w,
+            height: h,
+            data,
+        }
+    }
+
+    fn mean(&self) -> f32 {
+        self.data.iter().sum::<f32>() / self.data.len() as f32
+    }
+}
+
+/// The mean absolute difference of `moving` shifted by `shift` against `fixed` on their
+/// overlap; None when the overlap is under half the grid.
+fn misfit(fixed: &Grid, moving: &Grid, (dx, dy): (i64, i64)) -> Option<f64> {
+    // The overlap as a rectangle of `fixed`: rows and columns whose `(x − dx, y − dy)`
+    // lies in `moving`; its rows are slices of both, summed without a branch.
+    let range = |size: usize, other: usize, d: i64| {
+        let start = d.max(0) as usize;
+        let end = ((other as i64 + d).min(size as i64)).max(0) as usize;
+        start..end.max(start)
+    };
+    let (xs, ys) = (
+        range(fixed.width, moving.width, dx),
+        range(fixed.height, moving.height, dy),
+    );
+    let n = xs.len() * ys.len();
+    if 2 * n < fixed.data.len() {
+        return None;
+    }
+    let mut sum = 0f64;
+    for y in ys {
+        let row = &fixed.data[y * fixed.width + xs.start..y * fixed.width + xs.end];
+        let from = (y as i64 - dy) as usize * moving.width + (xs.start as i64 - dx) as usize;
+        let other = &moving.data[from..from + row.len()];
+        sum += abs_difference_sum(row, other) as f64;
+    }
+    Some(sum / n as f64)
+}
+
+/// The sum of `|a − b|` in eight lanes: a single running sum is one long chain of
+/// additions the compiler may not reorder, eight are vector operations.
+fn abs_difference_sum(a: &[f32], b: &[f32]) -> f32 {
+    let (a_lanes, b_lanes) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f32 = a_lanes
+        .remainder()
+        .iter()
+        .zip(b_lanes.remainder())
+        .map(|(x, y)| (x - y).abs())
+        .sum();
+    let mut lanes = [0f32; 8];
+    for (x, y) in a_lanes.zip(b_lanes) {
+        for i in 0..8 {
+            lanes[i] += (x[i] - y[i]).abs();
+        }
+    }
+    lanes.iter().sum::<f32>() + tail
+}
+
+/// The sums of the red, green and blue bytes of interleaved RGB pixels.
+fn channel_sums(pixels: &[u8]) -> [u32; 3] {
+    pixels.chunks_exact(3).fold([0u32; 3], |s, px| {
+        [s[0] + px[0] as u32, s[1] + px[1] as u32, s[2] + px[2] as u32]
+    })
+}
+
+/// The shift within `±radius` of `around` that fits best (ties: the smallest shift),
+/// each shift's misfit raised by `bias` per cell it moves: on coarse blocks a texture's
+/// period can fit about as well as the true small drift, and a hover drifts little.
+fn best_shift(fixed: &Grid, moving: &Grid, around: (i64, i64), radius: i64, bias: f64) -> (i64, i64) {
+    let mut best = (f64::INFINITY, around);
+    for dy in around.1 - radius..=around.1 + radius {
+        for dx in around.0 - radius..=around.0 + radius {
+            if let Some(cost) = misfit(fixed, moving, (dx, dy)) {
+                let cost = cost * (1.0 + bias * (dx.abs() + dy.abs()) as f64);
+                let closer = dx.abs() + dy.abs() < best.1 .0.abs() + best.1 .1.abs();
+                if cost < best.0 - 1e-9 || ((cost - best.0).abs() <= 1e-9 && closer) {
+                    best = (cost, (dx, dy));
+                }
+            }
+        }
+    }
+    best.1
+}
+
+/// Where `frame` sits on `decision`, in pixels: coarse to fine, the last step on 2 px
+/// cells (`decision_fine`, `frame_fine`), so what is left is a pixel at most.
+fn register_px(decision: &Grid, frame: &Grid, decision_fine: &Grid, frame_fine: &Grid) -> (i64, i64) {
+    let (cx, cy) = register(decision, frame);
+    let per_cell = (CELL / FINE) as i64;
+    let (fx, fy) = best_shift(decision_fine, frame_fine, (cx * per_cell, cy * per_cell), 1, 0.0);
+    (fx * FINE as i64, fy * FINE as i64)
+}
+
+/// Where `frame` sits on `decision`, in cells: coarse to fine.
+fn register(decision: &Grid, frame: &Grid) -> (i64, i64) {
+    let coarse = best_shift(
+        &decision.coarser(COARSE),
+        &frame.coarser(COARSE),
+        (0, 0),
+        MAX_SHIFT_CELLS,
+        COARSE_BIAS,
+    );
+    best_shift(
+        decision,
+        frame,
+        (coarse.0 * COARSE as i64, coarse.1 * COARSE as i64),
+        2,
+        0.0,
+    )
+}
+
+/// A foreground component of one frame.
+#[derive(Debug, Clone)]
+struct Object {
+    cells: Vec<(usize, usize)>,
+    centroid: (f64, f64),
+    bbox: (usize, usize, usize, usize),
+}
+
+/// 8-connected components of `foreground` (a grid of bools) of at least the smallest size.
+fn objects(foreground: &[bool], width: usize, height: usize) -> Vec<Object> {
+    let mut seen = vec![false; foreground.len()];
+    let mut found = Vec::new();
+    for start in 0..foreground.len() {
+        if !foreground[start] || seen[start] {
+            continue;
+        }
+        seen[start] = true;
+        let mut stack = vec![start];
+        let mut cells = Vec::new();
+        while let Some(i) = stack.pop() {
+            let (x, y) = (i % width, i / width);
+            cells.push((x, y));
+            for ny in y.saturating_sub(1)..=(y + 1).min(height - 1) {
+                for nx in x.saturating_sub(1)..=(x + 1).min(width - 1) {
+                    let j = ny * width + nx;
+                    if foreground[j] && !seen[j] {
+                        seen[j] = true;
+                        stack.push(j);
+                    }
+                }
+            }
+        }
+        if cells.len() >= MIN_OBJECT_CELLS {
+            let n = cells.len() as f64;
+            let cx = cells.iter().map(|c| c.0 as f64 + 0.5).sum::<f64>() / n;
+            let cy = cells.iter().map(|c| c.1 as f64 + 0.5).sum::<f64>() / n;
+            let bbox = cells.iter().fold((usize::MAX, usize::MAX, 0, 0), |b, &(x, y)| {
+                (b.0.min(x), b.1.min(y), b.2.max(x + 1), b.3.max(y + 1))
+            });
+            found.push(Object {
+                cells,
+                centroid: (cx, cy),
+                bbox,
+            });
+        }
+    }
+    found
+}
+
+/// The per-cell median of values (NaN: not covered, skipped).
+fn median(values: &mut [f32]) -> Option<f32> {
+    let mut n = 0;
+    for i in 0..values.len() {
+        if !values[i].is_nan() {
+            values[n] = values[i];
+            n += 1;
+        }
+    }
+    let covered = &mut values[..n];
+    if covered.is_empty() {
+        return None;
+    }
+    if n <= 16 {
+        // A cell's few frames: an insertion sort, without the partition's overhead.
+        for i in 1..n {
+            let mut j = i;
+            while j > 0 && covered[j - 1] > covered[j] {
+                covered.swap(j - 1, j);
+                j -= 1;
+            }
+        }
+        return Some(if n % 2 == 1 {
+            covered[n / 2]
+        } else {
+            (covered[n / 2 - 1] + covered[n / 2]) / 2.0
+        });
+    }
+    let (below, middle, _) = covered.select_nth_unstable_by(n / 2, |a, b| a.total_cmp(b));
+    let middle = *middle;
+    Some(if n % 2 == 1 {
+        middle
+    } else {
+        let below_middle = below.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        (below_middle + middle) / 2.0
+    })
+}
+
+/// Motion over `frames` (oldest first, the decision frame last, all of one size).
+/// `pad_box` is `[x0, y0, x1, y1]` in pixels. Fewer than two frames: nothing moves.
+pub fn find_motion(
+    frames: &[&RgbImage],
+    params: &MotionParams,
+    camera: Option<&CameraModel>,
+    pad_box: Option<[f64; 4]>,
+) -> Motion {
+    let decision = frames.last().expect("a batch has a decision frame");
+    let (width, height) = (decision.width() as usize, decision.height() as usize);
+    let mut motion = Motion {
+        tracks: Vec::new(),
+        shifts_px: vec![[0.0, 0.0]; frames.len()],
+        footprint: Mask::empty(width, height),
+    };
+    if frames.len() < 2 || width < CELL * 4 || height < CELL * 4 {
+        return motion;
+    }
+    let channels: Vec<Channels> = frames.iter().map(|f| Channels::of_frame(f)).collect();
+    let fine: Vec<Grid> = channels.iter().map(Channels::luma).collect();
+    let grids: Vec<Grid> = fine.iter().map(|g| g.coarser(CELL / FINE)).collect();
+    let target = grids.last().expect("two frames or more");
+    let target_mean = target.mean();
+    // Each frame registered onto the next one (a second's drift is small, where a
+    // batch's may pass a texture's period), the shifts added up to the decision frame.
+    let mut shifts = vec![(0i64, 0i64); grids.len()];
+    for i in (0..grids.len() - 1).rev() {
+        let (this, next) = (&grids[i], &grids[i + 1]);
+        let gain = if this.mean() > 1.0 {
+            next.mean() / this.mean()
+        } else {
+            1.0
+        };
+        let scale = |g: &Grid| Grid {
+            data: g.data.iter().map(|v| v * gain).collect(),
+            ..g.clone()
+        };
+        let step = register_px(next, &scale(this), &fine[i + 1], &scale(&fine[i]));
+        shifts[i] = (shifts[i + 1].0 + step.0, shifts[i + 1].1 + step.1);
+    }
+    // The sum of the steps carries their roundings: each is refined against the decision
+    // frame itself.
+    let per_px = FINE as i64;
+    for i in 0..grids.len() - 1 {
+        let gain = if grids[i].mean() > 1.0 {
+            target_mean / grids[i].mean()
+        } else {
+            1.0
+        };
+        let scaled = Grid {
+            data: fine[i].data.iter().map(|v| v * gain).collect(),
+            ..fine[i].clone()
+        };
+        let around = (shifts[i].0 / per_px, shifts[i].1 / per_px);
+        let (fx, fy) = best_shift(&fine[grids.len() - 1], &scaled, around, 1, 0.0);
+        shifts[i] = (fx * per_px, fy * per_px);
+    }
+    // Its colour channels read through that shift, brightness matched to the decision frame.
+    let registered: Vec<[Vec<f32>; 3]> = channels
+        .iter()
+        .zip(&grids)
+        .zip(&shifts)
+        .map(|((channels, grid), &(dx, dy))| {
+            let gain = if grid.mean() > 1.0 {
+                target_mean / grid.mean()
+            } else {
+                1.0
+            };
+            channels.moved(CELL / FINE, (dx / per_px, dy / per_px), gain)
+        })
+        .collect();
+    let (gw, gh) = (target.width, target.height);
+    motion.shifts_px = shifts.iter().map(|&(dx, dy)| [dx as f64, dy as f64]).collect();
+    // Cells every frame covers; the background is their median, channel by channel.
+    let background: [Vec<f32>; 3] = [0, 1, 2].map(|c| {
+        let frames_channel: Vec<&[f32]> = registered.iter().map(|r| r[c].as_slice()).collect();
+        let mut column = vec![0f32; frames_channel.len()];
+        (0..gw * gh)
+            .map(|i| {
+                let mut covered = true;
+                for (v, values) in column.iter_mut().zip(&frames_channel) {
+                    *v = values[i];
+                    covered &= !v.is_nan();
+                }
+                if covered {
+                    median(&mut column).unwrap_or(f32::NAN)
+                } else {
+                    f32::NAN
+                }
+            })
+            .collect()
+    });
+    let frame_objects: Vec<Vec<Object>> = registered
+        .iter()
+        .map(|values| {
+            // How far each covered cell is from the background: its most changed channel.
+            let distance: Vec<f32> = (0..gw * gh)
+                .map(|i| {
+                    (0..3)
+                        .map(|c| (values[c][i] - background[c][i]).abs())
+                        .fold(0f32, f32::max)
+                })
+                .collect();
+            let mut covered: Vec<f32> = distance.iter().copied().filter(|d| !d.is_nan()).collect();
+            let typical = median(&mut covered).unwrap_or(0.0);
+            let threshold = FLOOR.max(K * typical);
+            let foreground: Vec<bool> = distance.iter().map(|d| *d > threshold).collect();
+            objects(&foreground, gw, gh)
+        })
+        .collect();
+
+    let last = frame_objects.len() - 1;
+    let cell = CELL as f64;
+    let to_px = |(x, y): (f64, f64)| [x * cell, y * cell];
+    for object in &frame_objects[last] {
+        // Back through the earlier frames, nearest object within a step.
+        let mut path = vec![object.centroid];
+        let mut times = vec![last];
+        let mut at = object.centroid;
+        for f in (0..last).rev() {
+            let size = object.cells.len() as f64;
+            let nearest = frame_objects[f]
+                .iter()
+                // The same object keeps about its size from one second to the next.
+                .filter(|o| (0.5..=2.0).contains(&(o.cells.len() as f64 / size)))
+                .map(|o| (o, (o.centroid.0 - at.0).hypot(o.centroid.1 - at.1)))
+                .filter(|(_, d)| *d <= MAX_STEP_CELLS)
+                .min_by(|a, b| a.1.total_cmp(&b.1));
+            let Some((previous, _)) = nearest else { break };
+            at = previous.centroid;
+            path.push(at);
+            times.push(f);
+        }
+        path.reverse();
+        times.reverse();
+        let (first, now) = (path[0], *path.last().expect("the decision frame's position"));
+        let travel = (now.0 - first.0).hypot(now.1 - first.1);
+        if path.len() < 2 || travel < MIN_TRAVEL_CELLS {
+            continue;
+        }
+        let seconds = (times[times.len() - 1] - times[0]) as f64 * params.frame_interval_s;
+        let velocity = [(now.0 - first.0) * cell / seconds, (now.1 - first.1) * cell / seconds];
+        let positions_px: Vec<[f64; 2]> = path.iter().map(|&p| to_px(p)).collect();
+        let (bx0, by0, bx1, by1) = object.bbox;
+        let bbox_px = [
+            bx0 as f64 * cell,
+            by0 as f64 * cell,
+            bx1 as f64 * cell,
+            by1 as f64 * cell,
+        ];
+        let now_px = to_px(now);
+        let whole_seconds = params.horizon_s.floor() as usize;
+        let predicted_px = (1..=whole_seconds)
+            .map(|t| [now_px[0] + velocity[0] * t as f64, now_px[1] + velocity[1] * t as f64])
+            .collect();
+        let mut reaches_pad = false;
+        sweep(
+            &mut motion.footprint,
+            &object.cells,
+            velocity,
+            params.horizon_s,
+            |x0, y0, x1, y1| {
+                if let Some([px0, py0, px1, py1]) = pad_box {
+                    reaches_pad |= x0 < px1 && px0 < x1 && y0 < py1 && py0 < y1;
+                }
+            },
+        );
+        let ground = camera.and_then(|camera| {
+            // Foot points: the bottom centre of the box in each frame, moved by the
+            // centroid's path (the box is the decision frame's).
+            let foot_now = ((bbox_px[0] + bbox_px[2]) / 2.0, bbox_px[3]);
+            let points: Option<Vec<[f64; 2]>> = positions_px
+                .iter()
+                .map(|p| {
+                    let (u, v) = (foot_now.0 + p[0] - now_px[0], foot_now.1 + p[1] - now_px[1]);
+                    camera.ground_point(u, v).map(|g| [g.right_m, g.forward_m])
+                })
+                .collect();
+            let points = points?;
+            let (a, b) = (points[0], *points.last()?);
+            let (dr, df) = (b[0] - a[0], b[1] - a[1]);
+            Some(TrackGround {
+                speed_m_s: dr.hypot(df) / seconds,
+                heading_deg: dr.atan2(df).to_degrees().rem_euclid(360.0),
+                positions_m: points,
+            })
+        });
+        motion.tracks.push(Track {
+            id: motion.tracks.len() + 1,
+            positions_px,
+            bbox_px,
+            velocity_px_s: velocity,
+            speed_px_s: velocity[0].hypot(velocity[1]),
+            heading_deg: velocity[0].atan2(-velocity[1]).to_degrees().rem_euclid(360.0),
+            predicted_px,
+            ground,
+            reaches_pad,
+        });
+    }
+    motion
+}
+
+/// Marks `cells` (of [`CELL`] pixels) on `footprint`, swept along `velocity` (pixels a
+/// second) from now to `horizon_s` in steps of at most a cell; every cell's box on the
+/// way goes to `each_box` as `x0, y0, x1, y1` pixels.
+fn sweep(
+    footprint: &mut Mask,
+    cells: &[(usize, usize)],
+    velocity: [f64; 2],
+    horizon_s: f64,
+    mut each_box: impl FnMut(f64, f64, f64, f64),
+) {
+    let cell = CELL as f64;
+    let travel = velocity[0].hypot(velocity[1]) * horizon_s;
+    // Steps no longer than a cell: the swept cells leave no gaps.
+    let steps = (travel / cell).ceil().max(0.0) as usize;
+    for step in 0..=steps {
+        let t = if steps == 0 {
+            0.0
+        } else {
+            horizon_s * step as f64 / steps as f64
+        };
+        let (dx, dy) = (velocity[0] * t, velocity[1] * t);
+        for &(x, y) in cells {
+            let (x0, y0) = (x as f64 * cell + dx, y as f64 * cell + dy);
+            footprint.fill_box(x0, y0, x0 + cell, y0 + cell);
+            each_box(x0, y0, x0 + cell, y0 + cell);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::pipeline::camera::Camera;
+    use image::Rgb;
+
+    /// A yard-like texture: smooth stripes and blobs, moved by `(dx, dy)` pixels.
+    fn texture(width: u32, height: u32, (dx, dy): (f64, f64)) -> RgbImage {
+        RgbImage::from_fn(width, height, |x, y| {
+            let (u, v) = (x as f64 - dx, y as f64 - dy);
+            let g = 120.0 + 40.0 * (u / 13.0).sin() * (v / 17.0).cos() + 20.0 * ((u + v) / 7.0).sin();
+            Rgb([(g * 0.6) as u8, g as u8, (g * 0.4) as u8])
+        })
+    }
+
+    /// `frame` with a red `w × h` block whose top left corner is at `(x, y)`.
+    fn with_block(mut frame: RgbImage, (x, y): (u32, u32), (w, h): (u32, u32)) -> RgbImage {
+        for yy in y..(y + h).min(frame.height()) {
+            for xx in x..(x + w).min(frame.width()) {
+                frame.put_pixel(xx, yy, Rgb([220, 30, 40]));
+            }
+        }
+        frame
+    }
+
+    fn params() -> MotionParams {
+        MotionParams::default()
+    }
+
+    fn run(frames: &[RgbImage], pad: Option<[f64; 4]>) -> Motion {
+        let refs: Vec<&RgbImage> = frames.iter().collect();
+        find_motion(&refs, &params(), None, pad)
+    }
+
+    /// A deterministic noise in [-amplitude, amplitude] per pixel and channel.
+    fn noisy(frame: &RgbImage, seed: u64, amplitude: i32) -> RgbImage {
+        let mut state = seed | 1;
+        let mut out = frame.clone();
+        for value in out.iter_mut() {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            let n = (state % (2 * amplitude as u64 + 1)) as i32 - amplitude;
+            *value = (*value as i32 + n).clamp(0, 255) as u8;
+        }
+        out
+    }
+
+    #[test]
+    fn a_block_walking_across_is_one_track_with_its_velocity_and_footprint() {
+        let frames: Vec<RgbImage> = (0..3)
+            .map(|f| with_block(texture(320, 240, (0.0, 0.0)), (40 + 30 * f, 100), (24, 40)))
+            .collect();
+        let motion = run(&frames, None);
+        assert_eq!(motion.tracks.len(), 1, "{:?}", motion.tracks);
+        let track = &motion.tracks[0];
+        assert!(
+            (track.velocity_px_s[0] - 30.0).abs() <= 4.0,
+            "{:?}",
+            track.velocity_px_s
+        );
+        assert!(track.velocity_px_s[1].abs() <= 4.0, "{:?}", track.velocity_px_s);
+        assert!((track.heading_deg - 90.0).abs() <= 10.0, "{}", track.heading_deg);
+        assert_eq!(track.positions_px.len(), 3);
+        assert_eq!(track.predicted_px.len(), 3);
+        // Where it is now, and three seconds on (90 px further right), is unsafe; behind it is not.
+        assert!(motion.footprint.get(110, 120));
+        assert!(motion.footprint.get(110 + 90, 120));
+        assert!(!motion.footprint.get(60, 120));
+        assert!(!motion.footprint.get(110, 200));
+    }
+
+    #[test]
+    fn a_pad_in_the_walkers_way_is_reached_and_one_behind_it_is_not() {
+        let frames: Vec<RgbImage> = (0..3)
+            .map(|f| with_block(texture(320, 240, (0.0, 0.0)), (40 + 30 * f, 100), (24, 40)))
+            .collect();
+        let ahead = run(&frames, Some([180.0, 110.0, 220.0, 130.0]));
+        assert!(ahead.tracks[0].reaches_pad);
+        let behind = run(&frames, Some([10.0, 110.0, 30.0, 130.0]));
+        assert!(!behind.tracks[0].reaches_pad);
+    }
+
+    #[test]
+    fn still_frames_noise_flicker_and_drift_invent_no_motion() {
+        let still = texture(320, 240, (0.0, 0.0));
+        let cases: Vec<(&str, Vec<RgbImage>)> = vec![
+            ("still", vec![still.clone(); 3]),
+            ("noise", (0..3).map(|i| noisy(&still, i + 1, 25)).collect()),
+            (
+                "flicker",
+                [1.0, 1.15, 0.9]
+                    .iter()
+                    .map(|g| {
+                        let mut f = still.clone();
+                        f.iter_mut().for_each(|v| *v = (*v as f64 * g).min(255.0) as u8);
+                        f
+                    })
+                    .collect(),
+            ),
+            (
+                "drift",
+                [(9.0, -6.0), (4.0, -3.0), (0.0, 0.0)]
+                    .iter()
+                    .map(|&d| noisy(&texture(320, 240, d), 7, 10))
+                    .collect(),
+            ),
+        ];
+        for (name, frames) in cases {
+            let motion = run(&frames, None);
+            assert!(motion.tracks.is_empty(), "{name}: {:?}", motion.tracks);
+            assert_eq!(motion.footprint.count(), 0, "{name}");
+        }
+    }
+
+    #[test]
+    fn a_drifting_hover_is_registered_and_its_walker_still_found() {
+        let drift = [(9.0, -6.0), (4.0, -3.0), (0.0, 0.0)];
+        let frames: Vec<RgbImage> = (0..3)
+            .map(|f| {
+                let (dx, dy) = drift[f];
+                // The block walks 30 px a frame on the ground, which moves with the drift.
+                let at = ((40.0 + 30.0 * f as f64 + dx) as u32, (100.0 + dy) as u32);
+                with_block(texture(320, 240, drift[f]), at, (24, 40))
+            })
+            .collect();
+        let motion = run(&frames, None);
+        assert!(
+            (motion.shifts_px[0][0] + 9.0).abs() <= 4.0 && (motion.shifts_px[0][1] - 6.0).abs() <= 4.0,
+            "{:?}",
+            motion.shifts_px
+        );
+        assert_eq!(motion.tracks.len(), 1, "{:?}", motion.tracks);
+        assert!(
+            (motion.tracks[0].velocity_px_s[0] - 30.0).abs() <= 6.0,
+            "{:?}",
+            motion.tracks[0]
+        );
+    }
+
+    #[test]
+    fn a_drift_that_is_not_whole_cells_leaves_only_the_walker() {
+        // 3 px a frame: between cells, where a registration to the cell leaves edges behind;
+        // the walker, 40 px wide, goes 33 px a frame on the ground.
+        let frames: Vec<RgbImage> = (0..5)
+            .map(|f| {
+                let drift = (3.0 * f as f64, -(f as f64));
+                with_block(texture(640, 360, drift), (100 + 30 * f, 150), (40, 80))
+            })
+            .collect();
+        let motion = run(&frames, None);
+        assert_eq!(motion.tracks.len(), 1, "{:?}", motion.tracks);
+        let [dx, dy] = motion.shifts_px[0];
+        assert!(
+            (dx - 12.0).abs() <= 2.0 && (dy + 4.0).abs() <= 2.0,
+            "{:?}",
+            motion.shifts_px
+        );
+    }
+
+    #[test]
+    fn one_frame_has_no_motion_and_the_options_are_checked_by_name() {
+        let motion = run(&[texture(64, 48, (0.0, 0.0))], None);
+        assert!(motion.tracks.is_empty() && motion.footprint.count() == 0);
+        let bad = MotionParams { frames: 1, ..params() };
+        assert!(bad.check().unwrap_err().contains("motion.frames"));
+        let bad = MotionParams {
+            horizon_s: f64::NAN,
+            ..params()
+        };
+        assert!(bad.check().unwrap_err().contains("motion.horizon_s"));
+        assert!(params().check().is_ok());
+    }
+
+    #[test]
+    fn with_a_camera_the_walker_has_a_ground_speed() {
+        let frames: Vec<RgbImage> = (0..3)
+            .map(|f| with_block(texture(320, 240, (0.0, 0.0)), (40 + 30 * f, 100), (24, 40)))
+            .collect();
+        // Straight down from 4 m with a focal length of 200 px: 50 px a metre.
+        let camera = Camera {
+            altitude_m: 4.0,
+            pitch_deg: 90.0,
+            hfov_deg: None,
+            focal_px: Some(200.0),
+            principal_px: None,
+            roll_deg: 0.0,
+            yaw_deg: None,
+            position: None,
+        }
+        .model(320, 240);
+        let refs: Vec<&RgbImage> = frames.iter().collect();
+        let motion = find_motion(&refs, &params(), Some(&camera), None);
+        let ground = motion.tracks[0].ground.as_ref().unwrap();
+        assert!((ground.speed_m_s - 0.6).abs() <= 0.1, "{ground:?}");
+        assert!((ground.heading_deg - 90.0).abs() <= 10.0, "{ground:?}");
+    }
+}
