@@ -345,13 +345,9 @@ fn bench_motion<M: Measurement>(c: &mut Criterion<M>) {
     for (w, h) in SIZES {
         let frames = walking_frames(w, h);
         let refs: Vec<&image::RgbImage> = frames.iter().collect();
-        assert_eq!(
-            find_motion(&refs, &params, None, None).tracks.len(),
-            1,
-            "the walker is found"
-        );
+        assert_eq!(find_motion(&refs, &params, None).tracks.len(), 1, "the walker is found");
         group.bench_function(BenchmarkId::new("five_frames", format!("{w}x{h}")), |b| {
-            b.iter(|| find_motion(&refs, &params, None, None))
+            b.iter(|| find_motion(&refs, &params, None))
         });
     }
     group.finish();

@@ -11,6 +11,7 @@ use seesay::backends::openai::{OpenAiConfig, OpenAiVlm};
 use seesay::backends::retry::RetryPolicy;
 use seesay::backends::{BackendError, CandidateForRanking, DepthView, PadAssessmentRequest, RankingRequest, Vlm};
 use seesay::config::TokenLimitField;
+use seesay::pipeline::motion::Track;
 use serde_json::{json, Value};
 use support::{openai, Reply};
 
@@ -51,6 +52,7 @@ fn pad_request(frames: usize) -> PadAssessmentRequest {
             .collect(),
         overlay: Arc::new(RgbImage::from_pixel(160, 90, image::Rgb([0, 200, 0]))),
         prompts: vec!["person".to_string(), "car".to_string()],
+        tracks: Vec::new(),
     }
 }
 
@@ -81,6 +83,43 @@ async fn a_frame_without_depth_shifts_no_depth_caption_onto_another_frame() {
             "Depth image of RGB frame 3 of 3 (most recent):"
         ],
         "{captions:?}"
+    );
+}
+
+#[tokio::test]
+async fn what_moved_reaches_agent_1_as_figures_after_the_prompt_list() {
+    let server = openai::server(vec![
+        openai::content(good_assessment()),
+        openai::content(good_assessment()),
+    ])
+    .await;
+    let vlm = OpenAiVlm::new(config(&server, "o3")).unwrap();
+    let mut request = pad_request(3);
+    vlm.assess_pad(&request).await.unwrap();
+    request.tracks = vec![Track {
+        id: 1,
+        positions_px: vec![[40.0, 50.0], [60.0, 50.0], [80.0, 50.0]],
+        bbox_px: [72.0, 34.0, 88.0, 66.0],
+        velocity_px_s: [20.0, 0.0],
+        speed_px_s: 20.0,
+        heading_deg: 90.0,
+        predicted_px: vec![[100.0, 50.0], [120.0, 50.0], [140.0, 50.0]],
+        ground: None,
+        reaches_pad: false,
+    }];
+    vlm.assess_pad(&request).await.unwrap();
+    let texts: Vec<String> = server
+        .requests()
+        .iter()
+        .map(|r| user_parts(&r.json)[0]["text"].as_str().unwrap().to_string())
+        .collect();
+    assert_eq!(texts[0], r#"Current prompt list: ["person","car"]"#);
+    assert_eq!(
+        texts[1],
+        "Current prompt list: [\"person\",\"car\"]\n\
+         Moving objects tracked over the frames (pixels of the most recent frame):\n\
+         - object 1: at (80, 50) px in the most recent frame, moving 20 px/s heading 90 degrees clockwise from up; \
+         predicted at (140, 50) px in 3 s"
     );
 }
 

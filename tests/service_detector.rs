@@ -8,33 +8,10 @@ mod support;
 
 use std::time::Duration;
 
-use image::{DynamicImage, ImageFormat};
-use seesay::eval::synth::{generate_batch, SyntheticBatch};
+use seesay::eval::synth::generate_batch;
 use seesay::pipeline::options::DepthConvention;
 use serde_json::{json, Value};
 use service_support::*;
-
-fn png(image: DynamicImage) -> Vec<u8> {
-    let mut out = std::io::Cursor::new(Vec::new());
-    image.write_to(&mut out, ImageFormat::Png).unwrap();
-    out.into_inner()
-}
-
-fn parts(batch: &SyntheticBatch, options: &Value) -> Vec<Part> {
-    let mut parts: Vec<Part> = batch
-        .frames
-        .iter()
-        .map(|f| Part::png("frame", png(DynamicImage::ImageRgb8(f.clone()))))
-        .collect();
-    parts.extend(
-        batch
-            .depth
-            .iter()
-            .map(|d| Part::png("depth", png(DynamicImage::ImageLuma16(d.clone())))),
-    );
-    parts.push(Part::json("options", options));
-    parts
-}
 
 fn codes(run: &Value) -> Vec<String> {
     run["result"]["warnings"]
@@ -66,7 +43,7 @@ async fn with_onnx_runtime_the_defaults_detect_with_the_shipped_yolox() {
 
     // The default prompts (VisDrone-10), no pad box: the tricycle and the pad are named.
     let batch = generate_batch(1, 1, 1280, 720, 5, DepthConvention::LargerIsNearer);
-    let (status, _, run) = post_batch(&server, "?wait=60", &parts(&batch, &json!({})), None).await;
+    let (status, _, run) = post_batch(&server, "?wait=60", &synthetic_parts(&batch, &json!({})), None).await;
     assert_eq!(status, 200, "{run}");
     assert_eq!(run["result"]["method"], "detector+geometry");
     let found = codes(&run);
@@ -87,7 +64,7 @@ async fn with_onnx_runtime_the_defaults_detect_with_the_shipped_yolox() {
 
     // A ball in view is a hazard of the detector's map.
     let options = json!({"prompts": ["ball"], "pad_bbox": batch.scene.pad_bbox});
-    let (status, _, run) = post_batch(&server, "?wait=60", &parts(&batch, &options), None).await;
+    let (status, _, run) = post_batch(&server, "?wait=60", &synthetic_parts(&batch, &options), None).await;
     assert_eq!(status, 200, "{run}");
     assert!(
         !codes(&run).contains(&"outside_vocabulary".into()),
@@ -120,7 +97,7 @@ async fn without_onnx_runtime_the_defaults_run_without_a_detector_and_say_how_to
     assert!(ready["backends"]["detector"].is_null(), "{ready}");
     assert_eq!(ready["default_method"], "geometry");
     let batch = generate_batch(1, 1, 320, 180, 3, DepthConvention::LargerIsNearer);
-    let (status, _, run) = post_batch(&server, "?wait=60", &parts(&batch, &json!({})), None).await;
+    let (status, _, run) = post_batch(&server, "?wait=60", &synthetic_parts(&batch, &json!({})), None).await;
     assert_eq!(status, 200, "{run}");
     assert!(codes(&run).contains(&"semantic_unchecked".into()), "{}", messages(&run));
     let _ = wait_until_final(&server, run["id"].as_str().unwrap(), Duration::from_secs(5)).await;

@@ -3,7 +3,6 @@
 
 mod service_support;
 
-use image::{DynamicImage, ImageFormat};
 use seesay::eval::synth::{generate_batch, SyntheticBatch};
 use seesay::pipeline::camera::{Camera, GroundPoint};
 use seesay::pipeline::candidates::circle_safe_ratio;
@@ -15,28 +14,6 @@ use service_support::*;
 
 const W: usize = 640;
 const H: usize = 360;
-
-fn png(image: DynamicImage) -> Vec<u8> {
-    let mut out = std::io::Cursor::new(Vec::new());
-    image.write_to(&mut out, ImageFormat::Png).unwrap();
-    out.into_inner()
-}
-
-fn parts(batch: &SyntheticBatch, options: &Value) -> Vec<Part> {
-    let mut parts: Vec<Part> = batch
-        .frames
-        .iter()
-        .map(|f| Part::png("frame", png(DynamicImage::ImageRgb8(f.clone()))))
-        .collect();
-    parts.extend(
-        batch
-            .depth
-            .iter()
-            .map(|d| Part::png("depth", png(DynamicImage::ImageLuma16(d.clone())))),
-    );
-    parts.push(Part::json("options", options));
-    parts
-}
 
 fn truth(batch: &SyntheticBatch) -> Mask {
     Mask::from_vec(W, H, batch.gt_unsafe.as_raw().clone())
@@ -54,7 +31,7 @@ async fn a_run_with_a_camera_answers_in_metres_on_the_ground() {
         "pad_bbox": batch.scene.pad_bbox,
         "top_n": 5,
     });
-    let (status, _, run) = post_batch(&server, "?wait=60", &parts(&batch, &options), None).await;
+    let (status, _, run) = post_batch(&server, "?wait=60", &synthetic_parts(&batch, &options), None).await;
     assert_eq!(status, 200, "{run}");
     let result = &run["result"];
     assert_eq!(result["method"], "geometry", "the default without backends");
@@ -126,7 +103,7 @@ async fn an_unsafe_pad_is_unsafe_in_the_final_map_and_no_zone_overlaps_it() {
         .find(|b| !b.scene.pad_safe)
         .expect("some scene has an occupied pad");
     let options = json!({"camera": batch.scene.camera, "pad_bbox": batch.scene.pad_bbox, "top_n": 10});
-    let (status, _, run) = post_batch(&server, "?wait=60", &parts(&batch, &options), None).await;
+    let (status, _, run) = post_batch(&server, "?wait=60", &synthetic_parts(&batch, &options), None).await;
     assert_eq!(status, 200, "{run}");
     let result = &run["result"];
     assert_eq!(result["pad"]["safe"], false, "{}", result["pad"]);

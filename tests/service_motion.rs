@@ -47,6 +47,15 @@ async fn run(server: &Server, walker: [Option<u32>; 3], options: Value) -> Value
     run["result"].clone()
 }
 
+/// Where the run's picture `name` is fetched, if the run has it.
+fn artifact_url(result: &Value, name: &str) -> Option<String> {
+    result["artifacts"]
+        .as_array()?
+        .iter()
+        .find(|a| a["name"] == name)
+        .map(|a| a["url"].as_str().unwrap().to_string())
+}
+
 #[tokio::test]
 async fn a_walker_heading_for_the_pad_makes_it_unsafe_by_motion() {
     let server = Server::start(&[], &[]);
@@ -68,11 +77,24 @@ async fn a_walker_heading_for_the_pad_makes_it_unsafe_by_motion() {
     assert_eq!(result["pad"]["source"], "motion", "{}", result["pad"]);
     assert_eq!(result["pad"]["safe"], false);
     assert!(result["timings_ms"]["motion"].as_f64().is_some());
+    // The `motion` picture draws the track on the decision frame, in the track's colour.
+    let url = artifact_url(&result, "motion").expect("a run that looked for motion has its picture");
+    let picture = client().get(server.url(&url)).send().await.unwrap();
+    assert_eq!(picture.status(), 200);
+    let picture = image::load_from_memory(&picture.bytes().await.unwrap())
+        .unwrap()
+        .to_rgb8();
+    assert_eq!(picture.dimensions(), SIZE);
+    assert!(
+        picture.pixels().any(|p| *p == seesay::pipeline::render::TRACK_COLOUR),
+        "the track is drawn"
+    );
 
     // The same batch on the defaults (no motion): the pad is free now, and nothing says
     // otherwise.
     let paper = run(&server, [Some(30), Some(50), Some(70)], paper_options).await;
     assert!(paper.get("motion").is_none(), "{paper}");
+    assert_eq!(artifact_url(&paper, "motion"), None, "no motion, no picture of it");
     assert_eq!(paper["pad"]["source"], "geometry");
     assert_eq!(paper["pad"]["safe"], true);
 

@@ -119,6 +119,8 @@ pub struct PadAssessmentRequest {
     pub overlay: Arc<RgbImage>,
     /// The current prompt list.
     pub prompts: Vec<String>,
+    /// What moved over the frames (empty when motion was not looked for or found nothing).
+    pub tracks: Vec<crate::pipeline::motion::Track>,
 }
 
 /// The depth view of one frame of a [`PadAssessmentRequest`].

@@ -16,6 +16,7 @@ use super::images;
 use super::retry::{self, Attempt, RetryPolicy};
 use super::{BackendError, PadAssessment, PadAssessmentRequest, RankingRequest, UnsafeBox, Vlm};
 use crate::config::{BackendArgs, TokenLimitField};
+use crate::pipeline::motion::Track;
 use crate::pipeline::options::{MAX_PROMPTS, MAX_PROMPT_LEN};
 use crate::pipeline::render;
 use crate::secret::Secret;
@@ -503,7 +504,10 @@ impl Vlm for OpenAiVlm {
             request.overlay.clone(),
         ));
         let prompts = serde_json::to_string(&request.prompts).unwrap_or_else(|_| "[]".into());
-        let text = format!("Current prompt list: {prompts}");
+        let mut text = format!("Current prompt list: {prompts}");
+        if let Some(tracks) = tracks_text(&request.tracks) {
+            text = format!("{text}\n{tracks}");
+        }
         let content = self.user_content(text, pictures).await?;
         let instructions = pad_assessment_instructions(n, &self.config.pad_prompt);
         let body = self.body(
@@ -615,6 +619,42 @@ pub fn unsafe_boxes_from(content: Value, w: f64, h: f64) -> Result<(Vec<UnsafeBo
         });
     }
     Ok((boxes, dropped))
+}
+
+/// The tracks of what moved over the frames, as figures agent 1 reads beside the
+/// pictures: where each object is in the most recent frame, how fast it goes where,
+/// and where it is predicted to be; None when nothing moved.
+fn tracks_text(tracks: &[Track]) -> Option<String> {
+    if tracks.is_empty() {
+        return None;
+    }
+    let lines: Vec<String> = tracks
+        .iter()
+        .map(|t| {
+            let [x, y] = t.positions_px.last().copied().unwrap_or([0.0, 0.0]);
+            let mut line = format!(
+                "- object {}: at ({x:.0}, {y:.0}) px in the most recent frame, moving {:.0} px/s heading {:.0} degrees clockwise from up",
+                t.id, t.speed_px_s, t.heading_deg
+            );
+            if let Some(ground) = &t.ground {
+                line.push_str(&format!(
+                    " ({:.1} m/s on the ground, heading {:.0} degrees clockwise from the camera's forward direction)",
+                    ground.speed_m_s, ground.heading_deg
+                ));
+            }
+            if let Some([px, py]) = t.predicted_px.last() {
+                line.push_str(&format!(
+                    "; predicted at ({px:.0}, {py:.0}) px in {} s",
+                    t.predicted_px.len()
+                ));
+            }
+            line
+        })
+        .collect();
+    Some(format!(
+        "Moving objects tracked over the frames (pixels of the most recent frame):\n{}",
+        lines.join("\n")
+    ))
 }
 
 fn frame_caption(kind: &str, i: usize, n: usize) -> String {

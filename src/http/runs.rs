@@ -581,7 +581,8 @@ pub async fn delete_run(
     params(
         ("id" = Uuid, Path, description = "The run's id"),
         ("name" = String, Path, description = "safety_map, depth, gradient_mask, detector_mask, \
-            detector_mask_refined, overlay_initial, overlay, candidates_overlay, ranked_overlay or no_candidate_overlay"),
+            detector_mask_refined, height_map, overlay_initial, overlay, motion, candidates_overlay, ranked_overlay or \
+            no_candidate_overlay"),
     ),
     responses(
         (status = 200, description = "The picture (drawn when first fetched, then kept); `ETag` and \

@@ -26,6 +26,7 @@ use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
 use super::camera::CameraModel;
+use super::parallel::parallel_map;
 use super::Mask;
 use image::RgbImage;
 
@@ -56,8 +57,8 @@ pub const MIN_TRAVEL_CELLS: f64 = 2.0;
 #[serde(default, deny_unknown_fields)]
 pub struct MotionParams {
     /// Look for motion. Off by default: it decodes `frames` frames where a lean run
-    /// decodes one, and compares them (~29 ms at 1280×720 on the 2-core bench machine,
-    /// against a core of ~10 ms); off, each frame stands alone, as in the paper.
+    /// decodes one, and compares them (~29 ms of CPU at 1280×720, against a core of
+    /// 4-11 ms); off, each frame stands alone, as in the paper.
     pub enabled: bool,
     /// How many of the batch's last frames are compared (2 to 16; the decision frame is
     /// the last). Each costs a decode; with fewer than 5, a walker slower than its own
@@ -156,9 +157,26 @@ pub struct Motion {
     pub shifts_px: Vec<[f64; 2]>,
     /// Where moving objects are and will be within the horizon (frame-sized).
     pub footprint: Mask,
+    /// Each track's cells in the decision frame, swept to judge a pad.
+    cells: Vec<Vec<(usize, usize)>>,
+    horizon_s: f64,
 }
 
 impl Motion {
+    /// Sets each track's `reaches_pad`: whether its footprint over the horizon meets
+    /// `pad_box` (`[x0, y0, x1, y1]` pixels; None: no pad, nothing reaches it).
+    pub fn judge_pad(&mut self, pad_box: Option<[f64; 4]>) {
+        for (track, cells) in self.tracks.iter_mut().zip(&self.cells) {
+            let mut reaches = false;
+            if let Some([px0, py0, px1, py1]) = pad_box {
+                sweep(cells, track.velocity_px_s, self.horizon_s, |x0, y0, x1, y1| {
+                    reaches |= x0 < px1 && px0 < x1 && y0 < py1 && py0 < y1;
+                });
+            }
+            track.reaches_pad = reaches;
+        }
+    }
+
     /// The report of it, for the run's result.
     pub fn report(&self, params: &MotionParams) -> MotionReport {
         MotionReport {
@@ -491,80 +509,84 @@ fn median(values: &mut [f32]) -> Option<f32> {
 }
 
 /// Motion over `frames` (oldest first, the decision frame last, all of one size).
-/// `pad_box` is `[x0, y0, x1, y1]` in pixels. Fewer than two frames: nothing moves.
-pub fn find_motion(
-    frames: &[&RgbImage],
-    params: &MotionParams,
-    camera: Option<&CameraModel>,
-    pad_box: Option<[f64; 4]>,
-) -> Motion {
+/// Fewer than two frames: nothing moves. No track reaches the pad until
+/// [`Motion::judge_pad`] is told where it is.
+pub fn find_motion(frames: &[&RgbImage], params: &MotionParams, camera: Option<&CameraModel>) -> Motion {
     let decision = frames.last().expect("a batch has a decision frame");
     let (width, height) = (decision.width() as usize, decision.height() as usize);
     let mut motion = Motion {
         tracks: Vec::new(),
         shifts_px: vec![[0.0, 0.0]; frames.len()],
         footprint: Mask::empty(width, height),
+        cells: Vec::new(),
+        horizon_s: params.horizon_s,
     };
     if frames.len() < 2 || width < CELL * 4 || height < CELL * 4 {
         return motion;
     }
-    let channels: Vec<Channels> = frames.iter().map(|f| Channels::of_frame(f)).collect();
-    let fine: Vec<Grid> = channels.iter().map(Channels::luma).collect();
-    let grids: Vec<Grid> = fine.iter().map(|g| g.coarser(CELL / FINE)).collect();
+    // Every step is per frame, pair of frames or channel: spread over the cores.
+    let per_frame: Vec<(Channels, Grid, Grid)> = parallel_map(frames, |frame| {
+        let channels = Channels::of_frame(frame);
+        let fine = channels.luma();
+        let grid = fine.coarser(CELL / FINE);
+        (channels, fine, grid)
+    });
+    let channels: Vec<&Channels> = per_frame.iter().map(|(c, _, _)| c).collect();
+    let fine: Vec<&Grid> = per_frame.iter().map(|(_, f, _)| f).collect();
+    let grids: Vec<&Grid> = per_frame.iter().map(|(_, _, g)| g).collect();
     let target = grids.last().expect("two frames or more");
     let target_mean = target.mean();
-    // Each frame registered onto the next one (a second's drift is small, where a
-    // batch's may pass a texture's period), the shifts added up to the decision frame.
-    let mut shifts = vec![(0i64, 0i64); grids.len()];
-    for i in (0..grids.len() - 1).rev() {
-        let (this, next) = (&grids[i], &grids[i + 1]);
-        let gain = if this.mean() > 1.0 {
-            next.mean() / this.mean()
+    let gain_onto = |from: &Grid, onto_mean: f32| {
+        if from.mean() > 1.0 {
+            onto_mean / from.mean()
         } else {
             1.0
-        };
-        let scale = |g: &Grid| Grid {
-            data: g.data.iter().map(|v| v * gain).collect(),
-            ..g.clone()
-        };
-        let step = register_px(next, &scale(this), &fine[i + 1], &scale(&fine[i]));
-        shifts[i] = (shifts[i + 1].0 + step.0, shifts[i + 1].1 + step.1);
+        }
+    };
+    let scaled = |g: &Grid, gain: f32| Grid {
+        data: g.data.iter().map(|v| v * gain).collect(),
+        ..g.clone()
+    };
+    let earlier: Vec<usize> = (0..frames.len() - 1).collect();
+    // Each frame registered onto the next one (a second's drift is small, where a
+    // batch's may pass a texture's period), the shifts added up to the decision frame.
+    let steps = parallel_map(&earlier, |&i| {
+        let gain = gain_onto(grids[i], grids[i + 1].mean());
+        register_px(
+            grids[i + 1],
+            &scaled(grids[i], gain),
+            fine[i + 1],
+            &scaled(fine[i], gain),
+        )
+    });
+    let mut summed = vec![(0i64, 0i64); frames.len()];
+    for i in (0..frames.len() - 1).rev() {
+        summed[i] = (summed[i + 1].0 + steps[i].0, summed[i + 1].1 + steps[i].1);
     }
     // The sum of the steps carries their roundings: each is refined against the decision
     // frame itself.
     let per_px = FINE as i64;
-    for i in 0..grids.len() - 1 {
-        let gain = if grids[i].mean() > 1.0 {
-            target_mean / grids[i].mean()
-        } else {
-            1.0
-        };
-        let scaled = Grid {
-            data: fine[i].data.iter().map(|v| v * gain).collect(),
-            ..fine[i].clone()
-        };
-        let around = (shifts[i].0 / per_px, shifts[i].1 / per_px);
-        let (fx, fy) = best_shift(&fine[grids.len() - 1], &scaled, around, 1, 0.0);
-        shifts[i] = (fx * per_px, fy * per_px);
-    }
+    let mut shifts = parallel_map(&earlier, |&i| {
+        let around = (summed[i].0 / per_px, summed[i].1 / per_px);
+        let gain = gain_onto(grids[i], target_mean);
+        let (fx, fy) = best_shift(fine[frames.len() - 1], &scaled(fine[i], gain), around, 1, 0.0);
+        (fx * per_px, fy * per_px)
+    });
+    shifts.push((0, 0));
     // Its colour channels read through that shift, brightness matched to the decision frame.
-    let registered: Vec<[Vec<f32>; 3]> = channels
-        .iter()
-        .zip(&grids)
-        .zip(&shifts)
-        .map(|((channels, grid), &(dx, dy))| {
-            let gain = if grid.mean() > 1.0 {
-                target_mean / grid.mean()
-            } else {
-                1.0
-            };
-            channels.moved(CELL / FINE, (dx / per_px, dy / per_px), gain)
-        })
-        .collect();
+    let every: Vec<usize> = (0..frames.len()).collect();
+    let registered: Vec<[Vec<f32>; 3]> = parallel_map(&every, |&i| {
+        let (dx, dy) = shifts[i];
+        channels[i].moved(
+            CELL / FINE,
+            (dx / per_px, dy / per_px),
+            gain_onto(grids[i], target_mean),
+        )
+    });
     let (gw, gh) = (target.width, target.height);
     motion.shifts_px = shifts.iter().map(|&(dx, dy)| [dx as f64, dy as f64]).collect();
     // Cells every frame covers; the background is their median, channel by channel.
-    let background: [Vec<f32>; 3] = [0, 1, 2].map(|c| {
+    let background: Vec<Vec<f32>> = parallel_map(&[0, 1, 2], |&c| {
         let frames_channel: Vec<&[f32]> = registered.iter().map(|r| r[c].as_slice()).collect();
         let mut column = vec![0f32; frames_channel.len()];
         (0..gw * gh)
@@ -582,24 +604,21 @@ pub fn find_motion(
             })
             .collect()
     });
-    let frame_objects: Vec<Vec<Object>> = registered
-        .iter()
-        .map(|values| {
-            // How far each covered cell is from the background: its most changed channel.
-            let distance: Vec<f32> = (0..gw * gh)
-                .map(|i| {
-                    (0..3)
-                        .map(|c| (values[c][i] - background[c][i]).abs())
-                        .fold(0f32, f32::max)
-                })
-                .collect();
-            let mut covered: Vec<f32> = distance.iter().copied().filter(|d| !d.is_nan()).collect();
-            let typical = median(&mut covered).unwrap_or(0.0);
-            let threshold = FLOOR.max(K * typical);
-            let foreground: Vec<bool> = distance.iter().map(|d| *d > threshold).collect();
-            objects(&foreground, gw, gh)
-        })
-        .collect();
+    let frame_objects: Vec<Vec<Object>> = parallel_map(&registered, |values| {
+        // How far each covered cell is from the background: its most changed channel.
+        let distance: Vec<f32> = (0..gw * gh)
+            .map(|i| {
+                (0..3)
+                    .map(|c| (values[c][i] - background[c][i]).abs())
+                    .fold(0f32, f32::max)
+            })
+            .collect();
+        let mut covered: Vec<f32> = distance.iter().copied().filter(|d| !d.is_nan()).collect();
+        let typical = median(&mut covered).unwrap_or(0.0);
+        let threshold = FLOOR.max(K * typical);
+        let foreground: Vec<bool> = distance.iter().map(|d| *d > threshold).collect();
+        objects(&foreground, gw, gh)
+    });
 
     let last = frame_objects.len() - 1;
     let cell = CELL as f64;
@@ -645,18 +664,10 @@ pub fn find_motion(
         let predicted_px = (1..=whole_seconds)
             .map(|t| [now_px[0] + velocity[0] * t as f64, now_px[1] + velocity[1] * t as f64])
             .collect();
-        let mut reaches_pad = false;
-        sweep(
-            &mut motion.footprint,
-            &object.cells,
-            velocity,
-            params.horizon_s,
-            |x0, y0, x1, y1| {
-                if let Some([px0, py0, px1, py1]) = pad_box {
-                    reaches_pad |= x0 < px1 && px0 < x1 && y0 < py1 && py0 < y1;
-                }
-            },
-        );
+        let footprint = &mut motion.footprint;
+        sweep(&object.cells, velocity, params.horizon_s, |x0, y0, x1, y1| {
+            footprint.fill_box(x0, y0, x1, y1)
+        });
         let ground = camera.and_then(|camera| {
             // Foot points: the bottom centre of the box in each frame, moved by the
             // centroid's path (the box is the decision frame's).
@@ -686,22 +697,17 @@ pub fn find_motion(
             heading_deg: velocity[0].atan2(-velocity[1]).to_degrees().rem_euclid(360.0),
             predicted_px,
             ground,
-            reaches_pad,
+            reaches_pad: false,
         });
+        motion.cells.push(object.cells.clone());
     }
     motion
 }
 
-/// Marks `cells` (of [`CELL`] pixels) on `footprint`, swept along `velocity` (pixels a
-/// second) from now to `horizon_s` in steps of at most a cell; every cell's box on the
-/// way goes to `each_box` as `x0, y0, x1, y1` pixels.
-fn sweep(
-    footprint: &mut Mask,
-    cells: &[(usize, usize)],
-    velocity: [f64; 2],
-    horizon_s: f64,
-    mut each_box: impl FnMut(f64, f64, f64, f64),
-) {
+/// `cells` (of [`CELL`] pixels) swept along `velocity` (pixels a second) from now to
+/// `horizon_s` in steps of at most a cell: every cell's box on the way goes to
+/// `each_box` as `x0, y0, x1, y1` pixels.
+fn sweep(cells: &[(usize, usize)], velocity: [f64; 2], horizon_s: f64, mut each_box: impl FnMut(f64, f64, f64, f64)) {
     let cell = CELL as f64;
     let travel = velocity[0].hypot(velocity[1]) * horizon_s;
     // Steps no longer than a cell: the swept cells leave no gaps.
@@ -715,7 +721,6 @@ fn sweep(
         let (dx, dy) = (velocity[0] * t, velocity[1] * t);
         for &(x, y) in cells {
             let (x0, y0) = (x as f64 * cell + dx, y as f64 * cell + dy);
-            footprint.fill_box(x0, y0, x0 + cell, y0 + cell);
             each_box(x0, y0, x0 + cell, y0 + cell);
         }
     }
@@ -752,7 +757,9 @@ mod tests {
 
     fn run(frames: &[RgbImage], pad: Option<[f64; 4]>) -> Motion {
         let refs: Vec<&RgbImage> = frames.iter().collect();
-        find_motion(&refs, &params(), None, pad)
+        let mut motion = find_motion(&refs, &params(), None);
+        motion.judge_pad(pad);
+        motion
     }
 
     /// A deterministic noise in [-amplitude, amplitude] per pixel and channel.
@@ -913,7 +920,7 @@ mod tests {
         }
         .model(320, 240);
         let refs: Vec<&RgbImage> = frames.iter().collect();
-        let motion = find_motion(&refs, &params(), Some(&camera), None);
+        let motion = find_motion(&refs, &params(), Some(&camera));
         let ground = motion.tracks[0].ground.as_ref().unwrap();
         assert!((ground.speed_m_s - 0.6).abs() <= 0.1, "{ground:?}");
         assert!((ground.heading_deg - 90.0).abs() <= 10.0, "{ground:?}");

@@ -23,7 +23,7 @@ use crate::pipeline::{Mask, PipelineError};
 
 /// The pictures a run may make (API.md, plus the numbered candidates the
 /// ranking agent sees); the only names that reach the file system.
-pub const ARTIFACT_NAMES: [&str; 11] = [
+pub const ARTIFACT_NAMES: [&str; 12] = [
     "safety_map",
     "depth",
     "height_map",
@@ -32,6 +32,7 @@ pub const ARTIFACT_NAMES: [&str; 11] = [
     "detector_mask_refined",
     "overlay_initial",
     "overlay",
+    "motion",
     "candidates_overlay",
     "ranked_overlay",
     "no_candidate_overlay",
@@ -242,7 +243,12 @@ impl Runner {
             ))
             .await?;
 
-        // 5. Agent 1 and refined detection.
+        // 5. Motion over the last frames: what moves is unsafe where it is and where it
+        // is going; agent 1 is told the tracks.
+        let mut motion =
+            stages::motion::find(self, &batch, plan.motion_frames, options.motion, camera, &mut run).await?;
+
+        // 6. Agent 1 and refined detection.
         let refined = refine::refine(
             self,
             RefineInput {
@@ -253,6 +259,7 @@ impl Runner {
                 gradient_unsafe: geometric_unsafe.clone(),
                 client_hazards,
                 initial_unsafe: initial_unsafe.clone(),
+                tracks: motion.as_ref().map(|m| m.tracks.clone()).unwrap_or_default(),
             },
             plan.refine_rounds,
             options,
@@ -282,18 +289,10 @@ impl Runner {
         ));
         let checked = coverage.checked_anything();
 
-        // 6. Motion over the last frames: what moves is unsafe where it is and where it
-        // is going, and a pad it is about to reach is unsafe.
-        let motion = stages::motion::find(
-            self,
-            &batch,
-            plan.motion_frames,
-            options.motion,
-            camera,
-            refined.pad_bbox,
-            &mut run,
-        )
-        .await?;
+        // A pad a moving object is about to reach is unsafe.
+        if let Some(motion) = &mut motion {
+            motion.judge_pad(refined.pad_bbox.map(|[x, y, w, h]| [x, y, x + w, y + h]));
+        }
         let moving = motion.as_ref().filter(|m| !m.tracks.is_empty());
 
         // 7. Final fusion, the pad verdict (an unsafe pad joins the hazards), and the
@@ -369,6 +368,7 @@ impl Runner {
             zones: ranked.zones.clone(),
             caption: coverage::caption(plan.method, &coverage),
             pad: pad.clone(),
+            tracks: motion.as_ref().map(|m| m.tracks.clone()),
         };
         let names = pictures.names();
         let eager = self.eager_pictures.clone();

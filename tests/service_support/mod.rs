@@ -234,6 +234,28 @@ pub fn batch_parts(frames: usize, width: u32, height: u32, options: &Value) -> V
     parts
 }
 
+/// The parts of a synthetic yard's batch (its frames and depth maps as PNG) with the given options.
+pub fn synthetic_parts(batch: &seesay::eval::synth::SyntheticBatch, options: &Value) -> Vec<Part> {
+    let png = |image: image::DynamicImage| {
+        let mut out = std::io::Cursor::new(Vec::new());
+        image.write_to(&mut out, image::ImageFormat::Png).unwrap();
+        out.into_inner()
+    };
+    let mut parts: Vec<Part> = batch
+        .frames
+        .iter()
+        .map(|f| Part::png("frame", png(image::DynamicImage::ImageRgb8(f.clone()))))
+        .collect();
+    parts.extend(
+        batch
+            .depth
+            .iter()
+            .map(|d| Part::png("depth", png(image::DynamicImage::ImageLuma16(d.clone())))),
+    );
+    parts.push(Part::json("options", options));
+    parts
+}
+
 pub fn gradient_options() -> Value {
     serde_json::json!({"method": "gradient", "radius_px": 6, "labels": {"drone_id": "d1"}})
 }

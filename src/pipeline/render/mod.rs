@@ -7,11 +7,13 @@
 //! ground left as the camera saw it, hazards under a hatched red wash with a
 //! crisp outline ([`hazard_wash`]), a legend, a caption, the ranked zones
 //! with their key and the pad's verdict ([`hazard_overlay`],
-//! [`ranked_overlay`], [`no_candidate_overlay`]), and with a camera the
-//! height above the ground in colour ([`height_picture`]).
+//! [`ranked_overlay`], [`no_candidate_overlay`]), with a camera the
+//! height above the ground in colour ([`height_picture`]), and what moved over
+//! the batch ([`motion_picture`]).
 
 mod agents;
 mod heights;
+mod motion;
 mod people;
 
 use image::codecs::png::{CompressionType, FilterType, PngEncoder};
@@ -19,6 +21,7 @@ use image::{GrayImage, ImageEncoder, Rgb, RgbImage};
 
 pub use agents::{candidates_overlay, safety_overlay, SAFE_COLOUR, UNSAFE_COLOUR};
 pub use heights::height_picture;
+pub use motion::{motion_picture, TRACK_COLOUR};
 pub use people::{
     hazard_overlay, hazard_wash, height_overlay, no_candidate_overlay, pad_text, rank_colour, ranked_overlay,
     HAZARD_COLOUR, HAZARD_EDGE,

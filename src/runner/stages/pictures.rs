@@ -10,8 +10,9 @@
 //!
 //! The overlays for people (`overlay_initial`, `overlay`, `ranked_overlay`,
 //! `no_candidate_overlay`: hazards washed red, a legend, the caption, the
-//! zones' key and the pad's verdict) and `candidates_overlay` (every feasible
-//! circle numbered on the paper's green/red overlay, as agent 2 sees it).
+//! zones' key and the pad's verdict), `motion` (what moved over the batch, where
+//! motion was looked for) and `candidates_overlay` (every feasible circle numbered
+//! on the paper's green/red overlay, as agent 2 sees it).
 
 use std::collections::BTreeMap;
 use std::sync::{Arc, OnceLock};
@@ -23,6 +24,7 @@ use crate::pipeline::camera::Camera;
 use crate::pipeline::candidates::Candidate;
 use crate::pipeline::decode::{decode_depth, decode_frame, decode_mask, DecodeLimits};
 use crate::pipeline::elevation::Ground;
+use crate::pipeline::motion::Track;
 use crate::pipeline::options::{DepthConvention, ElevationParams};
 use crate::pipeline::parallel::parallel_map;
 use crate::pipeline::ranking::RankedZone;
@@ -59,6 +61,8 @@ pub struct Pictures {
     pub caption: String,
     /// The pad verdict, drawn on `ranked_overlay` and `no_candidate_overlay`.
     pub pad: PadVerdict,
+    /// What moved over the batch, drawn on `motion`; None: motion was not looked for.
+    pub tracks: Option<Vec<Track>>,
 }
 
 /// The pictures that are masks, with the mask each shows: always drawn at the
@@ -85,6 +89,9 @@ pub struct PictureRecipe {
     /// Whether `overlay_initial` has hazards of its own ([`INITIAL_MASK_FILE`]);
     /// else they are the final ones.
     pub initial_differs: bool,
+    /// The tracks `motion` draws (absent from runs stored before it, and without motion).
+    #[serde(default)]
+    pub tracks: Option<Vec<Track>>,
 }
 
 /// The ground the `height_map` picture measures from the posted depth map.
@@ -121,7 +128,11 @@ impl Pictures {
         } else {
             "ranked_overlay"
         });
-        names.extend(["overlay", "candidates_overlay"]);
+        names.push("overlay");
+        if self.tracks.is_some() {
+            names.push("motion");
+        }
+        names.push("candidates_overlay");
         names
     }
 
@@ -218,6 +229,7 @@ impl Pictures {
             ),
             "overlay_initial" | "overlay" => render::encode_png(&render::hazard_overlay(wash(), caption)),
             "ranked_overlay" => render::encode_png(&render::ranked_overlay(wash(), &self.zones, &self.pad, caption)),
+            "motion" => render::encode_png(&render::motion_picture(wash(), self.tracks.as_ref()?, caption)),
             "no_candidate_overlay" => render::encode_png(&render::no_candidate_overlay(wash(), &self.pad, caption)),
             "candidates_overlay" => render::encode_png(&render::candidates_overlay(
                 &render::safety_overlay(&self.decision, &self.final_unsafe),
@@ -245,6 +257,7 @@ impl Pictures {
                 params: h.params.clone(),
             }),
             initial_differs,
+            tracks: self.tracks.clone(),
         };
         let mut files = vec![(
             RECIPE_FILE,
@@ -322,6 +335,7 @@ impl PictureRecipe {
             zones: self.zones,
             caption: self.caption,
             pad: self.pad,
+            tracks: self.tracks,
         })
     }
 }
@@ -412,6 +426,7 @@ mod tests {
             zones: vec![zone],
             caption: "method detector+gradient".into(),
             pad: unjudged(),
+            tracks: None,
         };
         (pictures, png_of(&frame), depth_png)
     }

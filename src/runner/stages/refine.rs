@@ -12,6 +12,7 @@ use super::semantic::{detect, lists_pad, or_optional, split_pad};
 use crate::backends::{DepthView, PadAssessment, PadAssessmentRequest};
 use crate::pipeline::decode::Batch;
 use crate::pipeline::hazards;
+use crate::pipeline::motion::Track;
 use crate::pipeline::options::RunOptions;
 use crate::pipeline::result::WarningCode;
 use crate::pipeline::{depth, render, Mask, Plane};
@@ -43,6 +44,8 @@ pub struct RefineInput<'a> {
     pub client_hazards: Option<Arc<Mask>>,
     /// The fusion agent 1 sees first.
     pub initial_unsafe: Arc<Mask>,
+    /// What moved over the batch, told to agent 1 as figures.
+    pub tracks: Vec<Track>,
 }
 
 /// Runs `rounds` rounds of agent 1 and refined detection. A failing round ends the
@@ -89,6 +92,7 @@ pub async fn refine(
             depth_views: depth_views.clone(),
             overlay,
             prompts: prompts.clone(),
+            tracks: input.tracks.clone(),
         };
         let answer = run
             .timed(Stage::Refine, assess_pad(runner, &request, options.vlm_samples))
