@@ -7,6 +7,7 @@ use std::sync::Arc;
 use bytes::Bytes;
 use image::{DynamicImage, ExtendedColorType, ImageDecoder, ImageFormat, ImageReader, RgbImage};
 
+use super::motion::MOTION_BYTES_PER_PIXEL;
 use super::parallel::parallel_map;
 use super::{Mask, PipelineError, Plane};
 
@@ -52,6 +53,8 @@ pub struct Reads {
     /// How many of the last frames are decoded (the decision frame and those before it):
     /// all of them when a VLM sees them, the few that motion compares, else 1.
     pub recent_frames: usize,
+    /// How many of those motion compares (0: none); each holds its grids while it runs.
+    pub motion_frames: usize,
     /// The positions (from 0) of the frames whose depth map is read.
     pub depth_of: Vec<usize>,
 }
@@ -61,6 +64,7 @@ impl Reads {
     pub fn everything(count: usize) -> Self {
         Self {
             recent_frames: count,
+            motion_frames: 0,
             depth_of: (0..count).collect(),
         }
     }
@@ -272,7 +276,8 @@ pub fn batch_cost(input: &EncodedBatch, limits: DecodeLimits, reads: &Reads) -> 
         reads.depth_of.len() as u64
     };
     let mask = u64::from(input.hazard_mask.is_some());
-    let running = pixels * (3 * frames + 4 * depth + mask + WORKING_BYTES_PER_PIXEL);
+    let motion = reads.motion_frames.min(count) as u64 * MOTION_BYTES_PER_PIXEL;
+    let running = pixels * (3 * frames + 4 * depth + mask + motion + WORKING_BYTES_PER_PIXEL);
     let decoding = running + pixels * BYTES_PER_PIXEL_BUDGET * (frames + depth + mask);
     Ok(BatchCost { decoding, running })
 }
@@ -626,6 +631,7 @@ mod tests {
         );
         let lean = Reads {
             recent_frames: 1,
+            motion_frames: 0,
             depth_of: vec![1],
         };
         let cost = batch_cost(&input, limits(), &lean).unwrap();
@@ -633,6 +639,17 @@ mod tests {
         assert_eq!(cost.decoding, cost.running + 100 * BYTES_PER_PIXEL_BUDGET * 2);
         let everything = batch_cost(&input, limits(), &Reads::everything(2)).unwrap();
         assert_eq!(everything.running, 100 * (6 + 8 + WORKING_BYTES_PER_PIXEL));
+        // Motion over both frames holds its grids of each beside the frames.
+        let moving = Reads {
+            recent_frames: 2,
+            motion_frames: 2,
+            depth_of: vec![1],
+        };
+        let cost = batch_cost(&input, limits(), &moving).unwrap();
+        assert_eq!(
+            cost.running,
+            100 * (6 + 4 + 2 * MOTION_BYTES_PER_PIXEL + WORKING_BYTES_PER_PIXEL)
+        );
     }
 
     #[test]
@@ -644,6 +661,7 @@ mod tests {
         );
         let reads = Reads {
             recent_frames: 1,
+            motion_frames: 0,
             depth_of: vec![2],
         };
         let b = decode_batch(&input, limits(), &reads).unwrap();
@@ -659,6 +677,7 @@ mod tests {
     fn images_not_read_are_still_checked_from_their_headers() {
         let decision_only = Reads {
             recent_frames: 1,
+            motion_frames: 0,
             depth_of: vec![1],
         };
         let frames = |first: Bytes| vec![first, rgb_png(6, 4)];

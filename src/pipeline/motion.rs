@@ -52,6 +52,12 @@ pub const MAX_STEP_CELLS: f64 = 60.0;
 /// How far a track's centroid must have gone over the batch, cells.
 pub const MIN_TRAVEL_CELLS: f64 = 2.0;
 
+/// Bytes per pixel one compared frame holds while motion runs, beside the frame itself:
+/// its channel sums over 2×2 pixels (3 B), their luma (1 B) and 4×4 grid (¼ B), its
+/// moved colours (¾ B), and the brightness-matched copies registration makes (≤ 1¼ B).
+/// The memory budget counts it (a bound, not a measure).
+pub const MOTION_BYTES_PER_PIXEL: u64 = 7;
+
 /// The `motion` run options.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(default, deny_unknown_fields)]
@@ -924,5 +930,43 @@ mod tests {
         let ground = motion.tracks[0].ground.as_ref().unwrap();
         assert!((ground.speed_m_s - 0.6).abs() <= 0.1, "{ground:?}");
         assert!((ground.heading_deg - 90.0).abs() <= 10.0, "{ground:?}");
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(64))]
+
+        /// Any frames a client may send (tiny, odd-sized, flat, random) give tracks
+        /// inside the frame and a footprint of the frame's size, never a panic.
+        #[test]
+        fn any_frames_give_bounded_tracks_and_no_panic(
+            width in 1u32..90,
+            height in 1u32..70,
+            count in 1usize..6,
+            seed in 0u64..1000,
+            amplitude in 0i32..128,
+            blocks in proptest::collection::vec((0u32..90, 0u32..70, 1u32..30, 1u32..30), 0..4),
+        ) {
+            let frames: Vec<RgbImage> = (0..count)
+                .map(|f| {
+                    let mut frame = noisy(&texture(width, height, (f as f64, 0.0)), seed + f as u64, amplitude);
+                    for &(x, y, w, h) in &blocks {
+                        let (x, w) = ((x + 7 * f as u32) % width, w.min(width));
+                        let (y, h) = (y % height, h.min(height));
+                        frame = with_block(frame, (x.min(width - w), y.min(height - h)), (w, h));
+                    }
+                    frame
+                })
+                .collect();
+            let motion = run(&frames, Some([0.0, 0.0, width as f64 / 2.0, height as f64 / 2.0]));
+            proptest::prop_assert_eq!(motion.footprint.width(), width as usize);
+            proptest::prop_assert_eq!(motion.footprint.height(), height as usize);
+            proptest::prop_assert_eq!(motion.shifts_px.len(), count);
+            for track in &motion.tracks {
+                let [x0, y0, x1, y1] = track.bbox_px;
+                proptest::prop_assert!(0.0 <= x0 && x0 < x1 && x1 <= width as f64, "{:?}", track);
+                proptest::prop_assert!(0.0 <= y0 && y0 < y1 && y1 <= height as f64, "{:?}", track);
+                proptest::prop_assert!(track.speed_px_s.is_finite());
+            }
+        }
     }
 }

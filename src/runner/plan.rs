@@ -108,6 +108,7 @@ impl Plan {
     pub fn reads(&self) -> Reads {
         Reads {
             recent_frames: self.frames_read,
+            motion_frames: self.motion_frames,
             depth_of: self.depth_frames.clone(),
         }
     }

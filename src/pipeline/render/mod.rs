@@ -23,8 +23,8 @@ pub use agents::{candidates_overlay, safety_overlay, SAFE_COLOUR, UNSAFE_COLOUR}
 pub use heights::height_picture;
 pub use motion::{motion_picture, TRACK_COLOUR};
 pub use people::{
-    hazard_overlay, hazard_wash, height_overlay, no_candidate_overlay, pad_text, rank_colour, ranked_overlay,
-    HAZARD_COLOUR, HAZARD_EDGE,
+    hazard_overlay, hazard_wash, height_overlay, keyed_hazard_overlay, no_candidate_overlay, pad_text, rank_colour,
+    ranked_overlay, HAZARD_COLOUR, HAZARD_EDGE,
 };
 
 use super::candidates::disk_row_span;

@@ -8,9 +8,9 @@
 
 use image::{Rgb, RgbImage};
 
-use super::{draw_ring, hazard_overlay, line_width};
+use super::{draw_ring, keyed_hazard_overlay, line_width};
 use crate::pipeline::motion::Track;
-use crate::pipeline::text::Line;
+use crate::pipeline::text::{Line, Rect};
 
 /// A track's colour: cyan stands out from the red hazards and from grass and roofs.
 pub const TRACK_COLOUR: Rgb<u8> = Rgb([0, 210, 255]);
@@ -60,9 +60,10 @@ fn draw_label(img: &mut RgbImage, text: &str, cx: f64, top: f64) {
     line.draw_at(img, x0 + pad, y0 + pad, TRACK_COLOUR);
 }
 
-/// `wash` ([`super::hazard_wash`]) with the legend and `caption`, and every track drawn.
+/// `wash` ([`super::hazard_wash`]) with every track drawn, the legend (with the tracks'
+/// key, in the corner they cross least) and `caption`.
 pub fn motion_picture(wash: &RgbImage, tracks: &[Track], caption: &str) -> RgbImage {
-    let mut out = hazard_overlay(wash, caption);
+    let mut out = wash.clone();
     let width = line_width(&out);
     for track in tracks {
         let now = *track.positions_px.last().expect("a track has its position now");
@@ -92,7 +93,27 @@ pub fn motion_picture(wash: &RgbImage, tracks: &[Track], caption: &str) -> RgbIm
         // Below its box: the legend sits in a top corner.
         draw_label(&mut out, &track_label(track), (x0 + x1) / 2.0, y1 + width);
     }
-    out
+    let keys = [
+        (TRACK_COLOUR, "moving: its path and where it is now"),
+        (PREDICTED_COLOUR, "where it will be, a ring a second"),
+    ];
+    let avoid: Vec<Rect> = tracks.iter().map(track_extent).collect();
+    keyed_hazard_overlay(&out, caption, if tracks.is_empty() { &[] } else { &keys }, &avoid)
+}
+
+/// The box around a track's path, its box now and its predictions.
+fn track_extent(track: &Track) -> Rect {
+    let [x0, y0, x1, y1] = track.bbox_px;
+    let points = track.positions_px.iter().chain(&track.predicted_px);
+    let (x0, y0, x1, y1) = points.fold((x0, y0, x1, y1), |(a, b, c, d), &[x, y]| {
+        (a.min(x), b.min(y), c.max(x), d.max(y))
+    });
+    Rect {
+        x0: x0.floor() as i64,
+        y0: y0.floor() as i64,
+        x1: x1.ceil() as i64,
+        y1: y1.ceil() as i64,
+    }
 }
 
 #[cfg(test)]
@@ -101,45 +122,41 @@ mod tests {
     use crate::pipeline::render::hazard_wash;
     use crate::pipeline::Mask;
 
+    /// A walker going right in the bottom right of a 640×400 frame.
     fn track() -> Track {
         Track {
             id: 1,
-            positions_px: vec![[40.0, 100.0], [60.0, 100.0], [80.0, 100.0]],
-            bbox_px: [72.0, 84.0, 88.0, 116.0],
+            positions_px: vec![[340.0, 300.0], [360.0, 300.0], [380.0, 300.0]],
+            bbox_px: [372.0, 284.0, 388.0, 316.0],
             velocity_px_s: [20.0, 0.0],
             speed_px_s: 20.0,
             heading_deg: 90.0,
-            predicted_px: vec![[100.0, 100.0], [120.0, 100.0], [140.0, 100.0]],
+            predicted_px: vec![[400.0, 300.0], [420.0, 300.0], [440.0, 300.0]],
             ground: None,
             reaches_pad: false,
         }
     }
 
     #[test]
-    fn a_track_is_drawn_along_its_path_and_ahead_of_it_and_nothing_else_changes() {
-        let frame = RgbImage::from_pixel(320, 200, Rgb([90, 120, 80]));
-        let wash = hazard_wash(&frame, &Mask::empty(320, 200));
+    fn a_track_is_drawn_along_its_path_and_ahead_of_it_with_its_key_and_nothing_else_changes() {
+        let frame = RgbImage::from_pixel(640, 400, Rgb([90, 120, 80]));
+        let wash = hazard_wash(&frame, &Mask::empty(640, 400));
         let without = motion_picture(&wash, &[], "method gradient");
         let with = motion_picture(&wash, &[track()], "method gradient");
-        assert_eq!(with.dimensions(), (320, 200));
+        assert_eq!(with.dimensions(), (640, 400));
         // Its past positions in the track's colour, its predictions lighter.
-        assert_eq!(*with.get_pixel(50, 100), TRACK_COLOUR);
-        assert_eq!(*with.get_pixel(140, 95), PREDICTED_COLOUR);
-        // Away from the track, the picture is the plain overlay.
-        let changed = (0..200)
-            .flat_map(|y| (0..320).map(move |x| (x, y)))
+        assert_eq!(*with.get_pixel(350, 300), TRACK_COLOUR);
+        assert_eq!(*with.get_pixel(440, 294), PREDICTED_COLOUR);
+        // The key joins the legend, in the corner away from the track (top left).
+        let in_key = |x: u32, y: u32| x < 320 && y < 160;
+        assert!((0..160).any(|y| (0..320).any(|x| *with.get_pixel(x, y) == TRACK_COLOUR)));
+        // Elsewhere, the picture is the plain overlay.
+        let on_track = |x: u32, y: u32| (320..480).contains(&x) && (250..360).contains(&y);
+        let stray = (0..400)
+            .flat_map(|y| (0..640).map(move |x| (x, y)))
             .filter(|&(x, y)| with.get_pixel(x, y) != without.get_pixel(x, y))
-            .collect::<Vec<_>>();
-        assert!(!changed.is_empty());
-        assert!(
-            changed
-                .iter()
-                .all(|&(x, y)| (20..170).contains(&x) && (50..150).contains(&y)),
-            "{:?}",
-            changed
-                .iter()
-                .find(|&&(x, y)| !((20..170).contains(&x) && (50..150).contains(&y)))
-        );
+            .find(|&(x, y)| !on_track(x, y) && !in_key(x, y));
+        assert_eq!(stray, None);
     }
 
     #[test]

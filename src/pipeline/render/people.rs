@@ -419,10 +419,21 @@ fn pad_row(pad: &PadVerdict) -> LegendRow {
 /// A picture of the hazards for people: `wash` ([`hazard_wash`]) with the
 /// legend and `caption` (the method and what it could not see).
 pub fn hazard_overlay(wash: &RgbImage, caption: &str) -> RgbImage {
+    keyed_hazard_overlay(wash, caption, &[], &[])
+}
+
+/// [`hazard_overlay`] with more rows in the legend, each a ring of a colour and what
+/// it marks, the legend in the corner that covers least of `avoid`.
+pub fn keyed_hazard_overlay(wash: &RgbImage, caption: &str, keys: &[(Rgb<u8>, &str)], avoid: &[Rect]) -> RgbImage {
     let mut out = wash.clone();
     let sizes = TextSizes::of(&out);
     let bottom = draw_caption(&mut out, caption, &sizes);
-    draw_legend(&mut out, &hazard_rows(), &[], bottom, &sizes);
+    let mut rows = hazard_rows();
+    rows.extend(
+        keys.iter()
+            .map(|&(colour, text)| LegendRow::new(Swatch::Ring(colour), text)),
+    );
+    draw_legend(&mut out, &rows, avoid, bottom, &sizes);
     out
 }
 
