@@ -15,6 +15,17 @@ use service_support::*;
 use support::dinox;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 
+/// A server started with `args` whose detector is a DINO-X that answers slowly (its
+/// task is polled every 0.5 s), so a `detector+gradient` run holds its place and its
+/// share of the budget a while; the fake DINO-X lives as long as what is returned.
+async fn with_a_slow_detector(args: &[&str]) -> (Server, support::FakeServer) {
+    let detector = dinox::server(vec![dinox::task_created()], vec![dinox::success(vec![])]).await;
+    let mut all = args.to_vec();
+    all.extend(["--detector", "dinox", "--detector-url", &detector.base_url]);
+    let server = Server::start(&all, &[("DINOX_API_TOKEN", "memory-test-token")]);
+    (server, detector)
+}
+
 #[tokio::test]
 async fn a_batch_larger_than_the_whole_budget_is_413_with_the_numbers() {
     let server = Server::start(&["--memory-budget", "8MiB"], &[]);
@@ -38,18 +49,7 @@ async fn a_batch_larger_than_the_whole_budget_is_413_with_the_numbers() {
 async fn a_batch_that_does_not_fit_beside_the_runs_under_way_is_429_until_they_end() {
     // The first run waits on a slow detector (a DINO-X task polled every 0.5 s), holding
     // its share of the budget: 76 800 px × 39 bytes ≈ 3 MiB of 6 MiB.
-    let detector = dinox::server(vec![dinox::task_created()], vec![dinox::success(vec![])]).await;
-    let server = Server::start(
-        &[
-            "--memory-budget",
-            "6MiB",
-            "--detector",
-            "dinox",
-            "--detector-url",
-            &detector.base_url,
-        ],
-        &[("DINOX_API_TOKEN", "memory-test-token")],
-    );
+    let (server, _detector) = with_a_slow_detector(&["--memory-budget", "6MiB"]).await;
     let options = json!({"method": "detector+gradient", "radius_px": 6});
     let (status, _, first) = post_batch(&server, "", &batch_parts(1, 320, 240, &options), None).await;
     assert_eq!(status, 202, "{first}");
@@ -64,32 +64,14 @@ async fn a_batch_that_does_not_fit_beside_the_runs_under_way_is_429_until_they_e
     let (status, _, again) = post_batch(&server, "", &batch_parts(1, 320, 240, &options), None).await;
     assert_eq!(status, 202, "{again}");
     wait_until_final(&server, again["id"].as_str().unwrap(), Duration::from_secs(20)).await;
-    let metrics = client()
-        .get(server.url("/metrics"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let metrics = metrics_text(&server).await;
     assert!(metrics.contains("seesay_memory_budget_bytes 6291456"), "{metrics}");
     assert!(metrics.contains("seesay_memory_leased_bytes"), "{metrics}");
 }
 
 #[tokio::test]
 async fn a_picture_drawn_while_the_budget_is_taken_is_429_until_it_frees() {
-    let detector = dinox::server(vec![dinox::task_created()], vec![dinox::success(vec![])]).await;
-    let server = Server::start(
-        &[
-            "--memory-budget",
-            "6MiB",
-            "--detector",
-            "dinox",
-            "--detector-url",
-            &detector.base_url,
-        ],
-        &[("DINOX_API_TOKEN", "memory-test-token")],
-    );
+    let (server, _detector) = with_a_slow_detector(&["--memory-budget", "6MiB"]).await;
     let (status, _, drawn_later) = post_batch(
         &server,
         "?wait=30",
@@ -123,18 +105,7 @@ async fn a_picture_drawn_while_the_budget_is_taken_is_429_until_it_frees() {
 #[tokio::test]
 async fn a_post_refused_before_its_body_is_read_still_gets_its_answer() {
     // The one place of the queue is held by a run waiting on a slow detector.
-    let detector = dinox::server(vec![dinox::task_created()], vec![dinox::success(vec![])]).await;
-    let server = Server::start(
-        &[
-            "--queue-capacity",
-            "1",
-            "--detector",
-            "dinox",
-            "--detector-url",
-            &detector.base_url,
-        ],
-        &[("DINOX_API_TOKEN", "memory-test-token")],
-    );
+    let (server, _detector) = with_a_slow_detector(&["--queue-capacity", "1"]).await;
     let options = json!({"method": "detector+gradient", "radius_px": 6});
     let (status, _, first) = post_batch(&server, "", &batch_parts(1, 64, 48, &options), None).await;
     assert_eq!(status, 202, "{first}");
@@ -259,14 +230,7 @@ async fn websocket_subscribers_over_the_limit_are_answered_503() {
         );
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
-    let metrics = client()
-        .get(server.url("/metrics"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let metrics = metrics_text(&server).await;
     assert!(
         metrics.contains(&format!("seesay_ws_subscribers_refused_total {refused}")),
         "{refused} refused: {metrics}"

@@ -47,14 +47,7 @@ async fn readiness_lists_the_backends_and_metrics_are_prometheus_text() {
     assert_eq!((status, health["status"].as_str()), (200, Some("ok")));
     let (_, _, run) = post_batch(&server, "?wait=60", &batch_parts(1, 64, 48, &gradient_options()), None).await;
     assert_eq!(run["status"], "succeeded", "{run}");
-    let metrics = client()
-        .get(server.url("/metrics"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let metrics = metrics_text(&server).await;
     for name in [
         "seesay_http_requests_total",
         "seesay_runs_finished_total",

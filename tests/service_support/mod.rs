@@ -256,6 +256,12 @@ pub fn synthetic_parts(batch: &seesay::eval::synth::SyntheticBatch, options: &Va
     parts
 }
 
+/// The server's `/metrics`, as Prometheus text.
+pub async fn metrics_text(server: &Server) -> String {
+    let response = client().get(server.url("/metrics")).send().await.unwrap();
+    response.text().await.unwrap()
+}
+
 pub fn gradient_options() -> Value {
     serde_json::json!({"method": "gradient", "radius_px": 6, "labels": {"drone_id": "d1"}})
 }
