@@ -478,16 +478,7 @@ mod tests {
 
     #[test]
     fn frames_decode_from_png_jpeg_and_webp_by_content() {
-        let data = vec![120u8; 8 * 6 * 3];
-        let mut jpeg = Vec::new();
-        JpegEncoder::new(&mut jpeg)
-            .write_image(&data, 8, 6, ExtendedColorType::Rgb8)
-            .unwrap();
-        let mut webp = Vec::new();
-        WebPEncoder::new_lossless(&mut webp)
-            .write_image(&data, 8, 6, ExtendedColorType::Rgb8)
-            .unwrap();
-        for bytes in [rgb_png(8, 6).to_vec(), jpeg, webp] {
+        for bytes in [rgb_png(8, 6).to_vec(), jpeg(8, 6), webp(8, 6)] {
             let frame = decode_frame(&bytes, "frame 1", limits()).unwrap();
             assert_eq!(frame.dimensions(), (8, 6));
         }

@@ -13,8 +13,10 @@
 
 mod agents;
 mod heights;
+mod legend;
 mod motion;
 mod people;
+mod wash;
 
 use image::codecs::png::{CompressionType, FilterType, PngEncoder};
 use image::{GrayImage, ImageEncoder, Rgb, RgbImage};
@@ -23,9 +25,9 @@ pub use agents::{candidates_overlay, safety_overlay, SAFE_COLOUR, UNSAFE_COLOUR}
 pub use heights::height_picture;
 pub use motion::{motion_picture, TRACK_COLOUR};
 pub use people::{
-    hazard_overlay, hazard_wash, height_overlay, keyed_hazard_overlay, no_candidate_overlay, pad_text, rank_colour,
-    ranked_overlay, HAZARD_COLOUR, HAZARD_EDGE,
+    hazard_overlay, height_overlay, keyed_hazard_overlay, no_candidate_overlay, pad_text, rank_colour, ranked_overlay,
 };
+pub use wash::{hazard_wash, HAZARD_COLOUR, HAZARD_EDGE};
 
 use super::candidates::disk_row_span;
 use super::Mask;

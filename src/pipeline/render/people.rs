@@ -1,22 +1,15 @@
-//! What people look at, drawn for reading: safe ground left as the camera
-//! saw it, hazards under a hatched red wash with a crisp outline, a legend,
-//! a caption, the ranked zones with their key and the pad's verdict.
+//! What people look at, drawn for reading over the hazard wash
+//! ([`super::hazard_wash`]): a legend, a caption, the ranked zones with their key
+//! and the pad's verdict.
 
 use image::{Rgb, RgbImage};
 
+use super::legend::{draw_caption, draw_legend, hazard_rows, stroke_rect, LegendRow, Swatch, TextSizes, TEXT_COLOUR};
+use super::wash::HAZARD_EDGE;
 use super::{draw_ring, line_width};
 use crate::pipeline::ranking::{RankedZone, ZoneSource};
 use crate::pipeline::result::{PadSource, PadVerdict};
 use crate::pipeline::text::{boxed, centred_badge, fitted_line, shade_rect, Line, Rect};
-use crate::pipeline::Mask;
-
-/// The wash over unsafe pixels in the pictures for people.
-pub const HAZARD_COLOUR: [u8; 3] = [235, 20, 20];
-/// The outline at the boundary of the unsafe areas, and of the legend's swatch.
-pub const HAZARD_EDGE: [u8; 3] = [255, 36, 36];
-/// Weight of the wash between the hatch lines, and on them, out of 256.
-const WASH_WEIGHT: u16 = 92;
-const HATCH_WEIGHT: u16 = 176;
 
 /// Colours of ranks 1, 2, 3, ... in the ranked overlay (repeating): yellow,
 /// cyan, blue, white, violet, cream; none of them near the unsafe red or the
@@ -34,294 +27,12 @@ const RANK_COLOURS: [[u8; 3]; 6] = [
 const PAD_SAFE: Rgb<u8> = Rgb([90, 232, 90]);
 const PAD_UNSAFE: Rgb<u8> = Rgb([255, 84, 84]);
 const PAD_UNKNOWN: Rgb<u8> = Rgb([160, 160, 160]);
-/// The legend's and caption's text.
-const TEXT_COLOUR: Rgb<u8> = Rgb([240, 240, 240]);
 /// The outlines that keep coloured lines apart from any background.
 const DARK: Rgb<u8> = Rgb([15, 15, 15]);
 
 /// The colour of rank `rank` (1 = best) in the ranked overlay.
 pub fn rank_colour(rank: usize) -> Rgb<u8> {
     Rgb(RANK_COLOURS[rank.saturating_sub(1) % RANK_COLOURS.len()])
-}
-
-/// How the hazards of a picture are marked, from its size.
-struct HazardStyle {
-    /// Width of the outline, inside the unsafe area.
-    edge: usize,
-    /// The hatch: a line `stripe` pixels wide every `period` pixels, diagonal.
-    period: usize,
-    stripe: usize,
-}
-
-impl HazardStyle {
-    fn of(img: &RgbImage) -> HazardStyle {
-        let period = (img.width().min(img.height()) as usize / 40).max(8);
-        HazardStyle {
-            edge: line_width(img) as usize,
-            period,
-            stripe: (period / 4).max(2),
-        }
-    }
-}
-
-/// Set where `mask` is set and a clear pixel lies within `thickness`
-/// pixels (in x and in y): the inner rim of each unsafe area, `thickness`
-/// wide. The picture's border is no boundary.
-fn hazard_edge(mask: &Mask, thickness: usize) -> Vec<u8> {
-    let (w, h) = (mask.width(), mask.height());
-    let reach = thickness.min(w.max(h));
-    let data = mask.data();
-    // Per row: a clear pixel within `reach` columns, by ORs of the row's
-    // clear pixels shifted by 1..=reach either way (loops that vectorise).
-    let mut near = vec![0u8; w * h];
-    let mut clear = vec![0u8; w];
-    for (row, out) in data.chunks_exact(w).zip(near.chunks_exact_mut(w)) {
-        clear.iter_mut().zip(row).for_each(|(c, &m)| *c = u8::from(m == 0));
-        out.copy_from_slice(&clear);
-        for d in 1..=reach.min(w - 1) {
-            out[d..].iter_mut().zip(&clear[..w - d]).for_each(|(o, &c)| *o |= c);
-            out[..w - d].iter_mut().zip(&clear[d..]).for_each(|(o, &c)| *o |= c);
-        }
-    }
-    // Then per column: such a pixel within `reach` rows.
-    let mut edge = vec![0u8; w * h];
-    for (y, out) in edge.chunks_exact_mut(w).enumerate() {
-        for near_row in near[y.saturating_sub(reach) * w..(y + reach + 1).min(h) * w].chunks_exact(w) {
-            out.iter_mut().zip(near_row).for_each(|(o, &n)| *o |= n);
-        }
-        out.iter_mut()
-            .zip(&data[y * w..(y + 1) * w])
-            .for_each(|(o, &m)| *o &= u8::from(m != 0));
-    }
-    edge
-}
-
-/// Marks the unsafe pixels of `img` in place: the hatched wash, the outline at their rim.
-fn paint_hazards(img: &mut RgbImage, mask: &Mask, style: &HazardStyle) {
-    let w = img.width() as usize;
-    if w == 0 {
-        return;
-    }
-    let edge = hazard_edge(mask, style.edge);
-    // The wash's weight at each hatch phase, (x + y) mod period, laid out so
-    // that row y reads its weights from offset y mod period.
-    let weights: Vec<u16> = (0..w + style.period)
-        .map(|k| {
-            if k % style.period < style.stripe {
-                HATCH_WEIGHT
-            } else {
-                WASH_WEIGHT
-            }
-        })
-        .collect();
-    let pixels: &mut [u8] = img;
-    let rows = pixels
-        .chunks_exact_mut(w * 3)
-        .zip(mask.data().chunks_exact(w))
-        .zip(edge.chunks_exact(w));
-    for (y, ((row, mask_row), edge_row)) in rows.enumerate() {
-        let weights = &weights[y % style.period..y % style.period + w];
-        // Runs of unsafe pixels; clear ones are skipped untouched.
-        let mut x = 0;
-        while let Some(start) = mask_row[x..].iter().position(|&m| m != 0) {
-            let start = x + start;
-            let end = mask_row[start..].iter().position(|&m| m == 0).map_or(w, |n| start + n);
-            let run = row[start * 3..end * 3]
-                .chunks_exact_mut(3)
-                .zip(&edge_row[start..end])
-                .zip(&weights[start..end]);
-            for ((px, &e), &weight) in run {
-                if e != 0 {
-                    px.copy_from_slice(&HAZARD_EDGE);
-                } else {
-                    for (p, c) in px.iter_mut().zip(HAZARD_COLOUR) {
-                        *p = ((*p as u16 * (256 - weight) + c as u16 * weight + 128) >> 8) as u8;
-                    }
-                }
-            }
-            x = end;
-        }
-    }
-}
-
-/// The frame as people see it: safe pixels exactly as the camera saw them,
-/// unsafe ones under a translucent hatched red wash, outlined in red at
-/// their boundary. A mask of another size than the frame marks nothing.
-pub fn hazard_wash(frame: &RgbImage, unsafe_mask: &Mask) -> RgbImage {
-    let mut out = frame.clone();
-    if (unsafe_mask.width(), unsafe_mask.height()) == (frame.width() as usize, frame.height() as usize) {
-        paint_hazards(&mut out, unsafe_mask, &HazardStyle::of(frame));
-    }
-    out
-}
-
-/// Sizes of the text of a picture, from its shorter side: legible at
-/// 1280×720 (a 28 px line) and growing with the frame.
-struct TextSizes {
-    /// Line height of the legend, the caption and the pad label.
-    text: f32,
-    /// Padding around text and between legend rows.
-    pad: i64,
-    /// Line height of the rank numbers and of "no safe zone".
-    big: f32,
-}
-
-impl TextSizes {
-    fn of(img: &RgbImage) -> TextSizes {
-        let short = img.width().min(img.height()) as f32;
-        let text = (short / 26.0).max(11.0);
-        TextSizes {
-            text,
-            pad: (text * 0.3).round().max(2.0) as i64,
-            big: (short / 9.0).max(16.0),
-        }
-    }
-}
-
-/// What a legend row shows left of its words.
-enum Swatch {
-    /// A patch of ground marked unsafe.
-    Hazard,
-    /// A patch of ground left as it is.
-    Clear,
-    /// A zone's ring.
-    Ring(Rgb<u8>),
-    /// A flat patch of one colour (the height map's scale).
-    Colour(Rgb<u8>),
-    /// Words only.
-    None,
-}
-
-struct LegendRow {
-    swatch: Swatch,
-    text: String,
-    colour: Rgb<u8>,
-}
-
-impl LegendRow {
-    fn new(swatch: Swatch, text: impl Into<String>) -> LegendRow {
-        LegendRow {
-            swatch,
-            text: text.into(),
-            colour: TEXT_COLOUR,
-        }
-    }
-}
-
-/// The neutral ground of the legend's swatches.
-const SWATCH_GROUND: Rgb<u8> = Rgb([150, 150, 150]);
-
-fn stroke_rect(img: &mut RgbImage, rect: Rect, width: i64, colour: Rgb<u8>) {
-    let w = width.max(1);
-    for side in [
-        Rect::at(rect.x0, rect.y0, rect.width(), w),
-        Rect::at(rect.x0, rect.y1 - w, rect.width(), w),
-        Rect::at(rect.x0, rect.y0, w, rect.height()),
-        Rect::at(rect.x1 - w, rect.y0, w, rect.height()),
-    ] {
-        shade_rect(img, side, colour, 256);
-    }
-}
-
-fn draw_swatch(img: &mut RgbImage, swatch: &Swatch, rect: Rect, style: &HazardStyle) {
-    let line = (rect.height() / 8).max(2);
-    match swatch {
-        Swatch::Hazard | Swatch::Clear => {
-            let (w, h) = (rect.width().max(0) as u32, rect.height().max(0) as u32);
-            let mut tile = RgbImage::from_pixel(w, h, SWATCH_GROUND);
-            if matches!(swatch, Swatch::Hazard) {
-                // A patch of unsafe ground inside clear ground, so its rim shows.
-                let mut mask = Mask::empty(w as usize, h as usize);
-                for y in 1..(h as usize).saturating_sub(1) {
-                    for x in 1..(w as usize).saturating_sub(1) {
-                        mask.set(x, y, true);
-                    }
-                }
-                let tile_style = HazardStyle {
-                    edge: line as usize,
-                    ..*style
-                };
-                paint_hazards(&mut tile, &mask, &tile_style);
-            } else {
-                stroke_rect(&mut tile, Rect::at(0, 0, w as i64, h as i64), 1, TEXT_COLOUR);
-            }
-            image::imageops::replace(img, &tile, rect.x0, rect.y0);
-        }
-        Swatch::Ring(colour) => {
-            let (cx, cy) = ((rect.x0 + rect.x1) as f64 / 2.0, (rect.y0 + rect.y1) as f64 / 2.0);
-            let r = rect.height() as f64 / 2.0;
-            draw_ring(img, cx, cy, r, (line + 1) as f64, *colour);
-        }
-        Swatch::Colour(colour) => {
-            shade_rect(img, rect, *colour, 256);
-            stroke_rect(img, rect, 1, TEXT_COLOUR);
-        }
-        Swatch::None => {}
-    }
-}
-
-/// The picture's caption: one line on a dark strip along the bottom.
-/// Returns the strip's height (0 without a caption).
-fn draw_caption(img: &mut RgbImage, caption: &str, sizes: &TextSizes) -> i64 {
-    if caption.trim().is_empty() {
-        return 0;
-    }
-    let (w, h) = (img.width() as i64, img.height() as i64);
-    let line = fitted_line(caption.trim(), sizes.text, (w - 2 * sizes.pad) as f32);
-    let strip_h = sizes.text.ceil() as i64 + 2 * sizes.pad;
-    shade_rect(img, Rect::at(0, h - strip_h, w, strip_h), Rgb([0, 0, 0]), 180);
-    // Vertically centred in the strip whatever size the line was fitted to.
-    let top = (h - strip_h) as f32 + (strip_h as f32 - line.height()) / 2.0;
-    line.draw_at(img, sizes.pad as f32, top, TEXT_COLOUR);
-    strip_h
-}
-
-/// Draws the legend in the corner where it covers least of `avoid` (top
-/// left on ties), above a bottom strip `bottom` pixels high; returns its box.
-fn draw_legend(img: &mut RgbImage, rows: &[LegendRow], avoid: &[Rect], bottom: i64, sizes: &TextSizes) -> Rect {
-    let style = HazardStyle::of(img);
-    let (w, h) = (img.width() as i64, img.height() as i64);
-    let pad = sizes.pad;
-    let lines: Vec<Line> = rows.iter().map(|r| Line::new(&r.text, sizes.text)).collect();
-    let row_h = sizes.text.ceil() as i64 + pad;
-    let swatch = (sizes.text * 0.8).round() as i64;
-    let widest = lines.iter().map(|l| l.width.ceil() as i64).max().unwrap_or(0);
-    let (legend_w, legend_h) = (3 * pad + swatch + widest, pad + rows.len() as i64 * row_h);
-    let margin = pad;
-    let corners = [
-        (margin, margin),
-        (w - legend_w - margin, margin),
-        (margin, h - bottom - legend_h - margin),
-        (w - legend_w - margin, h - bottom - legend_h - margin),
-    ];
-    let cost = |&(x, y): &(i64, i64)| -> i64 {
-        let rect = Rect::at(x, y, legend_w, legend_h);
-        avoid.iter().map(|a| rect.overlap(a)).sum()
-    };
-    let (x, y) = corners.iter().copied().min_by_key(|c| cost(c)).expect("four corners");
-    let rect = Rect::at(x, y, legend_w, legend_h).moved_inside(img.width(), img.height());
-    shade_rect(img, rect, Rgb([0, 0, 0]), 175);
-    for (i, (row, line)) in rows.iter().zip(&lines).enumerate() {
-        let top = rect.y0 + pad + i as i64 * row_h;
-        let text_top = top + (sizes.text.ceil() as i64 - line.height().round() as i64) / 2;
-        let swatch_top = top + (sizes.text.ceil() as i64 - swatch) / 2;
-        draw_swatch(
-            img,
-            &row.swatch,
-            Rect::at(rect.x0 + pad, swatch_top, swatch, swatch),
-            &style,
-        );
-        line.draw_at(img, (rect.x0 + 2 * pad + swatch) as f32, text_top as f32, row.colour);
-    }
-    rect
-}
-
-/// The legend rows every picture for people has.
-fn hazard_rows() -> Vec<LegendRow> {
-    vec![
-        LegendRow::new(Swatch::Hazard, "unsafe: hazard found"),
-        LegendRow::new(Swatch::Clear, "clear: no hazard seen"),
-    ]
 }
 
 /// "pad: safe (VLM, 80% agree)", "pad: unsafe (geometry)", "pad: unknown (not judged)".
@@ -590,7 +301,7 @@ fn finish_with_pad(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::pipeline::render::UNSAFE_COLOUR;
+    use crate::pipeline::render::{HAZARD_COLOUR, UNSAFE_COLOUR};
 
     fn zone(rank: usize, cx: f64, cy: f64) -> RankedZone {
         RankedZone {
@@ -683,100 +394,6 @@ mod tests {
         assert!(hue_saturation([255, 140, 0]).0 < 45.0 && hue_saturation([255, 64, 255]).0 > 285.0);
     }
 
-    /// The rim by testing every pixel's neighbourhood.
-    fn reference_edge(mask: &Mask, thickness: usize) -> Vec<u8> {
-        let (w, h) = (mask.width() as i64, mask.height() as i64);
-        let reach = thickness as i64;
-        let mut out = vec![0u8; (w * h) as usize];
-        for y in 0..h {
-            for x in 0..w {
-                if !mask.get(x as usize, y as usize) {
-                    continue;
-                }
-                let near_clear = (y - reach..=y + reach).any(|yy| {
-                    (x - reach..=x + reach)
-                        .any(|xx| xx >= 0 && yy >= 0 && xx < w && yy < h && !mask.get(xx as usize, yy as usize))
-                });
-                out[(y * w + x) as usize] = u8::from(near_clear);
-            }
-        }
-        out
-    }
-
-    #[test]
-    fn the_hazard_rim_is_the_unsafe_pixels_near_a_clear_one() {
-        let mut seed = 0x6564_6765_u64;
-        for case in 0..60 {
-            let (w, h) = (1 + case % 13, 1 + (case * 7) % 11);
-            let mut mask = Mask::empty(w, h);
-            for y in 0..h {
-                for x in 0..w {
-                    seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-                    mask.set(x, y, (seed >> 60) < 11);
-                }
-            }
-            for thickness in 1..=4 {
-                assert_eq!(
-                    hazard_edge(&mask, thickness),
-                    reference_edge(&mask, thickness),
-                    "{w}x{h} thickness {thickness}"
-                );
-            }
-        }
-    }
-
-    #[test]
-    fn the_wash_marks_hazards_and_leaves_safe_ground_as_it_is() {
-        let frame = RgbImage::from_fn(200, 100, |x, y| Rgb([(x % 256) as u8, (y * 2) as u8, 60]));
-        let mut mask = Mask::empty(200, 100);
-        // A hazard touching the picture's left border.
-        mask.fill_box(0.0, 20.0, 80.0, 70.0);
-        let out = hazard_wash(&frame, &mask);
-        for (x, y, p) in out.enumerate_pixels() {
-            if !mask.get(x as usize, y as usize) {
-                assert_eq!(p, frame.get_pixel(x, y), "safe pixel ({x}, {y}) changed");
-            }
-        }
-        let edge = line_width(&frame) as u32;
-        // The rim: solid red on the hazard's side of its boundary, not at the picture's border.
-        let (x0, y0, x1, y1) = (0, 20, 80, 70);
-        for y in y0..y1 {
-            assert_eq!(*out.get_pixel(x1 - 1, y), Rgb(HAZARD_EDGE));
-            assert_eq!(*out.get_pixel(x1 - edge, y), Rgb(HAZARD_EDGE));
-            if y >= y0 + edge && y < y1 - edge {
-                assert_ne!(*out.get_pixel(x0, y), Rgb(HAZARD_EDGE), "row {y}");
-                assert_ne!(*out.get_pixel(x1 - edge - 1, y), Rgb(HAZARD_EDGE), "row {y}");
-            }
-        }
-        for x in 0..x1 {
-            assert_eq!(*out.get_pixel(x, y0), Rgb(HAZARD_EDGE));
-            assert_eq!(*out.get_pixel(x, y1 - 1), Rgb(HAZARD_EDGE));
-        }
-        // Inside: redder than the frame, yet the frame still shows through.
-        for (x, y) in [(20, 40), (40, 45), (60, 50)] {
-            let (before, after) = (frame.get_pixel(x, y), out.get_pixel(x, y));
-            assert!(
-                after[0] > before[0] && after[2] < before[2],
-                "({x}, {y}) {before:?} -> {after:?}"
-            );
-            assert!(after[1] > 0 || before[1] == 0);
-        }
-        // Hatched: two weights of wash inside the hazard.
-        let row: Vec<Rgb<u8>> = (10..60)
-            .map(|x| {
-                let (f, o) = (frame.get_pixel(x, 45), out.get_pixel(x, 45));
-                Rgb([o[0].saturating_sub(f[0]), 0, 0])
-            })
-            .collect();
-        let (lo, hi) = (
-            row.iter().map(|p| p[0]).min().unwrap(),
-            row.iter().map(|p| p[0]).max().unwrap(),
-        );
-        assert!(hi > lo + 40, "hatch contrast {lo}..{hi}");
-        // A mask of another size marks nothing.
-        assert_eq!(hazard_wash(&frame, &Mask::full(10, 10)), frame);
-    }
-
     fn changed_in(a: &RgbImage, b: &RgbImage, rect: Rect) -> usize {
         a.enumerate_pixels()
             .filter(|(x, y, p)| {
@@ -802,18 +419,6 @@ mod tests {
         assert_eq!(changed_in(&out, &wash, Rect::at(300, 200, 700, 300)), 0);
         // The legend's hazard swatch shows the rim colour.
         assert!(out.pixels().any(|p| *p == Rgb(HAZARD_EDGE)));
-    }
-
-    #[test]
-    fn text_grows_with_the_frame_and_reads_at_720p() {
-        let at = |w, h| TextSizes::of(&RgbImage::new(w, h));
-        let (hd, full_hd) = (at(1280, 720), at(1920, 1080));
-        assert!(hd.text >= 26.0 && hd.big >= 70.0, "{} {}", hd.text, hd.big);
-        assert!(full_hd.text > 1.4 * hd.text && full_hd.big > 1.4 * hd.big);
-        // The rank digits are about 1/14 of the shorter side tall.
-        let line = Line::new("1", hd.big);
-        let (_, y0, _, y1) = line.ink_bounds(0.0, 100.0).unwrap();
-        assert!(y1 - y0 >= 48, "{} px", y1 - y0);
     }
 
     #[test]

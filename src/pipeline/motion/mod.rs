@@ -1,52 +1,35 @@
 //! Motion within a batch: what moved between the last frames of a hovering drone,
 //! where it is going, and the ground it will cover over the next seconds.
 //!
-//! 1. **Cells.** Each frame is reduced to the mean grey of `CELL × CELL` pixel blocks:
-//!    sensor noise averages out, and the rest works on 1/16 of the pixels.
-//! 2. **Registration.** A hover drifts: each earlier frame's translation to the decision
-//!    frame is the shift that minimises the mean absolute difference of their overlap,
-//!    searched on blocks of 2 × 2 cells (±64 pixels), then refined by ±2 cells. Brightness is matched first (the frame scaled to the decision frame's
-//!    mean): a cloud or an exposure step changes every cell alike and is not motion.
-//! 3. **Foreground.** The background is the per-cell median of the registered frames; a
-//!    cell of a frame is foreground when it differs from it by more than
-//!    `max(FLOOR, K × the frame's median difference)`, so noise and texture raise the
-//!    bar instead of passing it. Cells that no earlier frame covers are never foreground.
-//! 4. **Objects and tracks.** 8-connected foreground components of at least
-//!    [`MIN_OBJECT_CELLS`] cells. Each object of the decision frame is followed back,
-//!    frame by frame, to the nearest object within a step of [`MAX_STEP_CELLS`]; it is a
-//!    track when it was found in at least two frames and its centroid moved at least
-//!    [`MIN_TRAVEL_CELLS`] cells (what stands still is for the geometry and the detector).
-//! 5. **Velocity and prediction.** From the first to the last position over the time
-//!    between them; the object's cells, swept along the velocity over `horizon_s` in steps
-//!    of at most half its size, are its footprint: unsafe now and in the seconds to come.
+//! 1. **Registration** ([`registration`]): a hover drifts; each earlier frame's
+//!    translation onto the decision frame, and its colours read over `CELL × CELL` pixel
+//!    cells through it, brightness matched (sensor noise averages out in the cells, and
+//!    the rest works on 1/16 of the pixels).
+//! 2. **Foreground** ([`foreground`]): cells that differ from the frames' median by
+//!    more than noise and texture explain, as 8-connected objects.
+//! 3. **Tracks** (here): each object of the decision frame is followed back, frame by
+//!    frame, to the nearest object of about its size within a step of
+//!    [`MAX_STEP_CELLS`]; it is a track when it was found in at least two frames and its
+//!    centroid moved at least [`MIN_TRAVEL_CELLS`] cells (what stands still is for the
+//!    geometry and the detector).
+//! 4. **Velocity and prediction**: from the first to the last position over the time
+//!    between them; the object's cells, swept along the velocity over `horizon_s` in
+//!    steps of at most a cell, are its footprint: unsafe now and in the seconds to come.
 //!    With a camera, positions are also on the ground (the foot point, the bottom centre
 //!    of the object's box) in metres, with speed and heading there.
 
+mod foreground;
+mod registration;
+
+use image::RgbImage;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
 use super::camera::CameraModel;
-use super::parallel::parallel_map;
 use super::Mask;
-use image::RgbImage;
 
 /// Pixels on a side of the cells motion is found on.
 pub const CELL: usize = 4;
-/// How much a coarse shift's misfit grows per block it moves (see [`best_shift`]).
-const COARSE_BIAS: f64 = 0.05;
-/// Pixels on a side of the cells of the registration's last step.
-const FINE: usize = 2;
-/// How many cells a block of the coarse level of the registration has on a side.
-const COARSE: usize = 2;
-/// The largest drift between two frames found, in blocks of the coarse level:
-/// ±(8 × 2 × 4) = ±64 pixels.
-pub const MAX_SHIFT_CELLS: i64 = 8;
-/// The smallest difference from the background that counts, grey levels (0-255).
-const FLOOR: f32 = 18.0;
-/// How many times a frame's median difference a cell must differ by.
-const K: f32 = 4.0;
-/// The smallest object, in cells (a person of ~0.5 m at 4 m: a few hundred pixels).
-pub const MIN_OBJECT_CELLS: usize = 6;
 /// The farthest an object may go between two frames and still be the same one, cells.
 pub const MAX_STEP_CELLS: f64 = 60.0;
 /// How far a track's centroid must have gone over the batch, cells.
@@ -195,325 +178,6 @@ impl Motion {
     }
 }
 
-/// Rec. 601 luma, as the grey of the gradient stage: what frames are registered on.
-/// (Moving is measured on the colour channels: a red shirt on a lawn differs in colour
-/// far more than in grey.)
-const LUMA: [f32; 3] = [0.299, 0.587, 0.114];
-
-/// A grid of cell means of one weighting of the channels.
-#[derive(Debug, Clone)]
-struct Grid {
-    width: usize,
-    height: usize,
-    data: Vec<f32>,
-}
-
-/// The channel sums of `FINE × FINE` pixel blocks of a frame: the one pass over its
-/// pixels, from which the luma it is registered on and the colours it is compared on
-/// are both read.
-#[derive(Debug, Clone)]
-struct Channels {
-    width: usize,
-    height: usize,
-    sums: [Vec<f32>; 3],
-}
-
-impl Channels {
-    fn of_frame(frame: &RgbImage) -> Channels {
-        let (w, h) = (frame.width() as usize, frame.height() as usize);
-        let (gw, gh) = (w / FINE, h / FINE);
-        let mut sums = [vec![0f32; gw * gh], vec![0f32; gw * gh], vec![0f32; gw * gh]];
-        let raw = frame.as_raw();
-        // A block's rows side by side, so each of its sums is written once.
-        let mut block_rows = vec![0u32; gw * 3];
-        for by in 0..gh {
-            block_rows.fill(0);
-            for y in by * FINE..(by + 1) * FINE {
-                let row = &raw[y * w * 3..y * w * 3 + gw * FINE * 3];
-                for (totals, block) in block_rows.chunks_exact_mut(3).zip(row.chunks_exact(3 * FINE)) {
-                    let [r, g, b] = channel_sums(block);
-                    totals[0] += r;
-                    totals[1] += g;
-                    totals[2] += b;
-                }
-            }
-            for (x, totals) in block_rows.chunks_exact(3).enumerate() {
-                for (sum, total) in sums.iter_mut().zip(totals) {
-                    sum[by * gw + x] = *total as f32;
-                }
-            }
-        }
-        Channels {
-            width: gw,
-            height: gh,
-            sums,
-        }
-    }
-
-    /// The mean luma of each block.
-    fn luma(&self) -> Grid {
-        let area = (FINE * FINE) as f32;
-        let [r, g, b] = &self.sums;
-        let data = r
-            .iter()
-            .zip(g)
-            .zip(b)
-            .map(|((r, g), b)| (LUMA[0] * r + LUMA[1] * g + LUMA[2] * b) / area)
-            .collect();
-        Grid {
-            width: self.width,
-            height: self.height,
-            data,
-        }
-    }
-
-    /// The mean of each channel over blocks of `factor × factor` of these blocks, moved
-    /// by `(dx, dy)` blocks (the cell at `x` reads the blocks at `x − dx`), times `gain`;
-    /// NaN where the moved blocks do not cover a whole cell.
-    fn moved(&self, factor: usize, (dx, dy): (i64, i64), gain: f32) -> [Vec<f32>; 3] {
-        let (gw, gh) = (self.width / factor, self.height / factor);
-        let scale = gain / (factor * factor * FINE * FINE) as f32;
-        // The cells whose moved blocks lie inside, along one axis.
-        let inside = |cells: usize, blocks: usize, d: i64| {
-            let first = (d.max(0) as usize).div_ceil(factor);
-            let end = ((blocks as i64 + d) / factor as i64).clamp(0, cells as i64) as usize;
-            first..end.max(first)
-        };
-        let (xs, ys) = (inside(gw, self.width, dx), inside(gh, self.height, dy));
-        self.sums.each_ref().map(|sums| {
-            let mut out = vec![f32::NAN; gw * gh];
-            let mut row_sums = vec![0f32; self.width];
-            for cy in ys.clone() {
-                let y0 = (cy * factor) as i64 - dy;
-                row_sums.fill(0.0);
-                for y in y0 as usize..y0 as usize + factor {
-                    let row = &sums[y * self.width..(y + 1) * self.width];
-                    row_sums.iter_mut().zip(row).for_each(|(total, v)| *total += v);
-                }
-                for cx in xs.clone() {
-                    let x0 = ((cx * factor) as i64 - dx) as usize;
-                    out[cy * gw + cx] = row_sums[x0..x0 + factor].iter().sum::<f32>() * scale;
-                }
-            }
-            out
-        })
-    }
-}
-
-impl Grid {
-    /// The mean of `factor × factor` blocks.
-    fn coarser(&self, factor: usize) -> Grid {
-        let (w, h) = ((self.width / factor).max(1), (self.height / factor).max(1));
-        let mut data = vec![0f32; w * h];
-        let span = factor.min(self.width);
-        for y in 0..(h * factor).min(self.height) {
-            let out = &mut data[(y / factor) * w..(y / factor) * w + w];
-            let row = &self.data[y * self.width..(y + 1) * self.width];
-            for (out, block) in out.iter_mut().zip(row.chunks_exact(span)) {
-                *out += block.iter().sum::<f32>();
-            }
-        }
-        let area = (factor.min(self.width) * factor.min(self.height)) as f32;
-        data.iter_mut().for_each(|v| *v /= area);
-        Grid {
-            width: w,
-            height: h,
-            data,
-        }
-    }
-
-    fn mean(&self) -> f32 {
-        self.data.iter().sum::<f32>() / self.data.len() as f32
-    }
-}
-
-/// The mean absolute difference of `moving` shifted by `shift` against `fixed` on their
-/// overlap; None when the overlap is under half the grid.
-fn misfit(fixed: &Grid, moving: &Grid, (dx, dy): (i64, i64)) -> Option<f64> {
-    // The overlap as a rectangle of `fixed`: rows and columns whose `(x − dx, y − dy)`
-    // lies in `moving`; its rows are slices of both, summed without a branch.
-    let range = |size: usize, other: usize, d: i64| {
-        let start = d.max(0) as usize;
-        let end = ((other as i64 + d).min(size as i64)).max(0) as usize;
-        start..end.max(start)
-    };
-    let (xs, ys) = (
-        range(fixed.width, moving.width, dx),
-        range(fixed.height, moving.height, dy),
-    );
-    let n = xs.len() * ys.len();
-    if 2 * n < fixed.data.len() {
-        return None;
-    }
-    let mut sum = 0f64;
-    for y in ys {
-        let row = &fixed.data[y * fixed.width + xs.start..y * fixed.width + xs.end];
-        let from = (y as i64 - dy) as usize * moving.width + (xs.start as i64 - dx) as usize;
-        let other = &moving.data[from..from + row.len()];
-        sum += abs_difference_sum(row, other) as f64;
-    }
-    Some(sum / n as f64)
-}
-
-/// The sum of `|a − b|` in eight lanes: a single running sum is one long chain of
-/// additions the compiler may not reorder, eight are vector operations.
-fn abs_difference_sum(a: &[f32], b: &[f32]) -> f32 {
-    let (a_lanes, b_lanes) = (a.chunks_exact(8), b.chunks_exact(8));
-    let tail: f32 = a_lanes
-        .remainder()
-        .iter()
-        .zip(b_lanes.remainder())
-        .map(|(x, y)| (x - y).abs())
-        .sum();
-    let mut lanes = [0f32; 8];
-    for (x, y) in a_lanes.zip(b_lanes) {
-        for i in 0..8 {
-            lanes[i] += (x[i] - y[i]).abs();
-        }
-    }
-    lanes.iter().sum::<f32>() + tail
-}
-
-/// The sums of the red, green and blue bytes of interleaved RGB pixels.
-fn channel_sums(pixels: &[u8]) -> [u32; 3] {
-    pixels.chunks_exact(3).fold([0u32; 3], |s, px| {
-        [s[0] + px[0] as u32, s[1] + px[1] as u32, s[2] + px[2] as u32]
-    })
-}
-
-/// The shift within `±radius` of `around` that fits best (ties: the smallest shift),
-/// each shift's misfit raised by `bias` per cell it moves: on coarse blocks a texture's
-/// period can fit about as well as the true small drift, and a hover drifts little.
-fn best_shift(fixed: &Grid, moving: &Grid, around: (i64, i64), radius: i64, bias: f64) -> (i64, i64) {
-    let mut best = (f64::INFINITY, around);
-    for dy in around.1 - radius..=around.1 + radius {
-        for dx in around.0 - radius..=around.0 + radius {
-            if let Some(cost) = misfit(fixed, moving, (dx, dy)) {
-                let cost = cost * (1.0 + bias * (dx.abs() + dy.abs()) as f64);
-                let closer = dx.abs() + dy.abs() < best.1 .0.abs() + best.1 .1.abs();
-                if cost < best.0 - 1e-9 || ((cost - best.0).abs() <= 1e-9 && closer) {
-                    best = (cost, (dx, dy));
-                }
-            }
-        }
-    }
-    best.1
-}
-
-/// Where `frame` sits on `decision`, in pixels: coarse to fine, the last step on 2 px
-/// cells (`decision_fine`, `frame_fine`), so what is left is a pixel at most.
-fn register_px(decision: &Grid, frame: &Grid, decision_fine: &Grid, frame_fine: &Grid) -> (i64, i64) {
-    let (cx, cy) = register(decision, frame);
-    let per_cell = (CELL / FINE) as i64;
-    let (fx, fy) = best_shift(decision_fine, frame_fine, (cx * per_cell, cy * per_cell), 1, 0.0);
-    (fx * FINE as i64, fy * FINE as i64)
-}
-
-/// Where `frame` sits on `decision`, in cells: coarse to fine.
-fn register(decision: &Grid, frame: &Grid) -> (i64, i64) {
-    let coarse = best_shift(
-        &decision.coarser(COARSE),
-        &frame.coarser(COARSE),
-        (0, 0),
-        MAX_SHIFT_CELLS,
-        COARSE_BIAS,
-    );
-    best_shift(
-        decision,
-        frame,
-        (coarse.0 * COARSE as i64, coarse.1 * COARSE as i64),
-        2,
-        0.0,
-    )
-}
-
-/// A foreground component of one frame.
-#[derive(Debug, Clone)]
-struct Object {
-    cells: Vec<(usize, usize)>,
-    centroid: (f64, f64),
-    bbox: (usize, usize, usize, usize),
-}
-
-/// 8-connected components of `foreground` (a grid of bools) of at least the smallest size.
-fn objects(foreground: &[bool], width: usize, height: usize) -> Vec<Object> {
-    let mut seen = vec![false; foreground.len()];
-    let mut found = Vec::new();
-    for start in 0..foreground.len() {
-        if !foreground[start] || seen[start] {
-            continue;
-        }
-        seen[start] = true;
-        let mut stack = vec![start];
-        let mut cells = Vec::new();
-        while let Some(i) = stack.pop() {
-            let (x, y) = (i % width, i / width);
-            cells.push((x, y));
-            for ny in y.saturating_sub(1)..=(y + 1).min(height - 1) {
-                for nx in x.saturating_sub(1)..=(x + 1).min(width - 1) {
-                    let j = ny * width + nx;
-                    if foreground[j] && !seen[j] {
-                        seen[j] = true;
-                        stack.push(j);
-                    }
-                }
-            }
-        }
-        if cells.len() >= MIN_OBJECT_CELLS {
-            let n = cells.len() as f64;
-            let cx = cells.iter().map(|c| c.0 as f64 + 0.5).sum::<f64>() / n;
-            let cy = cells.iter().map(|c| c.1 as f64 + 0.5).sum::<f64>() / n;
-            let bbox = cells.iter().fold((usize::MAX, usize::MAX, 0, 0), |b, &(x, y)| {
-                (b.0.min(x), b.1.min(y), b.2.max(x + 1), b.3.max(y + 1))
-            });
-            found.push(Object {
-                cells,
-                centroid: (cx, cy),
-                bbox,
-            });
-        }
-    }
-    found
-}
-
-/// The per-cell median of values (NaN: not covered, skipped).
-fn median(values: &mut [f32]) -> Option<f32> {
-    let mut n = 0;
-    for i in 0..values.len() {
-        if !values[i].is_nan() {
-            values[n] = values[i];
-            n += 1;
-        }
-    }
-    let covered = &mut values[..n];
-    if covered.is_empty() {
-        return None;
-    }
-    if n <= 16 {
-        // A cell's few frames: an insertion sort, without the partition's overhead.
-        for i in 1..n {
-            let mut j = i;
-            while j > 0 && covered[j - 1] > covered[j] {
-                covered.swap(j - 1, j);
-                j -= 1;
-            }
-        }
-        return Some(if n % 2 == 1 {
-            covered[n / 2]
-        } else {
-            (covered[n / 2 - 1] + covered[n / 2]) / 2.0
-        });
-    }
-    let (below, middle, _) = covered.select_nth_unstable_by(n / 2, |a, b| a.total_cmp(b));
-    let middle = *middle;
-    Some(if n % 2 == 1 {
-        middle
-    } else {
-        let below_middle = below.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        (below_middle + middle) / 2.0
-    })
-}
-
 /// Motion over `frames` (oldest first, the decision frame last, all of one size).
 /// Fewer than two frames: nothing moves. No track reaches the pad until
 /// [`Motion::judge_pad`] is told where it is.
@@ -530,101 +194,13 @@ pub fn find_motion(frames: &[&RgbImage], params: &MotionParams, camera: Option<&
     if frames.len() < 2 || width < CELL * 4 || height < CELL * 4 {
         return motion;
     }
-    // Every step is per frame, pair of frames or channel: spread over the cores.
-    let per_frame: Vec<(Channels, Grid, Grid)> = parallel_map(frames, |frame| {
-        let channels = Channels::of_frame(frame);
-        let fine = channels.luma();
-        let grid = fine.coarser(CELL / FINE);
-        (channels, fine, grid)
-    });
-    let channels: Vec<&Channels> = per_frame.iter().map(|(c, _, _)| c).collect();
-    let fine: Vec<&Grid> = per_frame.iter().map(|(_, f, _)| f).collect();
-    let grids: Vec<&Grid> = per_frame.iter().map(|(_, _, g)| g).collect();
-    let target = grids.last().expect("two frames or more");
-    let target_mean = target.mean();
-    let gain_onto = |from: &Grid, onto_mean: f32| {
-        if from.mean() > 1.0 {
-            onto_mean / from.mean()
-        } else {
-            1.0
-        }
-    };
-    let scaled = |g: &Grid, gain: f32| Grid {
-        data: g.data.iter().map(|v| v * gain).collect(),
-        ..g.clone()
-    };
-    let earlier: Vec<usize> = (0..frames.len() - 1).collect();
-    // Each frame registered onto the next one (a second's drift is small, where a
-    // batch's may pass a texture's period), the shifts added up to the decision frame.
-    let steps = parallel_map(&earlier, |&i| {
-        let gain = gain_onto(grids[i], grids[i + 1].mean());
-        register_px(
-            grids[i + 1],
-            &scaled(grids[i], gain),
-            fine[i + 1],
-            &scaled(fine[i], gain),
-        )
-    });
-    let mut summed = vec![(0i64, 0i64); frames.len()];
-    for i in (0..frames.len() - 1).rev() {
-        summed[i] = (summed[i + 1].0 + steps[i].0, summed[i + 1].1 + steps[i].1);
-    }
-    // The sum of the steps carries their roundings: each is refined against the decision
-    // frame itself.
-    let per_px = FINE as i64;
-    let mut shifts = parallel_map(&earlier, |&i| {
-        let around = (summed[i].0 / per_px, summed[i].1 / per_px);
-        let gain = gain_onto(grids[i], target_mean);
-        let (fx, fy) = best_shift(fine[frames.len() - 1], &scaled(fine[i], gain), around, 1, 0.0);
-        (fx * per_px, fy * per_px)
-    });
-    shifts.push((0, 0));
-    // Its colour channels read through that shift, brightness matched to the decision frame.
-    let every: Vec<usize> = (0..frames.len()).collect();
-    let registered: Vec<[Vec<f32>; 3]> = parallel_map(&every, |&i| {
-        let (dx, dy) = shifts[i];
-        channels[i].moved(
-            CELL / FINE,
-            (dx / per_px, dy / per_px),
-            gain_onto(grids[i], target_mean),
-        )
-    });
-    let (gw, gh) = (target.width, target.height);
-    motion.shifts_px = shifts.iter().map(|&(dx, dy)| [dx as f64, dy as f64]).collect();
-    // Cells every frame covers; the background is their median, channel by channel.
-    let background: Vec<Vec<f32>> = parallel_map(&[0, 1, 2], |&c| {
-        let frames_channel: Vec<&[f32]> = registered.iter().map(|r| r[c].as_slice()).collect();
-        let mut column = vec![0f32; frames_channel.len()];
-        (0..gw * gh)
-            .map(|i| {
-                let mut covered = true;
-                for (v, values) in column.iter_mut().zip(&frames_channel) {
-                    *v = values[i];
-                    covered &= !v.is_nan();
-                }
-                if covered {
-                    median(&mut column).unwrap_or(f32::NAN)
-                } else {
-                    f32::NAN
-                }
-            })
-            .collect()
-    });
-    let frame_objects: Vec<Vec<Object>> = parallel_map(&registered, |values| {
-        // How far each covered cell is from the background: its most changed channel.
-        let distance: Vec<f32> = (0..gw * gh)
-            .map(|i| {
-                (0..3)
-                    .map(|c| (values[c][i] - background[c][i]).abs())
-                    .fold(0f32, f32::max)
-            })
-            .collect();
-        let mut covered: Vec<f32> = distance.iter().copied().filter(|d| !d.is_nan()).collect();
-        let typical = median(&mut covered).unwrap_or(0.0);
-        let threshold = FLOOR.max(K * typical);
-        let foreground: Vec<bool> = distance.iter().map(|d| *d > threshold).collect();
-        objects(&foreground, gw, gh)
-    });
+    let registered = registration::register(frames);
+    motion.shifts_px = registered
+        .shifts
+        .iter()
+        .map(|&(dx, dy)| [dx as f64, dy as f64])
+        .collect();
+    let frame_objects = foreground::objects_per_frame(&registered);
 
     let last = frame_objects.len() - 1;
     let cell = CELL as f64;
