@@ -210,6 +210,9 @@ pub struct ServeArgs {
     /// Delete runs older than this (e.g. 7d); none: keep all.
     #[arg(long, env = "SEESAY_RETENTION", value_parser = humantime::parse_duration)]
     pub retention: Option<Duration>,
+    /// Close a session left this long without a batch (e.g. 10m).
+    #[arg(long, env = "SEESAY_SESSION_IDLE", value_parser = humantime::parse_duration, default_value = "10m")]
+    pub session_idle: Duration,
     /// How long running stages may finish after SIGTERM or Ctrl-C.
     #[arg(long, env = "SEESAY_SHUTDOWN_GRACE", value_parser = humantime::parse_duration, default_value = "10s")]
     pub shutdown_grace: Duration,

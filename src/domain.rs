@@ -225,3 +225,14 @@ pub struct Progress {
     /// Share done, in [0, 1].
     pub fraction: f64,
 }
+
+/// A time in milliseconds since the Unix epoch as RFC 3339 UTC with milliseconds,
+/// as every timestamp of the API reads.
+pub fn timestamp(ms: i64) -> String {
+    let format =
+        time::macros::format_description!("[year]-[month]-[day]T[hour]:[minute]:[second].[subsecond digits:3]Z");
+    time::OffsetDateTime::from_unix_timestamp_nanos(i128::from(ms) * 1_000_000)
+        .ok()
+        .and_then(|t| t.format(&format).ok())
+        .unwrap_or_else(|| ms.to_string())
+}

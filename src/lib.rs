@@ -4,7 +4,8 @@
 //! - [`domain`]: the run's vocabulary (status, failure, progress, events).
 //! - [`pipeline`]: pure maths on image buffers (METHOD.md, steps 1-7 without models).
 //! - [`backends`]: the models behind small traits (ONNX depth, detectors, VLM).
-//! - [`runner`]: one run from start to end, its events, and the worker pool.
+//! - [`session`]: a drone's approach over many batches: the one decision, its evidence and alerts.
+//! - [`runner`]: one run from start to end, its events, and the worker pool; sessions' batches.
 //! - [`store`]: the runs' records in SQLite, their images and pictures behind a blob interface.
 //! - [`http`]: the REST and WebSocket API.
 //! - [`eval`]: metrics, the dataset evaluator and the synthetic scene generator.
@@ -23,4 +24,5 @@ pub mod http;
 pub mod pipeline;
 pub mod runner;
 pub mod secret;
+pub mod session;
 pub mod store;

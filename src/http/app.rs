@@ -18,7 +18,7 @@ use crate::config::{EagerArtifacts, ServeArgs};
 use crate::pipeline::decode::DecodeLimits;
 use crate::runner::budget::{self, MemoryBudget};
 use crate::runner::coverage::ConfiguredCoverage;
-use crate::runner::pool::{Job, Pool, PoolConfig};
+use crate::runner::pool::{Job, Pool, PoolConfig, SessionJob};
 use crate::runner::{CpuPool, Runner};
 use crate::secret::Secret;
 use crate::store::Store;
@@ -84,20 +84,25 @@ impl App {
                 limits,
                 shutdown_grace: args.shutdown_grace,
                 budget: Some(budget.clone()),
+                sessions: Some(Arc::new(store.journal(Arc::new(super::run_view::json)))),
             },
             shutdown.clone(),
         );
         if !recovery.queued.is_empty() {
             tracing::info!(runs = recovery.queued.len(), "queued again after restart");
         }
-        for (id, options) in recovery.queued {
+        for queued in recovery.queued {
             let permit = pool.admission().reserve_recovered();
             pool.enqueue(
                 permit,
                 Job {
-                    id,
-                    options,
+                    id: queued.id,
+                    options: queued.options,
                     decoded: None,
+                    session: queued.session.map(|batch| SessionJob {
+                        batch,
+                        at_ms: queued.created_at_ms,
+                    }),
                 },
             );
         }
@@ -119,6 +124,7 @@ impl App {
             metrics,
             shutdown,
         }));
+        tokio::spawn(super::sessions::close_idle(state.clone(), args.session_idle));
         let router = router(state.clone(), args.max_body, args.cors_origins.as_deref())?;
         tracing::info!(
             workers,

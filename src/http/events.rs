@@ -79,7 +79,7 @@ pub async fn all_events(
 }
 
 /// A subscriber's place under `--max-subscribers`, held while its socket is open.
-struct Subscriber {
+pub(super) struct Subscriber {
     _place: tokio::sync::OwnedSemaphorePermit,
 }
 
@@ -89,7 +89,7 @@ impl Drop for Subscriber {
     }
 }
 
-fn subscriber(state: &AppState) -> Result<Subscriber, ApiError> {
+pub(super) fn subscriber(state: &AppState) -> Result<Subscriber, ApiError> {
     let permit = state.subscribers.clone().try_acquire_owned().map_err(|_| {
         metrics::counter!("seesay_ws_subscribers_refused_total").increment(1);
         ApiError::AtLimit(format!(
@@ -243,7 +243,7 @@ async fn follow_all(state: AppState, mut socket: WebSocket) {
 }
 
 /// Sends one text message; false when the subscriber is gone or reads too slowly.
-async fn send(socket: &mut WebSocket, text: &str) -> bool {
+pub(super) async fn send(socket: &mut WebSocket, text: &str) -> bool {
     let sending = socket.send(Message::Text(Utf8Bytes::from(text)));
     match tokio::time::timeout(SEND_TIMEOUT, sending).await {
         Ok(sent) => sent.is_ok(),
@@ -254,14 +254,14 @@ async fn send(socket: &mut WebSocket, text: &str) -> bool {
     }
 }
 
-fn not_a_websocket(rejection: WebSocketUpgradeRejection) -> ApiError {
+pub(super) fn not_a_websocket(rejection: WebSocketUpgradeRejection) -> ApiError {
     ApiError::BadRequest(format!(
         "this route speaks WebSocket only: connect with a WebSocket client ({})",
         rejection.body_text()
     ))
 }
 
-async fn close(socket: &mut WebSocket, code: u16, reason: &str) {
+pub(super) async fn close(socket: &mut WebSocket, code: u16, reason: &str) {
     let frame = CloseFrame {
         code,
         reason: reason.into(),

@@ -9,6 +9,8 @@ mod openapi;
 mod run_view;
 mod runs;
 mod service;
+mod session_stream;
+mod sessions;
 
 use std::sync::{Arc, OnceLock};
 use std::time::{Duration, Instant};
@@ -18,7 +20,7 @@ use axum::extract::{DefaultBodyLimit, MatchedPath, Request};
 use axum::http::{header, HeaderValue, Method};
 use axum::middleware::{self, Next};
 use axum::response::Response;
-use axum::routing::get;
+use axum::routing::{get, post};
 use axum::Router;
 use metrics_exporter_prometheus::{PrometheusBuilder, PrometheusHandle};
 use tokio::sync::watch;
@@ -109,6 +111,17 @@ fn router(state: AppState, max_body: usize, cors_origins: Option<&str>) -> anyho
         .route("/v1/runs/{id}/artifacts/{name}", get(runs::get_artifact))
         .route("/v1/runs/{id}/events", get(events::run_events))
         .route("/v1/events", get(events::all_events))
+        .route(
+            "/v1/sessions",
+            get(sessions::list_sessions).post(sessions::create_session),
+        )
+        .route(
+            "/v1/sessions/{id}",
+            get(sessions::get_session).delete(sessions::delete_session),
+        )
+        .route("/v1/sessions/{id}/close", post(sessions::close_session))
+        .route("/v1/sessions/{id}/batches", post(sessions::post_batch))
+        .route("/v1/sessions/{id}/stream", get(session_stream::session_stream))
         .route_layer(middleware::from_fn_with_state(state.clone(), auth::require_key));
     let swagger: Router<AppState> = utoipa_swagger_ui::SwaggerUi::new("/docs")
         .url("/openapi.json", <ApiDoc as utoipa::OpenApi>::openapi())

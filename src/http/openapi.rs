@@ -3,9 +3,9 @@
 use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::{Modify, OpenApi};
 
-use super::{error, events, run_view, runs, service};
+use super::{error, events, run_view, runs, service, session_stream, sessions};
 use crate::pipeline;
-use crate::{domain, runner};
+use crate::{domain, runner, session};
 
 /// The API of `seesay serve` (API.md in machine-readable form).
 #[derive(OpenApi)]
@@ -23,6 +23,13 @@ use crate::{domain, runner};
         runs::get_artifact,
         events::run_events,
         events::all_events,
+        sessions::create_session,
+        sessions::list_sessions,
+        sessions::get_session,
+        sessions::delete_session,
+        sessions::close_session,
+        sessions::post_batch,
+        session_stream::session_stream,
         service::healthz,
         service::readyz,
         service::metrics,
@@ -52,6 +59,22 @@ use crate::{domain, runner};
         pipeline::candidates::Candidate,
         pipeline::ranking::RankedZone,
         pipeline::ranking::ZoneSource,
+        sessions::CreateSession,
+        sessions::Session,
+        sessions::SessionList,
+        session::SessionStatus,
+        session::SessionBatch,
+        session::Decision,
+        session::decision::DecisionZone,
+        session::decision::DecisionPad,
+        session::decision::Challenger,
+        session::Aim,
+        session::Alert,
+        session::AlertKind,
+        session::decision::AlertEvidence,
+        session::Hysteresis,
+        session::EvidenceParams,
+        session::Plane,
         error::Problem,
         service::Health,
         service::Readiness,
@@ -62,6 +85,7 @@ use crate::{domain, runner};
     tags(
         (name = "runs", description = "Batches in, drop zones out"),
         (name = "events", description = "Progress over WebSocket"),
+        (name = "sessions", description = "A drone's approach over many batches: one decision, alerts"),
         (name = "service", description = "Health, readiness and metrics"),
     )
 )]

@@ -11,6 +11,7 @@ use uuid::Uuid;
 use crate::domain::{Progress, RunFailure, RunStatus, Stage};
 use crate::pipeline::options::RunOptions;
 use crate::pipeline::result::RunResult;
+use crate::session::{Decision, SessionBatch};
 use crate::store::{self, RunRecord};
 
 /// The size of a run's frames.
@@ -46,6 +47,12 @@ pub struct Run {
     /// Once the run failed or was canceled.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub error: Option<RunFailure>,
+    /// The session this run is a batch of, and its number there.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub session: Option<SessionBatch>,
+    /// The session's decision after this batch, once made.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub decision: Option<Decision>,
 }
 
 impl From<RunRecord> for Run {
@@ -65,9 +72,9 @@ impl From<RunRecord> for Run {
         Run {
             id: record.id,
             status: record.status,
-            created_at: format_ms(record.created_at_ms),
-            started_at: record.started_at_ms.map(format_ms),
-            finished_at: record.finished_at_ms.map(format_ms),
+            created_at: crate::domain::timestamp(record.created_at_ms),
+            started_at: record.started_at_ms.map(crate::domain::timestamp),
+            finished_at: record.finished_at_ms.map(crate::domain::timestamp),
             labels: record.options.labels.clone(),
             options: record.options,
             frames: FrameInfo { count, width, height },
@@ -75,6 +82,8 @@ impl From<RunRecord> for Run {
             attempts: record.attempts,
             result: record.result,
             error: record.error,
+            session: record.session,
+            decision: record.decision,
         }
     }
 }
@@ -83,14 +92,4 @@ impl From<RunRecord> for Run {
 /// Handed to the store's journal ([`store::Store::journal`]) for the worker pool.
 pub fn json(record: RunRecord) -> serde_json::Result<serde_json::Value> {
     serde_json::to_value(Run::from(record))
-}
-
-/// Milliseconds since the epoch as RFC 3339 in UTC.
-fn format_ms(ms: i64) -> String {
-    let format =
-        time::macros::format_description!("[year]-[month]-[day]T[hour]:[minute]:[second].[subsecond digits:3]Z");
-    time::OffsetDateTime::from_unix_timestamp_nanos(i128::from(ms) * 1_000_000)
-        .ok()
-        .and_then(|t| t.format(&format).ok())
-        .unwrap_or_else(|| ms.to_string())
 }

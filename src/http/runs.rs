@@ -23,10 +23,10 @@ use crate::pipeline::options::RunOptions;
 use crate::pipeline::PipelineError;
 use crate::runner::admission::{Permit, QueueFull};
 use crate::runner::budget::{Lease, OverBudget};
-use crate::runner::pool::Job;
+use crate::runner::pool::{Job, SessionJob};
 use crate::runner::stages::decode::{decode, Decoded};
 use crate::runner::stages::pictures::StoredImages;
-use crate::store::{artifact_name, FrameInfo, Ingredients, NewRun, RunFilter, ARTIFACT_NAMES};
+use crate::store::{artifact_name, FrameInfo, Ingredients, NewRun, RunFilter, SessionRecord, ARTIFACT_NAMES};
 
 /// The longest `?wait=`, in seconds.
 pub const MAX_WAIT_S: u64 = 120;
@@ -132,6 +132,45 @@ pub async fn create_run(
     query: Result<Query<WaitParams>, QueryRejection>,
     request: Request,
 ) -> Result<Response, ApiError> {
+    accept_posted(&state, query, request, None).await
+}
+
+/// Whose batch a post is: a run's (its options its own), or a session's (its options
+/// merged over the session's).
+pub(super) enum BatchOf<'a> {
+    Run,
+    Session(&'a SessionRecord),
+}
+
+impl BatchOf<'_> {
+    /// The batch's effective options, from the options it was posted with.
+    pub(super) fn options(&self, posted: Option<serde_json::Value>) -> Result<RunOptions, ApiError> {
+        match self {
+            BatchOf::Run => Ok(posted.map(RunOptions::from_value).transpose()?.unwrap_or_default()),
+            BatchOf::Session(session) => Ok(RunOptions::from_value(crate::session::batch_options(
+                &session.options,
+                &session.labels,
+                posted.as_ref(),
+            ))?),
+        }
+    }
+
+    fn session(&self) -> Option<Uuid> {
+        match self {
+            BatchOf::Run => None,
+            BatchOf::Session(session) => Some(session.id),
+        }
+    }
+}
+
+/// Reads a posted batch, admits it, and answers it (waiting with `?wait=`).
+pub(super) async fn accept_posted(
+    state: &AppState,
+    query: Result<Query<WaitParams>, QueryRejection>,
+    request: Request,
+    of: Option<&SessionRecord>,
+) -> Result<Response, ApiError> {
+    let of = of.map_or(BatchOf::Run, BatchOf::Session);
     let wait = query?.0.wait.unwrap_or(0);
     if wait > MAX_WAIT_S {
         return Err(ApiError::BadRequest(format!(
@@ -146,10 +185,6 @@ pub async fn create_run(
     // A full queue answers before the body is read, and the body's bytes of the memory
     // budget are taken before it is: a full service holds no body. (The place itself is
     // taken once the body is in: a client that never finishes its body holds none.)
-    let queue_full = |full: QueueFull| ApiError::QueueFull {
-        capacity: full.capacity,
-        retry_after_s: RETRY_AFTER_S,
-    };
     if let Err(full) = state.pool.admission().check_room() {
         return Err(refused_unread(request, queue_full(full)).await);
     }
@@ -161,12 +196,12 @@ pub async fn create_run(
         .and_then(|v| v.parse::<u64>().ok())
         .unwrap_or(state.max_body as u64)
         .min(state.max_body as u64);
-    let mut lease = match state.budget.try_lease(body_bytes) {
+    let lease = match state.budget.try_lease(body_bytes) {
         Ok(lease) => lease,
         Err(over) => return Err(refused_unread(request, over_budget(over, "its request body")).await),
     };
     let timeout = state.body_read_timeout;
-    let (batch, options) = tokio::time::timeout(timeout, read_batch(&state, request))
+    let (batch, options) = tokio::time::timeout(timeout, read_batch(state, request))
         .await
         .map_err(|_| {
             ApiError::RequestTimeout(format!(
@@ -181,9 +216,37 @@ pub async fn create_run(
             )),
             other => other,
         })?;
-    let mut options = options.unwrap_or_default();
-    options.method = Some(options.method.unwrap_or_else(|| state.runner.default_method()));
+    let options = of.options(options)?;
+    let run = submit(state, lease, batch, options, of.session()).await?;
+    let location = format!("/v1/runs/{}", run.id);
+    let run = if wait > 0 {
+        wait_for(state, run, Duration::from_secs(wait)).await?
+    } else {
+        run
+    };
+    let status = if run.status.is_final() {
+        StatusCode::OK
+    } else {
+        StatusCode::ACCEPTED
+    };
+    let mut headers = HeaderMap::new();
+    headers.insert(
+        header::LOCATION,
+        HeaderValue::from_str(&location).map_err(|e| ApiError::Internal(e.to_string()))?,
+    );
+    Ok((status, headers, Json(run)).into_response())
+}
 
+/// Admits a read batch with `lease` (the bytes its reading holds): its place in the
+/// queue, its memory, its decode and storage; answers the stored run, queued.
+pub(super) async fn submit(
+    state: &AppState,
+    mut lease: Lease,
+    batch: EncodedBatch,
+    mut options: RunOptions,
+    session: Option<Uuid>,
+) -> Result<Run, ApiError> {
+    options.method = Some(options.method.unwrap_or_else(|| state.runner.default_method()));
     let permit = state.pool.admission().try_reserve().map_err(queue_full)?;
     // What decoding and running it will hold, from the headers; a batch whose headers do
     // not read is refused by the decode, before it allocates.
@@ -204,28 +267,11 @@ pub async fn create_run(
     // batch decodes leaves neither its place taken nor half-stored files behind.
     let admitting = tokio::spawn({
         let state = state.clone();
-        async move { admit(&state, id, (permit, lease, running_bytes), batch, options).await }
+        async move { admit(&state, id, (permit, lease, running_bytes), batch, options, session).await }
     });
-    let run = admitting
+    admitting
         .await
-        .map_err(|e| ApiError::Internal(format!("admitting the batch stopped: {e}")))??;
-    let location = format!("/v1/runs/{id}");
-    let run = if wait > 0 {
-        wait_for(&state, run, Duration::from_secs(wait)).await?
-    } else {
-        run
-    };
-    let status = if run.status.is_final() {
-        StatusCode::OK
-    } else {
-        StatusCode::ACCEPTED
-    };
-    let mut headers = HeaderMap::new();
-    headers.insert(
-        header::LOCATION,
-        HeaderValue::from_str(&location).map_err(|e| ApiError::Internal(e.to_string()))?,
-    );
-    Ok((status, headers, Json(run)).into_response())
+        .map_err(|e| ApiError::Internal(format!("admitting the batch stopped: {e}")))?
 }
 
 /// Decodes and checks the batch, stores it and queues it with its place in the queue
@@ -237,17 +283,23 @@ async fn admit(
     (mut permit, mut lease, running): (Permit, Lease, u64),
     batch: EncodedBatch,
     options: RunOptions,
+    session: Option<Uuid>,
 ) -> Result<Run, ApiError> {
-    match store_decoded(state, id, &batch, &options).await {
-        Ok((run, decoded, decode_ms)) => {
+    match store_decoded(state, id, &batch, &options, session).await {
+        Ok((Stored { run, created_at_ms }, decoded, decode_ms)) => {
             lease.shrink_to(running);
             permit.hold(lease);
+            let session = run.session.map(|batch| SessionJob {
+                batch,
+                at_ms: created_at_ms,
+            });
             state.pool.enqueue(
                 permit,
                 Job {
                     id,
                     options,
                     decoded: Some((decoded, decode_ms)),
+                    session,
                 },
             );
             Ok(run)
@@ -262,6 +314,12 @@ async fn admit(
     }
 }
 
+/// A run just stored, and when (ms since the epoch).
+struct Stored {
+    run: Run,
+    created_at_ms: i64,
+}
+
 /// Writes the batch's images while they decode, then stores the run: once this
 /// answers, the run is stored with its batch and known to decode. On an error
 /// the images may be left for the caller to discard.
@@ -270,7 +328,8 @@ async fn store_decoded(
     id: Uuid,
     batch: &EncodedBatch,
     options: &RunOptions,
-) -> Result<(Run, Arc<Batch>, f64), ApiError> {
+    session: Option<Uuid>,
+) -> Result<(Stored, Arc<Batch>, f64), ApiError> {
     let written = Instant::now();
     let writing = async {
         let outcome = state.store.write_inputs(id, batch).await;
@@ -293,10 +352,22 @@ async fn store_decoded(
         width: batch.width() as u32,
         height: batch.height() as u32,
     };
-    let run = Run::from(state.store.insert_run(NewRun { id, options, frames }).await?);
+    let record = state
+        .store
+        .insert_run(NewRun {
+            id,
+            options,
+            frames,
+            session,
+        })
+        .await?;
+    let stored = Stored {
+        created_at_ms: record.created_at_ms,
+        run: Run::from(record),
+    };
     tracing::info!(run_id = %id, frames = frames.count, width = frames.width, height = frames.height,
         decode_ms, write_ms, "run accepted");
-    Ok((run, batch, decode_ms))
+    Ok((stored, batch, decode_ms))
 }
 
 async fn wait_for(state: &AppState, run: Run, wait: Duration) -> Result<Run, ApiError> {
@@ -324,6 +395,13 @@ async fn current(state: &AppState, id: Uuid) -> Result<Option<Run>, ApiError> {
     Ok(Some(run))
 }
 
+fn queue_full(full: QueueFull) -> ApiError {
+    ApiError::QueueFull {
+        capacity: full.capacity,
+        retry_after_s: RETRY_AFTER_S,
+    }
+}
+
 /// How long a refused post's body is read (and dropped) before the answer goes out.
 const DRAIN_TIMEOUT: Duration = Duration::from_secs(5);
 
@@ -339,7 +417,7 @@ async fn refused_unread(request: Request, error: ApiError) -> ApiError {
 }
 
 /// Reads a multipart or JSON body into an encoded batch and its parsed options.
-async fn read_batch(state: &AppState, request: Request) -> Result<(EncodedBatch, Option<RunOptions>), ApiError> {
+async fn read_batch(state: &AppState, request: Request) -> Result<(EncodedBatch, Option<serde_json::Value>), ApiError> {
     let content_type = request
         .headers()
         .get(header::CONTENT_TYPE)
@@ -360,7 +438,7 @@ async fn read_batch(state: &AppState, request: Request) -> Result<(EncodedBatch,
     }
 }
 
-async fn read_multipart(mut multipart: Multipart) -> Result<(EncodedBatch, Option<RunOptions>), ApiError> {
+async fn read_multipart(mut multipart: Multipart) -> Result<(EncodedBatch, Option<serde_json::Value>), ApiError> {
     let mut batch = EncodedBatch::default();
     let mut options = None;
     while let Some(field) = multipart.next_field().await? {
@@ -373,7 +451,7 @@ async fn read_multipart(mut multipart: Multipart) -> Result<(EncodedBatch, Optio
                     return Err(ApiError::BadRequest("the options part may appear only once".into()));
                 }
                 let text = field.text().await?;
-                options = Some(RunOptions::from_json(&text)?);
+                options = Some(options_json(&text)?);
             }
             other => {
                 return Err(ApiError::BadRequest(format!(
@@ -405,7 +483,15 @@ async fn read_part(mut field: Field<'_>) -> Result<Bytes, MultipartError> {
     })
 }
 
-fn read_json(body: &[u8]) -> Result<(EncodedBatch, Option<RunOptions>), ApiError> {
+/// The options part as JSON; text that is not JSON is refused as the options parser words it.
+fn options_json(text: &str) -> Result<serde_json::Value, ApiError> {
+    serde_json::from_str(text).map_err(|_| match RunOptions::from_json(text) {
+        Err(error) => error.into(),
+        Ok(_) => ApiError::InvalidOptions("the options are not JSON".into()),
+    })
+}
+
+fn read_json(body: &[u8]) -> Result<(EncodedBatch, Option<serde_json::Value>), ApiError> {
     let request: CreateRunJson = serde_json::from_slice(body)
         .map_err(|e| ApiError::BadRequest(format!("the JSON body is not a batch ({{\"frames\": [...]}}): {e}")))?;
     let decode = |list: &[String], what: &str| -> Result<Vec<Bytes>, ApiError> {
@@ -424,11 +510,7 @@ fn read_json(body: &[u8]) -> Result<(EncodedBatch, Option<RunOptions>), ApiError
         depth: decode(&request.depth, "depth")?,
         hazard_mask: None,
     };
-    let options = match request.options {
-        None => None,
-        Some(value) => Some(RunOptions::from_value(value)?),
-    };
-    Ok((batch, options))
+    Ok((batch, request.options))
 }
 
 /// Read a run.
@@ -524,11 +606,11 @@ fn parse_list_query(pairs: &[(String, String)]) -> Result<RunFilter, ApiError> {
     Ok(filter)
 }
 
-fn encode_cursor(seq: i64) -> String {
+pub(super) fn encode_cursor(seq: i64) -> String {
     base64::engine::general_purpose::URL_SAFE_NO_PAD.encode(format!("before:{seq}"))
 }
 
-fn decode_cursor(cursor: &str) -> Result<i64, ApiError> {
+pub(super) fn decode_cursor(cursor: &str) -> Result<i64, ApiError> {
     base64::engine::general_purpose::URL_SAFE_NO_PAD
         .decode(cursor)
         .ok()
@@ -718,7 +800,7 @@ fn picture(png: Bytes, etag: &str, request_headers: &HeaderMap) -> Response {
 /// `64 MiB`, `1.5 MiB`, `900 bytes`.
 /// A request the memory budget cannot take: 413 when it never could, 429 while the runs
 /// under way hold the budget. `what` names what needed the bytes.
-fn over_budget(over: OverBudget, what: &str) -> ApiError {
+pub(super) fn over_budget(over: OverBudget, what: &str) -> ApiError {
     let size = |bytes: u64| byte_size(bytes as usize);
     match over {
         OverBudget::NeverFits { need, total } => ApiError::PayloadTooLarge(format!(
@@ -817,7 +899,8 @@ mod tests {
         let error = read_json(br#"{"frames": ["not base64!"]}"#).unwrap_err();
         assert_eq!(error.status(), StatusCode::BAD_REQUEST);
         assert!(error.to_string().contains("frames[0]"));
-        let error = read_json(br#"{"frames": [], "options": {"eta": 7}}"#).unwrap_err();
+        let (_, options) = read_json(br#"{"frames": [], "options": {"eta": 7}}"#).unwrap();
+        let error = BatchOf::Run.options(options).unwrap_err();
         assert_eq!(error.status(), StatusCode::UNPROCESSABLE_ENTITY);
     }
 }

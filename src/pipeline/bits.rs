@@ -66,6 +66,17 @@ impl BitMask {
         }
     }
 
+    /// Pixel `(x, y)`, which must be inside.
+    #[inline]
+    pub fn get(&self, x: usize, y: usize) -> bool {
+        self.words[y * self.stride + x / 64] >> (x % 64) & 1 == 1
+    }
+
+    /// Bytes its words hold.
+    pub fn bytes(&self) -> usize {
+        self.words.len() * 8
+    }
+
     pub fn row(&self, y: usize) -> &[u64] {
         &self.words[y * self.stride..(y + 1) * self.stride]
     }

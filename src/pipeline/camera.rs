@@ -219,6 +219,26 @@ impl CameraModel {
         ))
     }
 
+    /// The heading of the optical axis on the ground, radians clockwise from north.
+    pub fn yaw_rad(&self) -> Option<f64> {
+        self.yaw
+    }
+
+    /// The geographic position of the point below the camera, when given.
+    pub fn position(&self) -> Option<GeoPosition> {
+        self.position
+    }
+
+    /// The ground point at `(north_m, east_m)` from the point below the camera (the
+    /// inverse of [`CameraModel::north_east`]), when the heading is known.
+    pub fn from_north_east(&self, north_m: f64, east_m: f64) -> Option<GroundPoint> {
+        let (sin, cos) = self.yaw?.sin_cos();
+        Some(GroundPoint {
+            right_m: -north_m * sin + east_m * cos,
+            forward_m: north_m * cos + east_m * sin,
+        })
+    }
+
     /// Latitude and longitude of a ground point, when heading and position are known:
     /// the local tangent plane at the position, with WGS-84 radii of curvature.
     pub fn geographic(&self, point: GroundPoint) -> Option<GeoPosition> {
@@ -232,6 +252,21 @@ impl CameraModel {
             lat_deg: origin.lat_deg + (north / meridian).to_degrees(),
             lon_deg: origin.lon_deg + (east / (normal * lat.cos())).to_degrees(),
         })
+    }
+}
+
+impl GeoPosition {
+    /// `(north_m, east_m)` of this position from `origin`, on the local tangent plane at
+    /// `origin` (the inverse of [`CameraModel::geographic`]).
+    pub fn north_east_of(&self, origin: GeoPosition) -> (f64, f64) {
+        let lat = origin.lat_deg.to_radians();
+        let w = 1.0 - WGS84_E2 * lat.sin().powi(2);
+        let meridian = WGS84_A * (1.0 - WGS84_E2) / w.powf(1.5);
+        let normal = WGS84_A / w.sqrt();
+        (
+            (self.lat_deg - origin.lat_deg).to_radians() * meridian,
+            (self.lon_deg - origin.lon_deg).to_radians() * normal * lat.cos(),
+        )
     }
 }
 
@@ -336,6 +371,13 @@ mod tests {
         assert!(close(geo.lat_deg, 48.0));
         // 10 m east at 48° N is about 0.000134°.
         assert!((geo.lon_deg - 11.0 - 0.000_134_3).abs() < 1e-6, "{geo:?}");
+        let (north, east) = geo.north_east_of(model.position().unwrap());
+        assert!(north.abs() < 1e-6 && (east - 10.0).abs() < 1e-6, "{north} {east}");
+        let back = model.from_north_east(north, east).unwrap();
+        assert!(
+            back.right_m.abs() < 1e-6 && (back.forward_m - 10.0).abs() < 1e-6,
+            "{back:?}"
+        );
     }
 
     #[test]

@@ -1,7 +1,7 @@
 //! The deterministic heart of See&Say: every step of METHOD.md that needs no
 //! model, as pure functions over image buffers. No I/O, no async, no HTTP.
 
-mod bits;
+pub(crate) mod bits;
 pub mod buffers;
 pub mod camera;
 pub mod candidates;

@@ -123,6 +123,25 @@ impl EventHub {
         Some(sent)
     }
 
+    /// Sends a message that belongs to no run's history (a session's decision or alert,
+    /// about batch `run_id`) to the subscribers of every run's events.
+    pub fn broadcast(&self, run_id: Uuid, json: Arc<str>) {
+        let bytes = self
+            .budget
+            .as_ref()
+            .map(|budget| Arc::new(budget.lease_anyway((json.len() + EVENT_OVERHEAD_BYTES) as u64)));
+        let held = HeldEvent {
+            event: SentEvent {
+                run_id,
+                seq: 0,
+                json,
+                terminal: false,
+            },
+            _bytes: bytes,
+        };
+        let _ = self.global.send(held);
+    }
+
     /// The history and a live receiver, taken together so that nothing falls between them.
     pub fn subscribe(&self, id: Uuid) -> Option<Subscription> {
         let runs = self.lock();

@@ -1,6 +1,7 @@
 //! One run from start to end: a method resolved into a [`plan`], then the
 //! [`stages`] of the method in order, their events, timings and warnings;
-//! admission, the event fan-out and the dispatch of queued runs.
+//! admission, the event fan-out, the dispatch of queued runs and the decisions
+//! of sessions after their batches.
 
 pub mod admission;
 pub mod budget;
@@ -11,6 +12,7 @@ pub mod hub;
 pub mod offline;
 pub mod plan;
 pub mod pool;
+pub mod sessions;
 pub mod stages;
 mod state;
 

@@ -21,10 +21,12 @@ use uuid::Uuid;
 use super::admission::{Admission, Permit};
 use super::budget::{Lease, MemoryBudget};
 use super::hub::EventHub;
+use super::sessions::{SessionJournal, SessionKeeper, SessionWrite};
 use super::{EventSink, RunError, RunOutput, Runner, Stage, StageState};
 use crate::domain::{RunEvent, RunFailure, RunStatus, SentEvent};
 use crate::pipeline::decode::{batch_cost, Batch, DecodeLimits, EncodedBatch};
 use crate::pipeline::options::RunOptions;
+use crate::session::SessionBatch;
 
 /// What a run task came to.
 #[derive(Debug)]
@@ -51,13 +53,15 @@ pub trait RunJournal: Send + Sync + 'static {
     async fn mark_running(&self, id: Uuid) -> Result<bool, JournalError>;
     /// The stored encoded batch (after a restart, when no decoded one is in memory).
     async fn load_batch(&self, id: Uuid) -> Result<EncodedBatch, JournalError>;
-    /// Stores the outcome, its pictures and the run's events (in one commit, after the
-    /// pictures are on disk); answers the run as it now reads, or None when it was deleted.
+    /// Stores the outcome, its pictures and the run's events, and the decision of its
+    /// session after it (in one commit, after the pictures are on disk); answers the run as
+    /// it now reads, or None when it was deleted.
     async fn finish(
         &self,
         id: Uuid,
         outcome: &RunOutcome,
         events: &[SentEvent],
+        session: Option<&SessionWrite>,
     ) -> Result<Option<serde_json::Value>, JournalError>;
     /// Puts a run cut off by a shutdown back in the queue without counting the attempt.
     async fn requeue(&self, id: Uuid) -> Result<(), JournalError>;
@@ -76,18 +80,29 @@ pub struct Job {
     pub options: RunOptions,
     /// The batch decoded at admission with its decode time; None after a restart.
     pub decoded: Option<(Arc<Batch>, f64)>,
+    /// The session it is a batch of.
+    pub session: Option<SessionJob>,
+}
+
+/// A run's place in its session, and when its batch arrived (ms since the epoch).
+#[derive(Debug, Clone, Copy)]
+pub struct SessionJob {
+    pub batch: SessionBatch,
+    pub at_ms: i64,
 }
 
 /// The worker pool: hands queued runs to a fixed number of run tasks.
 pub struct Pool {
     admission: Admission,
     hub: Arc<EventHub>,
+    sessions: Option<Arc<SessionKeeper>>,
     queue: mpsc::UnboundedSender<Job>,
     run_slots: usize,
 }
 
 struct Context {
     hub: Arc<EventHub>,
+    sessions: Option<Arc<SessionKeeper>>,
     runner: Arc<Runner>,
     journal: Arc<dyn RunJournal>,
     limits: DecodeLimits,
@@ -96,7 +111,7 @@ struct Context {
 }
 
 /// How the pool is set up.
-#[derive(Debug, Clone)]
+#[derive(Clone)]
 pub struct PoolConfig {
     /// Runs accepted and not finished (`--queue-capacity`).
     pub queue_capacity: usize,
@@ -106,9 +121,11 @@ pub struct PoolConfig {
     pub limits: DecodeLimits,
     /// How long running runs may finish after shutdown begins.
     pub shutdown_grace: Duration,
-    /// What the events held for subscribers, and the runs queued again after a restart,
-    /// lease their bytes from (none: not counted).
+    /// What the events held for subscribers, the runs queued again after a restart and
+    /// the sessions' evidence lease their bytes from (none: not counted).
     pub budget: Option<MemoryBudget>,
+    /// Where sessions are kept (none: runs only).
+    pub sessions: Option<Arc<dyn SessionJournal>>,
 }
 
 impl Pool {
@@ -124,8 +141,12 @@ impl Pool {
         let (queue, jobs) = mpsc::unbounded_channel();
         let run_slots = config.run_slots.max(1);
         let hub = Arc::new(EventHub::new(config.budget.clone()));
+        let sessions = config
+            .sessions
+            .map(|journal| Arc::new(SessionKeeper::new(journal, hub.clone(), config.budget.clone())));
         let context = Arc::new(Context {
             hub: hub.clone(),
+            sessions: sessions.clone(),
             runner,
             journal,
             limits: config.limits,
@@ -136,6 +157,7 @@ impl Pool {
         let pool = Pool {
             admission: Admission::new(config.queue_capacity),
             hub,
+            sessions,
             queue,
             run_slots,
         };
@@ -148,6 +170,11 @@ impl Pool {
 
     pub fn hub(&self) -> &Arc<EventHub> {
         &self.hub
+    }
+
+    /// The sessions' keeper (when the pool keeps sessions).
+    pub fn sessions(&self) -> Option<&Arc<SessionKeeper>> {
+        self.sessions.as_ref()
     }
 
     pub fn run_slots(&self) -> usize {
@@ -203,7 +230,7 @@ async fn dispatch(
                 tracing::error!(run_id = %id, panic = %text, "the run task panicked");
                 if context.hub.is_active(id) {
                     let failure = RunFailure::new("internal", format!("the run stopped on an internal error: {text}"));
-                    finish(&context, id, RunOutcome::Failed(failure)).await;
+                    finish(&context, id, RunOutcome::Failed(failure), None).await;
                 }
             }
             drop(permit);
@@ -256,6 +283,7 @@ async fn run_job(context: &Context, job: Job) {
                     context,
                     id,
                     RunOutcome::Failed(RunFailure::new("storage", error.to_string())),
+                    None,
                 )
                 .await;
                 return;
@@ -276,7 +304,7 @@ async fn run_job(context: &Context, job: Job) {
         let seconds = started.elapsed().as_secs_f64();
         metrics::histogram!("seesay_run_duration_seconds").record(seconds);
         match outcome {
-            Some(outcome) => finish(context, id, outcome).await,
+            Some((outcome, session)) => finish(context, id, outcome, session).await,
             None => {
                 // The client deleted the run: its stored data is gone already.
                 tracing::info!("run canceled");
@@ -290,7 +318,9 @@ async fn run_job(context: &Context, job: Job) {
     .await
 }
 
-async fn execute(context: &Context, job: Job) -> RunOutcome {
+/// Runs a job, and decides its session after it: the decision goes out once the fast
+/// path has run, and a VLM round (when due) amends it.
+async fn execute(context: &Context, job: Job) -> (RunOutcome, Option<SessionWrite>) {
     // A run queued again after a restart was admitted before it: it holds its share anyway.
     let mut _recovered_share = None;
     let (batch, decode_ms) = match job.decoded {
@@ -300,15 +330,50 @@ async fn execute(context: &Context, job: Job) -> RunOutcome {
                 _recovered_share = share;
                 decoded
             }
-            Err(failure) => return RunOutcome::Failed(failure),
+            Err(failure) => return (RunOutcome::Failed(failure), None),
         },
     };
+    let id = job.id;
+    let (Some(session), Some(keeper)) = (job.session, &context.sessions) else {
+        return (run_once(context, id, batch, decode_ms, job.options).await, None);
+    };
+    let plan = keeper.plan(session.batch.session, &job.options, now_ms()).await;
+    let fast = run_once(context, id, batch.clone(), decode_ms, plan.fast.clone()).await;
+    let RunOutcome::Succeeded(output) = &fast else {
+        return (fast, None);
+    };
+    let decided = keeper
+        .decide(session.batch, id, session.at_ms, &plan.fast, output)
+        .await;
+    let Some(full) = plan.full else {
+        return (fast, decided);
+    };
+    match run_once(context, id, batch, decode_ms, full).await {
+        RunOutcome::Succeeded(output) => {
+            let amended = keeper.amend(session.batch, id, now_ms(), &output).await;
+            (RunOutcome::Succeeded(output), amended.or(decided))
+        }
+        // The fast path's answer stands.
+        RunOutcome::Failed(failure) => {
+            tracing::warn!(code = %failure.code, message = %failure.message, "the VLM round of a session batch failed");
+            (fast, decided)
+        }
+    }
+}
+
+fn now_ms() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as i64)
+}
+
+/// One execution of the method on a decoded batch.
+async fn run_once(context: &Context, id: Uuid, batch: Arc<Batch>, decode_ms: f64, options: RunOptions) -> RunOutcome {
     let runner = context.runner.clone();
     let sink = HubSink {
         hub: context.hub.clone(),
-        id: job.id,
+        id,
     };
-    let options = job.options;
     // Its own task: a panic inside a stage fails this run, not the pool.
     let task = tokio::spawn(async move { runner.execute(batch, decode_ms, &options, &sink).await });
     let _abort = AbortOnDrop(task.abort_handle());
@@ -353,9 +418,9 @@ async fn decode_stored(
     }
 }
 
-async fn finish(context: &Context, id: Uuid, outcome: RunOutcome) {
+async fn finish(context: &Context, id: Uuid, outcome: RunOutcome, session: Option<SessionWrite>) {
     let history = context.hub.history(id);
-    let terminal = match store_outcome(context, id, &outcome, &history).await {
+    let terminal = match store_outcome(context, id, &outcome, &history, session.as_ref()).await {
         Ok(Some(run)) => match &outcome {
             RunOutcome::Succeeded(_) => {
                 tracing::info!("run succeeded");
@@ -393,11 +458,12 @@ async fn store_outcome(
     id: Uuid,
     outcome: &RunOutcome,
     history: &[SentEvent],
+    session: Option<&SessionWrite>,
 ) -> Result<Option<serde_json::Value>, JournalError> {
     let mut pause = Duration::from_millis(250);
     let mut shutdown = context.shutdown.clone();
     loop {
-        match context.journal.finish(id, outcome, history).await {
+        match context.journal.finish(id, outcome, history, session).await {
             Err(JournalError::Unavailable(error)) if !*shutdown.borrow() => {
                 tracing::warn!(%error, retry_in_ms = pause.as_millis() as u64, "could not store the outcome; trying again");
                 tokio::select! {
@@ -466,6 +532,7 @@ mod tests {
             id: Uuid,
             outcome: &RunOutcome,
             _: &[SentEvent],
+            _: Option<&SessionWrite>,
         ) -> Result<Option<serde_json::Value>, JournalError> {
             *self.finish_calls.lock().unwrap() += 1;
             if self.panic_on_start {
@@ -496,6 +563,7 @@ mod tests {
             },
             shutdown_grace: Duration::from_secs(1),
             budget: None,
+            sessions: None,
         }
     }
 
@@ -525,6 +593,7 @@ mod tests {
                 id,
                 options: RunOptions::default(),
                 decoded: None,
+                session: None,
             },
         );
         ended(&pool, id).await;
@@ -548,6 +617,7 @@ mod tests {
                 id,
                 options: RunOptions::default(),
                 decoded: None,
+                session: None,
             },
         );
         ended(&pool, id).await;

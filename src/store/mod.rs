@@ -42,13 +42,16 @@ use uuid::Uuid;
 
 use crate::domain::SentEvent;
 use crate::pipeline::decode::EncodedBatch;
+use crate::pipeline::decode::{decode_mask, DecodeLimits};
 use crate::pipeline::result::ArtifactRef;
 use crate::runner::pool::{JournalError, RunJournal, RunOutcome};
+use crate::runner::sessions::{RecentBatch, SessionJournal, SessionWrite, StoredSession};
 use crate::runner::stages::pictures::{PictureRecipe, INITIAL_MASK_FILE, RECIPE_FILE};
 use blobs::{BlobStore, LocalBlobs};
 use model::artifact_url;
 pub use model::{
-    artifact_name, FrameInfo, NewRun, Recovery, RunFilter, RunPage, RunRecord, StoreError, ARTIFACT_NAMES,
+    artifact_name, DecidedBatch, FrameInfo, NewRun, NewSession, QueuedRun, Recovery, RunFilter, RunPage, RunRecord,
+    SessionFilter, SessionPage, SessionRecord, StoreError, ARTIFACT_NAMES,
 };
 use sqlite::{Database, Ending};
 
@@ -252,6 +255,48 @@ impl Store {
         Ok(removed)
     }
 
+    /// Stores a new active session.
+    pub async fn insert_session(&self, new: NewSession<'_>) -> Result<SessionRecord, StoreError> {
+        self.database.insert_session(new).await
+    }
+
+    /// The session with this id.
+    pub async fn get_session(&self, id: Uuid) -> Result<Option<SessionRecord>, StoreError> {
+        self.database.get_session(id).await
+    }
+
+    /// A page of sessions, newest first.
+    pub async fn list_sessions(&self, filter: &SessionFilter) -> Result<SessionPage, StoreError> {
+        self.database.list_sessions(filter).await
+    }
+
+    /// Closes an active session (it takes no more batches); false when it was not active.
+    pub async fn close_session(&self, id: Uuid, reason: &str) -> Result<bool, StoreError> {
+        self.database.close_session(id, reason).await
+    }
+
+    /// The active sessions without a batch for `idle`.
+    pub async fn idle_sessions(&self, idle: Duration) -> Result<Vec<Uuid>, StoreError> {
+        self.database.idle_sessions(idle).await
+    }
+
+    /// The ids of a session's runs, oldest first.
+    pub async fn session_runs(&self, id: Uuid) -> Result<Vec<Uuid>, StoreError> {
+        self.database.session_runs(id).await
+    }
+
+    /// Deletes a session and its runs with their files; false when there was none.
+    pub async fn delete_session(&self, id: Uuid) -> Result<bool, StoreError> {
+        let runs = self.database.session_runs(id).await?;
+        let deleted = self.database.delete_session(id).await?;
+        for run in runs {
+            if let Err(error) = self.blobs.remove_prefix(&run_prefix(run)).await {
+                tracing::warn!(run_id = %run, %error, "could not remove a deleted run's files; removed at the next start");
+            }
+        }
+        Ok(deleted)
+    }
+
     /// Deletes finished runs created before `age` ago; answers how many.
     pub async fn delete_older_than(&self, age: Duration) -> Result<usize, StoreError> {
         let mut deleted = 0;
@@ -279,6 +324,7 @@ impl Store {
         id: Uuid,
         outcome: &RunOutcome,
         events: &[SentEvent],
+        session: Option<&SessionWrite>,
     ) -> Result<Option<RunRecord>, StoreError> {
         let finished = match outcome {
             RunOutcome::Succeeded(output) => {
@@ -312,9 +358,9 @@ impl Store {
                     result: &result,
                     pictures: &names,
                 };
-                self.database.finish(id, ending, events).await?
+                self.database.finish(id, ending, events, session).await?
             }
-            RunOutcome::Failed(failure) => self.database.finish(id, Ending::Failed(failure), events).await?,
+            RunOutcome::Failed(failure) => self.database.finish(id, Ending::Failed(failure), events, None).await?,
         };
         let Some(run) = finished else {
             // Deleted while it ran: drop what was just written.
@@ -419,8 +465,9 @@ impl RunJournal for Journal {
         id: Uuid,
         outcome: &RunOutcome,
         events: &[SentEvent],
+        session: Option<&SessionWrite>,
     ) -> Result<Option<serde_json::Value>, JournalError> {
-        let Some(run) = self.store.finish(id, outcome, events).await? else {
+        let Some(run) = self.store.finish(id, outcome, events, session).await? else {
             return Ok(None);
         };
         Ok(Some((self.view)(run).map_err(StoreError::from)?))
@@ -428,6 +475,44 @@ impl RunJournal for Journal {
 
     async fn requeue(&self, id: Uuid) -> Result<(), JournalError> {
         Ok(self.store.database.requeue(id).await?)
+    }
+}
+
+#[async_trait]
+impl SessionJournal for Journal {
+    async fn load_session(&self, id: Uuid, recent: usize) -> Result<Option<StoredSession>, JournalError> {
+        let Some(session) = self.store.database.get_session(id).await? else {
+            return Ok(None);
+        };
+        let mut batches = Vec::new();
+        for batch in self.store.database.decided_batches(id, recent).await? {
+            let key = format!("{}/{}", run_prefix(batch.id), picture_name("safety_map"));
+            // A batch whose map is gone (deleted since) is not remembered; the rest are.
+            let Some(png) = self.store.blobs.get(&key).await.map_err(StoreError::from)? else {
+                continue;
+            };
+            let limits = DecodeLimits::default();
+            match decode_mask(&png, "a stored safety map", limits) {
+                Ok(mask) => batches.push(RecentBatch {
+                    at_ms: batch.created_at_ms,
+                    options: batch.options,
+                    unsafe_mask: mask,
+                }),
+                Err(error) => {
+                    tracing::warn!(run_id = %batch.id, %error, "a stored safety map does not read; not remembered")
+                }
+            }
+        }
+        Ok(Some(StoredSession {
+            settings: session.settings,
+            decision: session.decision,
+            decided_batch: session.decided_batch,
+            alerts: session.alerts,
+            prompts: session.prompts,
+            vlm_at_ms: session.vlm_at_ms,
+            origin: session.origin,
+            recent: batches,
+        }))
     }
 }
 
@@ -474,6 +559,7 @@ mod tests {
                     width: 8,
                     height: 6,
                 },
+                session: None,
             })
             .await
             .unwrap();
@@ -540,7 +626,7 @@ mod tests {
         let (_dir, store, id) = store_with_run(3).await;
         store.database.mark_running(id).await.unwrap();
         let outcome = RunOutcome::Failed(RunFailure::new("internal", "boom"));
-        let run = journal(&store).finish(id, &outcome, &[]).await.unwrap().unwrap();
+        let run = journal(&store).finish(id, &outcome, &[], None).await.unwrap().unwrap();
         assert_eq!(run["status"], "failed");
         assert_eq!(run["error"]["message"], "boom");
         let kept = journal(&store).load_batch(id).await.unwrap().frames;

@@ -2,12 +2,16 @@
 //! comes out of the store, and its errors. Plain types; the SQL is in
 //! [`super::sqlite`], the bytes behind [`super::blobs`].
 
+use std::collections::BTreeMap;
+
 use uuid::Uuid;
 
 use crate::domain::{RunFailure, RunStatus};
+use crate::pipeline::camera::GeoPosition;
 use crate::pipeline::options::RunOptions;
 use crate::pipeline::result::RunResult;
 use crate::runner::pool::JournalError;
+use crate::session::{Alert, Decision, SessionBatch, SessionSettings, SessionStatus};
 
 pub use crate::runner::ARTIFACT_NAMES;
 
@@ -33,6 +37,9 @@ pub enum StoreError {
     Io(#[from] std::io::Error),
     #[error("stored data is damaged: {0}")]
     Corrupt(String),
+    /// A batch for a session that is closed (or gone).
+    #[error("session {0} is closed: it takes no more batches; open a new session")]
+    SessionClosed(Uuid),
     /// A value that could not be written as JSON: a bug, not a passing fault.
     #[error("JSON: {0}")]
     Json(#[from] serde_json::Error),
@@ -110,6 +117,10 @@ pub struct RunRecord {
     pub result: Option<RunResult>,
     /// Once the run failed.
     pub error: Option<RunFailure>,
+    /// The session the run is a batch of, and its place there.
+    pub session: Option<SessionBatch>,
+    /// The session's decision after this batch, once made.
+    pub decision: Option<Decision>,
 }
 
 /// A run about to be stored, its batch already written by [`super::Store::write_inputs`].
@@ -118,6 +129,8 @@ pub struct NewRun<'a> {
     /// Effective options (method filled in).
     pub options: &'a RunOptions,
     pub frames: FrameInfo,
+    /// The active session it is a batch of; its number there is given at insertion.
+    pub session: Option<Uuid>,
 }
 
 /// Which runs to list.
@@ -141,12 +154,82 @@ pub struct RunPage {
 /// What was found at start.
 #[derive(Debug, Default)]
 pub struct Recovery {
-    /// Runs to queue again, oldest first, with their effective options.
-    pub queued: Vec<(Uuid, RunOptions)>,
+    /// Runs to queue again, oldest first.
+    pub queued: Vec<QueuedRun>,
     /// Runs failed because they were interrupted too often.
     pub failed: Vec<Uuid>,
     /// Folders of batches whose run was never stored, removed.
     pub orphans_removed: usize,
+}
+
+/// A run queued again at start.
+#[derive(Debug)]
+pub struct QueuedRun {
+    pub id: Uuid,
+    /// Its effective options.
+    pub options: RunOptions,
+    pub session: Option<SessionBatch>,
+    pub created_at_ms: i64,
+}
+
+/// A session as stored. How the API shows it is `http`'s business.
+#[derive(Debug, Clone)]
+pub struct SessionRecord {
+    pub id: Uuid,
+    pub status: SessionStatus,
+    pub created_at_ms: i64,
+    pub last_batch_at_ms: Option<i64>,
+    pub closed_at_ms: Option<i64>,
+    pub close_reason: Option<String>,
+    /// Batches posted so far.
+    pub batches: u64,
+    /// The run options every batch shares, as posted.
+    pub options: serde_json::Value,
+    pub settings: SessionSettings,
+    pub labels: BTreeMap<String, String>,
+    pub decision: Option<Decision>,
+    /// The number of the batch that made the decision (0: none yet).
+    pub decided_batch: u64,
+    /// Latest first.
+    pub alerts: Vec<Alert>,
+    /// The refined prompts of the last VLM round.
+    pub prompts: Option<Vec<String>>,
+    pub vlm_at_ms: Option<i64>,
+    /// The origin of the session's ground plane.
+    pub origin: Option<GeoPosition>,
+}
+
+/// A session about to be stored.
+pub struct NewSession<'a> {
+    pub id: Uuid,
+    pub options: &'a serde_json::Value,
+    pub settings: &'a SessionSettings,
+    pub labels: &'a BTreeMap<String, String>,
+}
+
+/// Which sessions to list.
+#[derive(Debug, Clone, Default)]
+pub struct SessionFilter {
+    pub status: Option<SessionStatus>,
+    pub labels: Vec<(String, String)>,
+    pub before: Option<i64>,
+    pub limit: u32,
+}
+
+/// One page of sessions, newest first.
+pub struct SessionPage {
+    pub sessions: Vec<SessionRecord>,
+    pub next: Option<i64>,
+}
+
+/// A succeeded batch of a session, to rebuild its evidence after a restart.
+#[derive(Debug)]
+pub struct DecidedBatch {
+    pub id: Uuid,
+    pub number: u64,
+    pub created_at_ms: i64,
+    pub options: RunOptions,
+    pub frames: FrameInfo,
 }
 
 #[cfg(test)]

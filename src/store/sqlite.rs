@@ -11,10 +11,15 @@ use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, S
 use sqlx::{QueryBuilder, Sqlite, SqlitePool};
 use uuid::Uuid;
 
-use super::model::{FrameInfo, NewRun, Recovery, RunFilter, RunPage, RunRecord, StoreError};
+use super::model::{
+    DecidedBatch, FrameInfo, NewRun, NewSession, QueuedRun, Recovery, RunFilter, RunPage, RunRecord, SessionFilter,
+    SessionPage, SessionRecord, StoreError,
+};
 use crate::domain::{RunFailure, RunStatus, SentEvent, MAX_ATTEMPTS};
 use crate::pipeline::options::RunOptions;
 use crate::pipeline::result::RunResult;
+use crate::runner::sessions::SessionWrite;
+use crate::session::{SessionBatch, SessionStatus};
 
 /// The database of runs.
 #[derive(Clone)]
@@ -50,13 +55,16 @@ struct RunRow {
     result: Option<String>,
     error_code: Option<String>,
     error_message: Option<String>,
+    session_id: Option<String>,
+    session_batch: Option<i64>,
+    decision: Option<String>,
 }
 
 /// The columns of a [`RunRow`] (a macro: sqlx takes only literal SQL).
 macro_rules! run_columns {
     () => {
         "seq, id, status, created_at_ms, started_at_ms, finished_at_ms, attempts, options, \
-         frame_count, width, height, result, error_code, error_message"
+         frame_count, width, height, result, error_code, error_message, session_id, session_batch, decision"
     };
 }
 const SELECT_RUN: &str = concat!("SELECT ", run_columns!(), " FROM runs WHERE id = ?");
@@ -78,6 +86,14 @@ impl RunRow {
             code,
             message: self.error_message.unwrap_or_default(),
         });
+        let session = match (self.session_id, self.session_batch) {
+            (Some(session), Some(number)) => Some(SessionBatch {
+                session: parse_id(&session)?,
+                number: number as u64,
+            }),
+            _ => None,
+        };
+        let decision = json_column(self.decision, || format!("decision after run {id}"))?;
         Ok(RunRecord {
             id: uuid,
             status,
@@ -93,6 +109,77 @@ impl RunRow {
             attempts: self.attempts as u32,
             result,
             error,
+            session,
+            decision,
+        })
+    }
+}
+
+fn parse_id(text: &str) -> Result<Uuid, StoreError> {
+    Uuid::from_str(text).map_err(|e| StoreError::Corrupt(format!("id {text:?}: {e}")))
+}
+
+/// A nullable JSON column, read as `T`; `what` names it in the error.
+fn json_column<T: serde::de::DeserializeOwned>(
+    text: Option<String>,
+    what: impl FnOnce() -> String,
+) -> Result<Option<T>, StoreError> {
+    text.map(|text| serde_json::from_str(&text))
+        .transpose()
+        .map_err(|e| StoreError::Corrupt(format!("{}: {e}", what())))
+}
+
+/// A row of `sessions`, as [`session_columns`] selects it.
+#[derive(sqlx::FromRow)]
+struct SessionRow {
+    seq: i64,
+    id: String,
+    status: String,
+    created_at_ms: i64,
+    last_batch_at_ms: Option<i64>,
+    closed_at_ms: Option<i64>,
+    close_reason: Option<String>,
+    batches: i64,
+    options: String,
+    settings: String,
+    decision: Option<String>,
+    decided_batch: i64,
+    alerts: String,
+    prompts: Option<String>,
+    vlm_at_ms: Option<i64>,
+    origin: Option<String>,
+}
+
+macro_rules! session_columns {
+    () => {
+        "seq, id, status, created_at_ms, last_batch_at_ms, closed_at_ms, close_reason, batches, options, \
+         settings, decision, decided_batch, alerts, prompts, vlm_at_ms, origin"
+    };
+}
+const SELECT_SESSION: &str = concat!("SELECT ", session_columns!(), " FROM sessions WHERE id = ?");
+
+impl SessionRow {
+    fn into_record(self, labels: Vec<(String, String)>) -> Result<SessionRecord, StoreError> {
+        let id = parse_id(&self.id)?;
+        let corrupt = |what: &str, e: serde_json::Error| StoreError::Corrupt(format!("{what} of session {id}: {e}"));
+        Ok(SessionRecord {
+            id,
+            status: SessionStatus::parse(&self.status)
+                .ok_or_else(|| StoreError::Corrupt(format!("session {id} has status {:?}", self.status)))?,
+            created_at_ms: self.created_at_ms,
+            last_batch_at_ms: self.last_batch_at_ms,
+            closed_at_ms: self.closed_at_ms,
+            close_reason: self.close_reason,
+            batches: self.batches as u64,
+            options: serde_json::from_str(&self.options).map_err(|e| corrupt("options", e))?,
+            settings: serde_json::from_str(&self.settings).map_err(|e| corrupt("settings", e))?,
+            labels: labels.into_iter().collect(),
+            decision: json_column(self.decision, || format!("decision of session {id}"))?,
+            decided_batch: self.decided_batch as u64,
+            alerts: serde_json::from_str(&self.alerts).map_err(|e| corrupt("alerts", e))?,
+            prompts: json_column(self.prompts, || format!("prompts of session {id}"))?,
+            vlm_at_ms: self.vlm_at_ms,
+            origin: json_column(self.origin, || format!("origin of session {id}"))?,
         })
     }
 }
@@ -175,9 +262,28 @@ impl Database {
         let id = new.id.to_string();
         let now = now_ms();
         let mut tx = self.pool.begin().await?;
+        // A session's batch takes the next number of an active session, in this commit.
+        let session = match new.session {
+            None => None,
+            Some(session) => {
+                let number: Option<i64> = sqlx::query_scalar(
+                    "UPDATE sessions SET batches = batches + 1, last_batch_at_ms = ? \
+                     WHERE id = ? AND status = 'active' RETURNING batches",
+                )
+                .bind(now)
+                .bind(session.to_string())
+                .fetch_optional(&mut *tx)
+                .await?;
+                let number = number.ok_or(StoreError::SessionClosed(session))?;
+                Some(SessionBatch {
+                    session,
+                    number: number as u64,
+                })
+            }
+        };
         sqlx::query(
-            "INSERT INTO runs (id, status, created_at_ms, options, frame_count, width, height) \
-             VALUES (?, 'queued', ?, ?, ?, ?, ?)",
+            "INSERT INTO runs (id, status, created_at_ms, options, frame_count, width, height, session_id, \
+             session_batch) VALUES (?, 'queued', ?, ?, ?, ?, ?, ?, ?)",
         )
         .bind(&id)
         .bind(now)
@@ -185,6 +291,8 @@ impl Database {
         .bind(new.frames.count)
         .bind(new.frames.width)
         .bind(new.frames.height)
+        .bind(session.map(|s| s.session.to_string()))
+        .bind(session.map(|s| s.number as i64))
         .execute(&mut *tx)
         .await?;
         for (key, value) in &new.options.labels {
@@ -207,6 +315,8 @@ impl Database {
             attempts: 0,
             result: None,
             error: None,
+            session,
+            decision: None,
         })
     }
 
@@ -321,7 +431,12 @@ impl Database {
                 .bind(&id)
                 .execute(&mut *tx)
                 .await?;
-            recovery.queued.push((run.id, run.options));
+            recovery.queued.push(QueuedRun {
+                id: run.id,
+                options: run.options,
+                session: run.session,
+                created_at_ms: run.created_at_ms,
+            });
         }
         tx.commit().await?;
         Ok(recovery)
@@ -366,6 +481,7 @@ impl Database {
         id: Uuid,
         ending: Ending<'_>,
         events: &[SentEvent],
+        session: Option<&SessionWrite>,
     ) -> Result<Option<RunRecord>, StoreError> {
         let key = id.to_string();
         let (status, result, failure, pictures) = match ending {
@@ -407,9 +523,176 @@ impl Database {
                 .execute(&mut *tx)
                 .await?;
         }
+        if let Some(write) = session {
+            write_decision(&mut tx, &key, write).await?;
+        }
         let row: RunRow = sqlx::query_as(SELECT_RUN).bind(&key).fetch_one(&mut *tx).await?;
         tx.commit().await?;
         row.into_record().map(Some)
+    }
+
+    /// Stores a new active session.
+    pub async fn insert_session(&self, new: NewSession<'_>) -> Result<SessionRecord, StoreError> {
+        let id = new.id.to_string();
+        let mut tx = self.pool.begin().await?;
+        sqlx::query(
+            "INSERT INTO sessions (id, status, created_at_ms, options, settings) VALUES (?, 'active', ?, ?, ?)",
+        )
+        .bind(&id)
+        .bind(now_ms())
+        .bind(serde_json::to_string(new.options)?)
+        .bind(serde_json::to_string(new.settings)?)
+        .execute(&mut *tx)
+        .await?;
+        for (key, value) in new.labels {
+            sqlx::query("INSERT INTO session_labels (session_id, key, value) VALUES (?, ?, ?)")
+                .bind(&id)
+                .bind(key)
+                .bind(value)
+                .execute(&mut *tx)
+                .await?;
+        }
+        tx.commit().await?;
+        self.get_session(new.id)
+            .await?
+            .ok_or_else(|| StoreError::Corrupt(format!("session {id} vanished as it was stored")))
+    }
+
+    /// The session with this id.
+    pub async fn get_session(&self, id: Uuid) -> Result<Option<SessionRecord>, StoreError> {
+        let row: Option<SessionRow> = sqlx::query_as(SELECT_SESSION)
+            .bind(id.to_string())
+            .fetch_optional(&self.pool)
+            .await?;
+        match row {
+            None => Ok(None),
+            Some(row) => {
+                let labels = self.session_labels(&row.id).await?;
+                row.into_record(labels).map(Some)
+            }
+        }
+    }
+
+    async fn session_labels(&self, id: &str) -> Result<Vec<(String, String)>, StoreError> {
+        Ok(
+            sqlx::query_as("SELECT key, value FROM session_labels WHERE session_id = ? ORDER BY key")
+                .bind(id)
+                .fetch_all(&self.pool)
+                .await?,
+        )
+    }
+
+    /// A page of sessions, newest first.
+    pub async fn list_sessions(&self, filter: &SessionFilter) -> Result<SessionPage, StoreError> {
+        let mut query: QueryBuilder<Sqlite> =
+            QueryBuilder::new(concat!("SELECT ", session_columns!(), " FROM sessions WHERE 1 = 1"));
+        if let Some(status) = filter.status {
+            query.push(" AND status = ").push_bind(status.as_str());
+        }
+        for (key, value) in &filter.labels {
+            query
+                .push(" AND EXISTS (SELECT 1 FROM session_labels l WHERE l.session_id = sessions.id AND l.key = ")
+                .push_bind(key.clone())
+                .push(" AND l.value = ")
+                .push_bind(value.clone())
+                .push(")");
+        }
+        if let Some(before) = filter.before {
+            query.push(" AND seq < ").push_bind(before);
+        }
+        query
+            .push(" ORDER BY seq DESC LIMIT ")
+            .push_bind(i64::from(filter.limit) + 1);
+        let rows: Vec<SessionRow> = query.build_query_as().fetch_all(&self.pool).await?;
+        let more = rows.len() > filter.limit as usize;
+        let mut sessions = Vec::with_capacity(rows.len());
+        let mut last_seq = None;
+        for row in rows.into_iter().take(filter.limit as usize) {
+            last_seq = Some(row.seq);
+            let labels = self.session_labels(&row.id).await?;
+            sessions.push(row.into_record(labels)?);
+        }
+        Ok(SessionPage {
+            sessions,
+            next: if more { last_seq } else { None },
+        })
+    }
+
+    /// Closes an active session; false when it was not active.
+    pub async fn close_session(&self, id: Uuid, reason: &str) -> Result<bool, StoreError> {
+        let updated = sqlx::query(
+            "UPDATE sessions SET status = 'closed', closed_at_ms = ?, close_reason = ? WHERE id = ? AND status = 'active'",
+        )
+        .bind(now_ms())
+        .bind(reason)
+        .bind(id.to_string())
+        .execute(&self.pool)
+        .await?;
+        Ok(updated.rows_affected() > 0)
+    }
+
+    /// The active sessions whose last batch (or creation, without one) is older than `idle`.
+    pub async fn idle_sessions(&self, idle: Duration) -> Result<Vec<Uuid>, StoreError> {
+        let cutoff = now_ms() - idle.as_millis() as i64;
+        let ids: Vec<String> = sqlx::query_scalar(
+            "SELECT id FROM sessions WHERE status = 'active' AND COALESCE(last_batch_at_ms, created_at_ms) < ?",
+        )
+        .bind(cutoff)
+        .fetch_all(&self.pool)
+        .await?;
+        ids.iter().map(|id| parse_id(id)).collect()
+    }
+
+    /// The ids of a session's runs.
+    pub async fn session_runs(&self, id: Uuid) -> Result<Vec<Uuid>, StoreError> {
+        let ids: Vec<String> = sqlx::query_scalar("SELECT id FROM runs WHERE session_id = ? ORDER BY seq")
+            .bind(id.to_string())
+            .fetch_all(&self.pool)
+            .await?;
+        ids.iter().map(|id| parse_id(id)).collect()
+    }
+
+    /// Deletes a session's row and its runs' rows in one commit; false when there was none.
+    pub async fn delete_session(&self, id: Uuid) -> Result<bool, StoreError> {
+        let key = id.to_string();
+        let mut tx = self.pool.begin().await?;
+        sqlx::query("DELETE FROM runs WHERE session_id = ?")
+            .bind(&key)
+            .execute(&mut *tx)
+            .await?;
+        let deleted = sqlx::query("DELETE FROM sessions WHERE id = ?")
+            .bind(&key)
+            .execute(&mut *tx)
+            .await?
+            .rows_affected();
+        tx.commit().await?;
+        Ok(deleted > 0)
+    }
+
+    /// The last `limit` succeeded batches a session decided on, oldest first.
+    pub async fn decided_batches(&self, id: Uuid, limit: usize) -> Result<Vec<DecidedBatch>, StoreError> {
+        let rows: Vec<RunRow> = sqlx::query_as(concat!(
+            "SELECT * FROM (SELECT ",
+            run_columns!(),
+            " FROM runs WHERE session_id = ? AND status = 'succeeded' AND decision IS NOT NULL \
+             ORDER BY session_batch DESC LIMIT ?) ORDER BY session_batch"
+        ))
+        .bind(id.to_string())
+        .bind(limit as i64)
+        .fetch_all(&self.pool)
+        .await?;
+        rows.into_iter()
+            .map(|row| {
+                let run = row.into_record()?;
+                Ok(DecidedBatch {
+                    id: run.id,
+                    number: run.session.map_or(0, |s| s.number),
+                    created_at_ms: run.created_at_ms,
+                    options: run.options,
+                    frames: run.frames,
+                })
+            })
+            .collect()
     }
 
     /// Puts a running run back in the queue without counting the attempt.
@@ -423,6 +706,36 @@ impl Database {
         .await?;
         Ok(())
     }
+}
+
+/// The session's decision after run `key`, on the run and (unless a later batch decided
+/// already) on the session.
+async fn write_decision(
+    tx: &mut sqlx::Transaction<'_, Sqlite>,
+    key: &str,
+    write: &SessionWrite,
+) -> Result<(), StoreError> {
+    let decision = serde_json::to_string(&write.decision)?;
+    sqlx::query("UPDATE runs SET decision = ? WHERE id = ?")
+        .bind(&decision)
+        .bind(key)
+        .execute(&mut **tx)
+        .await?;
+    sqlx::query(
+        "UPDATE sessions SET decision = ?, decided_batch = ?, alerts = ?, prompts = ?, vlm_at_ms = ?, \
+         origin = COALESCE(origin, ?) WHERE id = ? AND decided_batch <= ?",
+    )
+    .bind(&decision)
+    .bind(write.batch.number as i64)
+    .bind(serde_json::to_string(&write.alerts)?)
+    .bind(write.prompts.as_ref().map(serde_json::to_string).transpose()?)
+    .bind(write.vlm_at_ms)
+    .bind(write.origin.as_ref().map(serde_json::to_string).transpose()?)
+    .bind(write.batch.session.to_string())
+    .bind(write.batch.number as i64)
+    .execute(&mut **tx)
+    .await?;
+    Ok(())
 }
 
 fn now_ms() -> i64 {
@@ -453,6 +766,7 @@ mod tests {
                     width: 8,
                     height: 6,
                 },
+                session: None,
             })
             .await
             .unwrap();

@@ -1,0 +1,445 @@
+//! Sessions' batches in the service: what each batch runs with (the VLM
+//! cadence), the decision after it, and the events that tell it.
+//!
+//! The keeper holds each session it has seen since the start in memory (its
+//! decision and the evidence of its recent batches) and loads one it has not
+//! from the journal: the stored decision, and the stored safety maps of its
+//! last decided batches to remember their hazards again. What it decides is
+//! made durable with the batch's run, in the run's commit ([`SessionWrite`]).
+//!
+//! The decision goes out the moment a batch's fast path has run; a VLM round
+//! (when due) runs after it on the same batch and amends it.
+
+use std::collections::{HashMap, VecDeque};
+use std::sync::{Arc, Mutex};
+
+use async_trait::async_trait;
+use serde::Serialize;
+use tokio::sync::broadcast;
+use uuid::Uuid;
+
+use super::budget::{Lease, MemoryBudget};
+use super::hub::EventHub;
+use super::pool::JournalError;
+use super::RunOutput;
+use crate::pipeline::buffers::Mask;
+use crate::pipeline::camera::GeoPosition;
+use crate::pipeline::options::{Method, RunOptions};
+use crate::session::evidence::MAX_REMEMBERED;
+use crate::session::{
+    amend, decide, Alert, Decision, Evidence, Observation, SessionBatch, SessionSettings, Sighting, Step, View,
+};
+
+/// Alerts a session keeps, latest first.
+pub const MAX_ALERTS: usize = 50;
+/// Messages a session's stream holds for a subscriber that reads behind.
+const STREAM_RING: usize = 64;
+
+/// What a batch's run stores about its session, in the run's commit.
+#[derive(Debug, Clone)]
+pub struct SessionWrite {
+    pub batch: SessionBatch,
+    /// The decision after this batch.
+    pub decision: Decision,
+    /// The session's alerts, latest first, capped.
+    pub alerts: Vec<Alert>,
+    pub prompts: Option<Vec<String>>,
+    pub vlm_at_ms: Option<i64>,
+    pub origin: Option<GeoPosition>,
+}
+
+/// A session as the journal keeps it, to take it up again.
+pub struct StoredSession {
+    pub settings: SessionSettings,
+    pub decision: Option<Decision>,
+    pub decided_batch: u64,
+    pub alerts: Vec<Alert>,
+    pub prompts: Option<Vec<String>>,
+    pub vlm_at_ms: Option<i64>,
+    pub origin: Option<GeoPosition>,
+    /// Its last decided batches, oldest first, with their final unsafe masks.
+    pub recent: Vec<RecentBatch>,
+}
+
+/// A decided batch, to remember its hazards.
+pub struct RecentBatch {
+    pub at_ms: i64,
+    pub options: RunOptions,
+    pub unsafe_mask: Mask,
+}
+
+/// What the keeper needs of the store.
+#[async_trait]
+pub trait SessionJournal: Send + Sync + 'static {
+    /// The session, with its last `recent` decided batches; None when it does not exist.
+    async fn load_session(&self, id: Uuid, recent: usize) -> Result<Option<StoredSession>, JournalError>;
+}
+
+/// What one batch of a session runs: its fast path, and then, when a VLM round is due,
+/// the session's method with the VLM agents.
+pub struct BatchPlan {
+    pub fast: RunOptions,
+    pub full: Option<RunOptions>,
+}
+
+/// A session in memory.
+struct Live {
+    settings: SessionSettings,
+    decision: Option<Decision>,
+    decided_batch: u64,
+    alerts: VecDeque<Alert>,
+    prompts: Option<Vec<String>>,
+    /// When the last VLM round started (one at a time, at most every `vlm_interval_s`).
+    vlm_started_ms: Option<i64>,
+    vlm_at_ms: Option<i64>,
+    origin: Option<GeoPosition>,
+    evidence: Evidence,
+    /// The last batch raised an alert: the next VLM round is due at once.
+    threatened: bool,
+    /// The evidence's bytes of the memory budget.
+    lease: Option<Lease>,
+}
+
+impl Live {
+    fn write(&self, batch: SessionBatch) -> Option<SessionWrite> {
+        Some(SessionWrite {
+            batch,
+            decision: self.decision.clone()?,
+            alerts: self.alerts.iter().cloned().collect(),
+            prompts: self.prompts.clone(),
+            vlm_at_ms: self.vlm_at_ms,
+            origin: self.origin,
+        })
+    }
+}
+
+/// The view of a batch's decision frame on its session's plane.
+fn view_of(options: &RunOptions, width: usize, height: usize, origin: Option<GeoPosition>) -> View {
+    match &options.camera {
+        Some(camera) => View::camera(width, height, camera.model(width, height), origin),
+        None => View::pixels(width, height, [0.0, 0.0]),
+    }
+}
+
+/// The VLM-free method a session's batches run between VLM rounds.
+fn fast_method(method: Method) -> Method {
+    match method {
+        Method::Seesay => Method::DetectorGeometry,
+        Method::VlmBoxes => Method::Geometry,
+        other => other,
+    }
+}
+
+/// A `decision` event.
+#[derive(Serialize)]
+struct DecisionEvent<'a> {
+    #[serde(rename = "type")]
+    kind: &'static str,
+    session: Uuid,
+    batch: Uuid,
+    /// The batch's number in its session.
+    number: u64,
+    decision: &'a Decision,
+    changed: bool,
+    /// True when the VLM agents amended the fast decision of this batch.
+    amended: bool,
+}
+
+/// An `alert` event.
+#[derive(Serialize)]
+struct AlertEvent<'a> {
+    #[serde(rename = "type")]
+    kind: &'static str,
+    session: Uuid,
+    #[serde(flatten)]
+    alert: &'a Alert,
+}
+
+/// The sessions under way, and their events.
+pub struct SessionKeeper {
+    journal: Arc<dyn SessionJournal>,
+    hub: Arc<EventHub>,
+    budget: Option<MemoryBudget>,
+    live: Mutex<HashMap<Uuid, Arc<tokio::sync::Mutex<Option<Live>>>>>,
+    streams: Mutex<HashMap<Uuid, broadcast::Sender<Arc<str>>>>,
+}
+
+impl SessionKeeper {
+    pub fn new(journal: Arc<dyn SessionJournal>, hub: Arc<EventHub>, budget: Option<MemoryBudget>) -> Self {
+        Self {
+            journal,
+            hub,
+            budget,
+            live: Mutex::new(HashMap::new()),
+            streams: Mutex::new(HashMap::new()),
+        }
+    }
+
+    fn entry(&self, id: Uuid) -> Arc<tokio::sync::Mutex<Option<Live>>> {
+        self.live
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .entry(id)
+            .or_default()
+            .clone()
+    }
+
+    /// The session in memory, loaded from the journal first when needed.
+    async fn with_live<T>(&self, id: Uuid, work: impl FnOnce(&mut Live) -> T) -> Result<Option<T>, JournalError> {
+        let entry = self.entry(id);
+        let mut slot = entry.lock().await;
+        if slot.is_none() {
+            let Some(stored) = self.journal.load_session(id, MAX_REMEMBERED).await? else {
+                return Ok(None);
+            };
+            let mut evidence = Evidence::new(stored.settings.evidence);
+            for batch in &stored.recent {
+                let (width, height) = (batch.unsafe_mask.width(), batch.unsafe_mask.height());
+                let view = view_of(&batch.options, width, height, stored.origin);
+                evidence.remember(Sighting::new(batch.at_ms as f64 / 1000.0, view, &batch.unsafe_mask));
+            }
+            let lease = self.budget.as_ref().map(|b| b.lease_anyway(evidence.bytes() as u64));
+            *slot = Some(Live {
+                settings: stored.settings,
+                decision: stored.decision,
+                decided_batch: stored.decided_batch,
+                alerts: stored.alerts.into(),
+                prompts: stored.prompts,
+                vlm_started_ms: stored.vlm_at_ms,
+                vlm_at_ms: stored.vlm_at_ms,
+                origin: stored.origin,
+                evidence,
+                threatened: false,
+                lease,
+            });
+        }
+        Ok(slot.as_mut().map(work))
+    }
+
+    /// What a batch of session `id` with `options` (the session's merged with the batch's)
+    /// runs, at `now_ms`.
+    pub async fn plan(&self, id: Uuid, options: &RunOptions, now_ms: i64) -> BatchPlan {
+        let planned = self
+            .with_live(id, |live| {
+                let mut fast = options.clone();
+                if fast.prompts.is_none() {
+                    fast.prompts = live.prompts.clone();
+                }
+                let method = options.method.unwrap_or(Method::Seesay);
+                if fast_method(method) == method {
+                    return BatchPlan { fast, full: None };
+                }
+                let interval_ms = (live.settings.vlm_interval_s * 1000.0) as i64;
+                let due = live.threatened || live.vlm_started_ms.is_none_or(|t| now_ms - t >= interval_ms);
+                let full = due.then(|| {
+                    live.vlm_started_ms = Some(now_ms);
+                    live.threatened = false;
+                    fast.clone()
+                });
+                fast.method = Some(fast_method(method));
+                BatchPlan { fast, full }
+            })
+            .await;
+        match planned {
+            Ok(Some(plan)) => plan,
+            Ok(None) => BatchPlan {
+                fast: options.clone(),
+                full: None,
+            },
+            Err(error) => {
+                tracing::warn!(session = %id, %error, "could not read the session; the batch runs as posted");
+                BatchPlan {
+                    fast: options.clone(),
+                    full: None,
+                }
+            }
+        }
+    }
+
+    /// Decides after a batch's run (`options` as it ran, arrived at `at_ms`), sends the
+    /// decision and its alerts, and answers what to store with the run.
+    pub async fn decide(
+        &self,
+        batch: SessionBatch,
+        run: Uuid,
+        at_ms: i64,
+        options: &RunOptions,
+        output: &RunOutput,
+    ) -> Option<SessionWrite> {
+        let session = batch.session;
+        let budget = self.budget.clone();
+        let decided = self.with_live(session, |live| {
+            let (width, height) = (output.safety_map.width(), output.safety_map.height());
+            if live.origin.is_none() {
+                live.origin = options.camera.as_ref().and_then(|c| c.position);
+            }
+            let view = view_of(options, width, height, live.origin);
+            if batch.number <= live.decided_batch {
+                // Decided already (a batch that came late, or one run again after a restart).
+                let decision = live.decision.clone()?;
+                return Some((
+                    Step {
+                        decision,
+                        alerts: Vec::new(),
+                        changed: false,
+                    },
+                    live.write(batch),
+                ));
+            }
+            let result = &output.result;
+            let tracks = result.motion.as_ref().map(|m| m.tracks.as_slice()).unwrap_or(&[]);
+            let observation = Observation {
+                batch: run,
+                at_ms,
+                view,
+                unsafe_mask: &output.safety_map,
+                zones: &result.zones,
+                pad: &result.pad,
+                tracks,
+                eta: options.eta,
+            };
+            let mut step = decide(
+                live.decision.as_ref(),
+                &live.evidence,
+                &observation,
+                &live.settings.hysteresis,
+            );
+            if let Some(vlm_at) = live.vlm_at_ms {
+                step.decision.vlm_at = Some(crate::domain::timestamp(vlm_at));
+            }
+            live.evidence
+                .remember(Sighting::new(at_ms as f64 / 1000.0, view, &output.safety_map));
+            if let Some(budget) = &budget {
+                live.lease = Some(budget.lease_anyway(live.evidence.bytes() as u64));
+            }
+            live.threatened = !step.alerts.is_empty();
+            for alert in &step.alerts {
+                live.alerts.push_front(alert.clone());
+            }
+            live.alerts.truncate(MAX_ALERTS);
+            live.decision = Some(step.decision.clone());
+            live.decided_batch = batch.number;
+            let write = live.write(batch);
+            Some((step, write))
+        });
+        match decided.await {
+            Ok(Some(Some((step, write)))) => {
+                self.send(batch, run, &step, false);
+                write
+            }
+            Ok(_) => None,
+            Err(error) => {
+                tracing::error!(session = %session, %error, "could not read the session: the batch has no decision");
+                None
+            }
+        }
+    }
+
+    /// Amends the decision with the VLM agents' answer for a batch decided already.
+    pub async fn amend(&self, batch: SessionBatch, run: Uuid, at_ms: i64, output: &RunOutput) -> Option<SessionWrite> {
+        let result = &output.result;
+        let amended = self.with_live(batch.session, |live| {
+            if result.coverage.vlm {
+                live.vlm_at_ms = Some(at_ms);
+                if let Some(refined) = &result.prompts.refined {
+                    live.prompts = Some(refined.clone());
+                }
+            }
+            let current = live.decision.as_ref()?;
+            let step = amend(current, &result.pad, run, at_ms);
+            for alert in &step.alerts {
+                live.alerts.push_front(alert.clone());
+            }
+            live.alerts.truncate(MAX_ALERTS);
+            live.threatened |= !step.alerts.is_empty();
+            live.decision = Some(step.decision.clone());
+            let write = live.write(SessionBatch {
+                session: batch.session,
+                number: live.decided_batch,
+            });
+            Some((step, write))
+        });
+        match amended.await {
+            Ok(Some(Some((step, write)))) => {
+                self.send(batch, run, &step, true);
+                write
+            }
+            Ok(_) => None,
+            Err(error) => {
+                tracing::error!(session = %batch.session, %error, "could not read the session: the VLM's answer was not applied");
+                None
+            }
+        }
+    }
+
+    /// Sends a step's decision and alerts on the session's stream and every run's events.
+    fn send(&self, batch: SessionBatch, run: Uuid, step: &Step, amended: bool) {
+        let decision = DecisionEvent {
+            kind: "decision",
+            session: batch.session,
+            batch: run,
+            number: batch.number,
+            decision: &step.decision,
+            changed: step.changed,
+            amended,
+        };
+        self.publish(batch.session, run, &decision);
+        for alert in &step.alerts {
+            metrics::counter!("seesay_session_alerts_total", "kind" => alert.kind.name()).increment(1);
+            self.publish(
+                batch.session,
+                run,
+                &AlertEvent {
+                    kind: "alert",
+                    session: batch.session,
+                    alert,
+                },
+            );
+        }
+    }
+
+    fn publish(&self, session: Uuid, run: Uuid, event: &impl Serialize) {
+        let json: Arc<str> = match serde_json::to_string(event) {
+            Ok(json) => json.into(),
+            Err(error) => {
+                tracing::error!(%error, "a session event could not be written");
+                return;
+            }
+        };
+        let mut streams = self.streams.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(stream) = streams.get(&session) {
+            if stream.send(json.clone()).is_err() {
+                // Nobody follows it any more.
+                streams.remove(&session);
+            }
+        }
+        drop(streams);
+        self.hub.broadcast(run, json);
+    }
+
+    /// Live events of one session (its stream).
+    pub fn subscribe(&self, session: Uuid) -> broadcast::Receiver<Arc<str>> {
+        self.streams
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .entry(session)
+            .or_insert_with(|| broadcast::channel(STREAM_RING).0)
+            .subscribe()
+    }
+
+    /// Forgets a session that closed or was deleted, telling its followers why.
+    pub fn close(&self, session: Uuid, reason: &str) {
+        self.live.lock().unwrap_or_else(|e| e.into_inner()).remove(&session);
+        let event = serde_json::json!({"type": "closed", "session": session, "reason": reason});
+        let json: Arc<str> = event.to_string().into();
+        if let Some(stream) = self.streams.lock().unwrap_or_else(|e| e.into_inner()).remove(&session) {
+            let _ = stream.send(json.clone());
+        }
+        self.hub.broadcast(session, json);
+    }
+
+    /// Sessions held in memory.
+    pub fn held(&self) -> usize {
+        self.live.lock().unwrap_or_else(|e| e.into_inner()).len()
+    }
+}
