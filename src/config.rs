@@ -289,6 +289,10 @@ pub struct EvalArgs {
     /// Output folder.
     #[arg(long, env = "SEESAY_OUT")]
     pub out: PathBuf,
+    /// The dataset holds sequences (`seesay synth --sequence`): decide each by a session,
+    /// batch by batch, against independent runs.
+    #[arg(long, env = "SEESAY_SESSIONS")]
+    pub sessions: bool,
     #[command(flatten)]
     pub backends: BackendArgs,
 }
@@ -296,10 +300,10 @@ pub struct EvalArgs {
 /// `seesay synth`.
 #[derive(Debug, Clone, Args)]
 pub struct SynthArgs {
-    /// Output folder (one folder per batch).
+    /// Output folder (one folder per batch, or per sequence).
     #[arg(long, env = "SEESAY_OUT")]
     pub out: PathBuf,
-    /// Number of batches.
+    /// Number of batches (or of sequences, with `--sequence`).
     #[arg(long, env = "SEESAY_SCENES", default_value_t = 24)]
     pub scenes: usize,
     /// Seed; the same seed gives the same files.
@@ -317,6 +321,10 @@ pub struct SynthArgs {
     /// How the frames are written: png (lossless) or jpeg (quality 90, as drone cameras send them).
     #[arg(long, env = "SEESAY_FRAME_FORMAT", value_enum, default_value_t = FrameFormat::Png)]
     pub frame_format: FrameFormat,
+    /// Write sequences instead: `--scenes` hovers of this many batches each (a batch a
+    /// second, each the last `--frames` frames), for `seesay eval --sessions`.
+    #[arg(long, env = "SEESAY_SEQUENCE")]
+    pub sequence: Option<usize>,
 }
 
 /// The file format of the frames `seesay synth` writes.

@@ -4,6 +4,7 @@
 //! and a decision that survives a restart.
 
 mod service_support;
+mod support;
 
 use std::time::Duration;
 
@@ -11,6 +12,7 @@ use futures_util::{SinkExt, StreamExt};
 use image::{ImageBuffer, Luma};
 use serde_json::{json, Value};
 use service_support::*;
+use support::{dinox, openai};
 use tokio_tungstenite::tungstenite::Message;
 
 const W: u32 = 160;
@@ -316,4 +318,64 @@ async fn an_idle_session_closes() {
         assert!(std::time::Instant::now() < deadline, "{session}");
         tokio::time::sleep(Duration::from_millis(200)).await;
     }
+}
+
+#[tokio::test]
+async fn the_vlm_runs_at_the_sessions_cadence_and_amends_the_fast_decision() {
+    let detector = dinox::server(vec![dinox::task_created()], vec![dinox::success(Vec::new())]).await;
+    let assessment = json!({
+        "landing_pad_safe": false,
+        "reasoning": "A child is running towards the pad.",
+        "future_prediction": "The child reaches the pad.",
+        "updated_prompt_list": ["person", "child"],
+    });
+    let vlm = openai::server(vec![openai::content(assessment)]).await;
+    let vlm_url = openai::base_url(&vlm);
+    let server = Server::start(
+        &[
+            "--vlm",
+            "openai",
+            "--vlm-url",
+            &vlm_url,
+            "--detector",
+            "dinox",
+            "--detector-url",
+            &detector.base_url,
+        ],
+        &[("OPENAI_API_KEY", "sk-session"), ("DINOX_API_TOKEN", "tok")],
+    );
+    let (status, _, session) = post_json(
+        &server,
+        "/v1/sessions",
+        &json!({"options": {"method": "seesay", "radius_px": 8, "refine_rounds": 1, "pad_bbox": [60, 40, 30, 30]}, "vlm_interval_s": 3600}),
+    )
+    .await;
+    assert_eq!(status, 201, "{session}");
+    let id = session["id"].as_str().unwrap();
+    // The first batch: a VLM round is due. Its run is the method's, the decision amended.
+    let first = decided(&server, id, None).await;
+    assert_eq!(first["result"]["method"], "seesay", "{}", first["result"]["warnings"]);
+    let decision = &first["decision"];
+    assert_eq!(decision["pad"]["source"], "vlm", "{decision}");
+    assert_eq!(decision["pad"]["safe"], false);
+    assert!(decision["vlm_at"].is_string(), "{decision}");
+    let asked = vlm.requests().len();
+    assert!(asked >= 1);
+    // The next batch, within the interval: no VLM, the refined prompts, and the VLM's
+    // unsafe verdict stands.
+    let second = decided(&server, id, None).await;
+    assert_eq!(second["result"]["method"], "detector+geometry");
+    assert_eq!(vlm.requests().len(), asked, "no VLM call between rounds");
+    assert_eq!(second["result"]["prompts"]["initial"], json!(["person", "child"]));
+    assert_eq!(second["decision"]["pad"]["source"], "vlm");
+    assert_eq!(second["decision"]["aim"], "zone");
+    let (_, session) = get_json(&server, &format!("/v1/sessions/{id}")).await;
+    assert_eq!(session["prompts"], json!(["person", "child"]));
+    let kinds: Vec<&str> = session["alerts"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|a| a["kind"].as_str().unwrap())
+        .collect();
+    assert!(kinds.contains(&"pad_unsafe"), "{kinds:?}");
 }

@@ -7,6 +7,11 @@
 //! target/release/seesay serve --data-dir /tmp/load --queue-capacity 256 &
 //! target/release/seesay-load --url http://127.0.0.1:8080 --concurrency 1,2,4,8 --server-pid $!
 //! ```
+//!
+//! With `--sessions`, each client is a drone: it opens a session and streams its batches
+//! over the session's WebSocket, one after the other, and the figure is the decision
+//! latency (batch sent to its `decision` received) against the same batch run in process
+//! with the session's options (motion on).
 
 mod client;
 
@@ -61,6 +66,9 @@ struct Args {
     /// follows it, or `GET /v1/runs/{id}` every 20 ms.
     #[arg(long, value_enum, default_value_t = Follow::Ws)]
     follow: Follow,
+    /// Drones instead of runs: each client streams its batches into a session.
+    #[arg(long)]
+    sessions: bool,
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -83,6 +91,9 @@ async fn main() -> anyhow::Result<()> {
         bytes as f64 / (1 << 20) as f64
     );
     let workers = args.workers.unwrap_or_else(|| CpuPool::per_core().workers());
+    if args.sessions {
+        return sessions(&args, &batch, workers).await;
+    }
     // In-process before and after the levels: on a shared machine the speed drifts,
     // and the ratio is taken against their mean.
     let before = if args.no_in_process {
@@ -154,12 +165,22 @@ struct InProcess {
 /// The batch through decode and `Runner::execute`, first alone, then `workers` at a time
 /// for `duration`.
 async fn in_process(batch: &EncodedBatch, workers: usize, duration: Duration) -> anyhow::Result<InProcess> {
+    in_process_with(batch, workers, duration, r#"{"method": "gradient"}"#).await
+}
+
+/// [`in_process`] with these options.
+async fn in_process_with(
+    batch: &EncodedBatch,
+    workers: usize,
+    duration: Duration,
+    options: &str,
+) -> anyhow::Result<InProcess> {
     let runner = Arc::new(Runner::new(
         Backends::default(),
         CpuPool::new(workers),
         "landing pad with H".into(),
     ));
-    let options: RunOptions = RunOptions::from_json(r#"{"method": "gradient"}"#)?;
+    let options: RunOptions = RunOptions::from_json(options)?;
     let once = |runner: Arc<Runner>, batch: EncodedBatch, options: RunOptions| async move {
         let started = Instant::now();
         runner
@@ -322,6 +343,130 @@ async fn poll(client: &reqwest::Client, url: &str, key: Option<&str>, id: &str) 
             _ => tokio::time::sleep(Duration::from_millis(20)).await,
         }
     }
+}
+
+/// The session figures: in process with the session's options, then each level of drones.
+async fn sessions(args: &Args, batch: &EncodedBatch, workers: usize) -> anyhow::Result<()> {
+    let alone = |options: &'static str| async move {
+        let runner = Runner::new(Backends::default(), CpuPool::new(workers), "landing pad with H".into());
+        let options = RunOptions::from_json(options)?;
+        let mut times = Vec::new();
+        // The first runs warm the allocator and the workers up: not counted.
+        for round in 0..25 {
+            let started = Instant::now();
+            runner
+                .run_encoded(batch.clone(), DecodeLimits::default(), &options, &NoEvents)
+                .await?;
+            if round >= 5 {
+                times.push(started.elapsed().as_secs_f64() * 1000.0);
+            }
+        }
+        anyhow::Ok(times)
+    };
+    let with_motion = alone(r#"{"method": "gradient", "motion": {"enabled": true}}"#).await?;
+    let without = alone(r#"{"method": "gradient"}"#).await?;
+    println!(
+        "in process, one batch at a time (20 runs): {:.1} ms p50, {:.1} ms p99 with motion (a session's batch); \
+         {:.1} / {:.1} ms without",
+        percentile(&with_motion, 0.5),
+        percentile(&with_motion, 0.99),
+        percentile(&without, 0.5),
+        percentile(&without, 0.99)
+    );
+    println!(
+        "\n| drones | decisions/s | received → decision p50 ms | p99 ms | its run in the service p50 ms | \
+         p99 / in-process p50 | sent → decision p50 ms | p99 ms |"
+    );
+    println!("|---|---|---|---|---|---|---|---|");
+    for &drones in &args.concurrency {
+        let started = Instant::now();
+        let mut tasks = tokio::task::JoinSet::new();
+        for _ in 0..drones {
+            let (url, key, batch, duration) = (args.url.clone(), args.key.clone(), batch.clone(), args.duration);
+            tasks.spawn(async move { drone(&url, key.as_deref(), &batch, duration).await });
+        }
+        let mut decisions: Vec<Decided> = Vec::new();
+        while let Some(done) = tasks.join_next().await {
+            decisions.extend(done??);
+        }
+        let of = |f: fn(&Decided) -> f64| decisions.iter().map(f).collect::<Vec<f64>>();
+        let (latency, run, client) = (of(|d| d.latency_ms), of(|d| d.run_ms), of(|d| d.client_ms));
+        println!(
+            "| {drones} | {:.2} | {:.1} | {:.1} | {:.1} | {:.2} | {:.1} | {:.1} |",
+            decisions.len() as f64 / started.elapsed().as_secs_f64(),
+            percentile(&latency, 0.5),
+            percentile(&latency, 0.99),
+            percentile(&run, 0.5),
+            percentile(&latency, 0.99) / percentile(&with_motion, 0.5),
+            percentile(&client, 0.5),
+            percentile(&client, 0.99),
+        );
+    }
+    Ok(())
+}
+
+/// One batch's decision as a drone saw it.
+struct Decided {
+    /// Batch sent (its first byte) to decision received, at the client.
+    client_ms: f64,
+    /// Batch received to decision sent, as the server reports it.
+    latency_ms: f64,
+    /// The batch's run in the service (`timings_ms.total`).
+    run_ms: f64,
+}
+
+/// One drone: opens a session, streams `batch` for `duration`, each after the decision
+/// on the last; answers each batch's decision (the first, warming up, left out).
+async fn drone(url: &str, key: Option<&str>, batch: &EncodedBatch, duration: Duration) -> anyhow::Result<Vec<Decided>> {
+    use futures_util::{SinkExt, StreamExt};
+    use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+    use tokio_tungstenite::tungstenite::Message;
+    let client = reqwest::Client::new();
+    let mut open = client
+        .post(format!("{url}/v1/sessions"))
+        .json(&serde_json::json!({"options": {"method": "gradient"}}));
+    if let Some(key) = key {
+        open = open.bearer_auth(key);
+    }
+    let session: serde_json::Value = open.send().await?.error_for_status()?.json().await?;
+    let id = session["id"].as_str().context("the session has an id")?;
+    let mut request = format!("{}/v1/sessions/{id}/stream", url.replacen("http", "ws", 1)).into_client_request()?;
+    if let Some(key) = key {
+        request
+            .headers_mut()
+            .insert("authorization", format!("Bearer {key}").parse()?);
+    }
+    let (mut socket, _) = tokio_tungstenite::connect_async(request).await?;
+    let header = serde_json::json!({"frames": batch.frames.len(), "depth": batch.depth.len()}).to_string();
+    let deadline = Instant::now() + duration;
+    let mut decided = Vec::new();
+    let mut first = true;
+    while Instant::now() < deadline || first {
+        let sent = Instant::now();
+        socket.send(Message::Text(header.clone().into())).await?;
+        for image in batch.frames.iter().chain(&batch.depth) {
+            socket.send(Message::Binary(image.clone())).await?;
+        }
+        let event = loop {
+            let message = socket.next().await.context("the stream closed")??;
+            let Ok(text) = message.to_text() else { continue };
+            let event: serde_json::Value = serde_json::from_str(text).unwrap_or_default();
+            match event["type"].as_str() {
+                Some("decision") => break event,
+                Some("refused") => bail!("a batch was refused: {event}"),
+                _ => {}
+            }
+        };
+        if !first {
+            decided.push(Decided {
+                client_ms: sent.elapsed().as_secs_f64() * 1000.0,
+                latency_ms: event["latency_ms"].as_f64().context("the decision has its latency")?,
+                run_ms: event["run_ms"].as_f64().context("the decision has its run's time")?,
+            });
+        }
+        first = false;
+    }
+    Ok(decided)
 }
 
 /// User and system CPU time of a process, all its threads (Linux, 100 ticks a second).

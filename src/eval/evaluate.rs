@@ -380,8 +380,6 @@ pub async fn run(args: crate::config::EvalArgs) -> anyhow::Result<()> {
         .jobs
         .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1))
         .max(1);
-    let dataset_root = args.dataset.clone();
-    let dataset = blocking(move || dataset::load(&dataset_root, jobs)).await??;
     let cpu = crate::runner::CpuPool::new(jobs);
     let backends = crate::backends::build(&args.backends, &cpu).context("cannot set up the backends")?;
     let mut described: Vec<String> = Vec::new();
@@ -409,6 +407,31 @@ pub async fn run(args: crate::config::EvalArgs) -> anyhow::Result<()> {
         anyhow::bail!("none of the methods asked for can run with the configured backends");
     }
     let runner = Runner::new(backends, cpu, args.backends.pad_prompt.clone());
+    if args.sessions {
+        let outcomes = super::sessions::evaluate(&runner, &args.dataset, &methods, &options, jobs, &args.out).await?;
+        for o in &outcomes {
+            println!(
+                "{}: zones truly safe {} (independent {}), zone switches {} (independent {}), {} of {} entries alerted in their batch, decision p50 {:.1} ms p99 {:.1} ms",
+                o.method,
+                o.session.truly_safe_rate.map_or("–".to_string(), |r| format!("{r:.3}")),
+                o.independent.truly_safe_rate.map_or("–".to_string(), |r| format!("{r:.3}")),
+                o.session.switches,
+                o.independent.switches,
+                o.entries_alerted,
+                o.entries,
+                o.decision_ms.p50,
+                o.decision_ms.p99,
+            );
+        }
+        println!(
+            "wrote {}, {}",
+            args.out.join("sessions.json").display(),
+            args.out.join("report.md").display()
+        );
+        return Ok(());
+    }
+    let dataset_root = args.dataset.clone();
+    let dataset = blocking(move || dataset::load(&dataset_root, jobs)).await??;
     let plan = EvalPlan {
         methods,
         runs: args.runs,

@@ -4,7 +4,8 @@
 //! - [`dataset`]: the labelled layout on disk, checked before any work.
 //! - [`evaluate`]: every batch through the runner per method, scored.
 //! - [`report`]: `metrics.json` and `report.md`; [`plot`]: the curve pictures.
-//! - [`synth`]: a seeded generator of labelled yards in that layout.
+//! - [`sessions`]: sequences of batches decided by a session, against independent runs.
+//! - [`synth`]: a seeded generator of labelled yards in that layout, and of sequences.
 //! - [`demo`]: one synthetic batch run and explained.
 
 pub mod dataset;
@@ -13,6 +14,7 @@ pub mod evaluate;
 pub mod metrics;
 pub mod plot;
 pub mod report;
+pub mod sessions;
 pub mod synth;
 
 use crate::config::{DemoArgs, EvalArgs, SynthArgs};
@@ -24,6 +26,27 @@ pub async fn eval_command(args: EvalArgs) -> anyhow::Result<()> {
 
 /// `seesay synth`: writes `--scenes` labelled batches into `--out`.
 pub fn synth_command(args: SynthArgs) -> anyhow::Result<()> {
+    if let Some(batches) = args.sequence {
+        let dirs = synth::sequence::write_sequences(
+            &args.out,
+            args.scenes,
+            args.seed,
+            args.size,
+            (args.frames, batches),
+            args.depth_convention,
+            args.frame_format,
+        )?;
+        println!(
+            "wrote {} of {} ({} each) at {}x{} to {}",
+            plural(dirs.len(), "sequence", "sequences"),
+            plural(batches, "batch", "batches"),
+            plural(args.frames, "frame", "frames"),
+            args.size.0,
+            args.size.1,
+            args.out.display()
+        );
+        return Ok(());
+    }
     let dirs = synth::write_dataset(
         &args.out,
         args.scenes,

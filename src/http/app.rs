@@ -102,6 +102,7 @@ impl App {
                     session: queued.session.map(|batch| SessionJob {
                         batch,
                         at_ms: queued.created_at_ms,
+                        received: None,
                     }),
                 },
             );

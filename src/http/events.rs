@@ -254,6 +254,18 @@ pub(super) async fn send(socket: &mut WebSocket, text: &str) -> bool {
     }
 }
 
+/// The most bytes a close frame's reason may hold (a control frame carries 125, the code 2).
+pub(super) const MAX_CLOSE_REASON: usize = 123;
+
+/// `reason` cut to what a close frame holds, at a character's boundary.
+pub(super) fn close_reason(reason: &str) -> &str {
+    let mut end = reason.len().min(MAX_CLOSE_REASON);
+    while !reason.is_char_boundary(end) {
+        end -= 1;
+    }
+    &reason[..end]
+}
+
 pub(super) fn not_a_websocket(rejection: WebSocketUpgradeRejection) -> ApiError {
     ApiError::BadRequest(format!(
         "this route speaks WebSocket only: connect with a WebSocket client ({})",
@@ -264,7 +276,7 @@ pub(super) fn not_a_websocket(rejection: WebSocketUpgradeRejection) -> ApiError 
 pub(super) async fn close(socket: &mut WebSocket, code: u16, reason: &str) {
     let frame = CloseFrame {
         code,
-        reason: reason.into(),
+        reason: close_reason(reason).into(),
     };
     let _ = socket.send(Message::Close(Some(frame))).await;
 }

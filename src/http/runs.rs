@@ -216,8 +216,9 @@ pub(super) async fn accept_posted(
             )),
             other => other,
         })?;
+    let received = Instant::now();
     let options = of.options(options)?;
-    let run = submit(state, lease, batch, options, of.session()).await?;
+    let run = submit(state, lease, batch, options, of.session().map(|id| (id, received))).await?;
     let location = format!("/v1/runs/{}", run.id);
     let run = if wait > 0 {
         wait_for(state, run, Duration::from_secs(wait)).await?
@@ -238,13 +239,14 @@ pub(super) async fn accept_posted(
 }
 
 /// Admits a read batch with `lease` (the bytes its reading holds): its place in the
-/// queue, its memory, its decode and storage; answers the stored run, queued.
+/// queue, its memory, its decode and storage; answers the stored run, queued. A session's
+/// batch comes with its session and when the whole batch was received.
 pub(super) async fn submit(
     state: &AppState,
     mut lease: Lease,
     batch: EncodedBatch,
     mut options: RunOptions,
-    session: Option<Uuid>,
+    session: Option<(Uuid, Instant)>,
 ) -> Result<Run, ApiError> {
     options.method = Some(options.method.unwrap_or_else(|| state.runner.default_method()));
     let permit = state.pool.admission().try_reserve().map_err(queue_full)?;
@@ -283,15 +285,16 @@ async fn admit(
     (mut permit, mut lease, running): (Permit, Lease, u64),
     batch: EncodedBatch,
     options: RunOptions,
-    session: Option<Uuid>,
+    session: Option<(Uuid, Instant)>,
 ) -> Result<Run, ApiError> {
-    match store_decoded(state, id, &batch, &options, session).await {
+    match store_decoded(state, id, &batch, &options, session.map(|(id, _)| id)).await {
         Ok((Stored { run, created_at_ms }, decoded, decode_ms)) => {
             lease.shrink_to(running);
             permit.hold(lease);
             let session = run.session.map(|batch| SessionJob {
                 batch,
                 at_ms: created_at_ms,
+                received: session.map(|(_, received)| received),
             });
             state.pool.enqueue(
                 permit,

@@ -21,7 +21,7 @@ use serde::Deserialize;
 use tokio::sync::broadcast::error::RecvError;
 use uuid::Uuid;
 
-use super::events::{close, not_a_websocket, send, subscriber};
+use super::events::{close, close_reason, not_a_websocket, send, subscriber};
 use super::runs::{over_budget, submit, BatchOf};
 use super::sessions::{closed, find, Session};
 use super::{ApiError, AppState, Problem};
@@ -56,7 +56,7 @@ enum Framing {
 struct Broken(u16, String);
 
 fn policy(reason: impl Into<String>) -> Broken {
-    Broken(close_code::POLICY, reason.into())
+    Broken(close_code::POLICY, close_reason(&reason.into()).to_string())
 }
 
 impl Framing {
@@ -66,7 +66,7 @@ impl Framing {
             (Framing::Idle, Message::Text(text)) => {
                 let header: Header = serde_json::from_str(text.as_str()).map_err(|e| {
                     policy(format!(
-                        "a batch starts with a text header {{\"frames\": N, \"depth\": M, \"options\": {{...}}}}: {e}"
+                        "a batch's header is text {{\"frames\": N, \"depth\": M, \"options\": {{...}}}}: {e}"
                     ))
                 })?;
                 if !(1..=MAX_FRAMES).contains(&header.frames) || header.depth > header.frames {
@@ -232,6 +232,7 @@ async fn follow(state: AppState, id: Uuid, mut socket: WebSocket) {
 
 /// Admits a batch read from the stream and says so; false when the stream is done.
 async fn answer_batch(state: &AppState, id: Uuid, header: Header, batch: EncodedBatch, socket: &mut WebSocket) -> bool {
+    let received = std::time::Instant::now();
     let session = match state.store.get_session(id).await {
         Ok(Some(session)) => session,
         Ok(None) => {
@@ -253,7 +254,7 @@ async fn answer_batch(state: &AppState, id: Uuid, header: Header, batch: Encoded
     };
     let admitted = async {
         let options = BatchOf::Session(&session).options(header.options)?;
-        submit(state, lease, batch, options, Some(id)).await
+        submit(state, lease, batch, options, Some((id, received))).await
     };
     match admitted.await {
         Ok(run) => {
@@ -284,6 +285,7 @@ async fn refuse(socket: &mut WebSocket, error: ApiError) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use proptest::strategy::Strategy;
 
     fn text(s: &str) -> Message {
         Message::Text(s.into())
@@ -309,11 +311,48 @@ mod tests {
         assert!(matches!(framing, Framing::Idle));
     }
 
+    proptest::proptest! {
+        /// Any messages, in any order: a batch with the header's counts, nothing yet, or a
+        /// close with a policy or size code and a reason; never a panic.
+        #[test]
+        fn any_messages_frame_or_close_cleanly(
+            messages in proptest::collection::vec(
+                proptest::prop_oneof![
+                    (0usize..4, 0usize..4, proptest::bool::ANY).prop_map(|(f, d, options)| text(&if options {
+                        format!(r#"{{"frames": {f}, "depth": {d}, "options": {{"eta": 0.9}}}}"#)
+                    } else {
+                        format!(r#"{{"frames": {f}, "depth": {d}}}"#)
+                    })),
+                    ".{0,40}".prop_map(|t| text(&t)),
+                    (0usize..80).prop_map(binary),
+                    proptest::strategy::Just(Message::Ping(Bytes::new())),
+                ],
+                0..24,
+            )
+        ) {
+            let mut framing = Framing::Idle;
+            for message in messages {
+                match framing.take(message, 150) {
+                    Ok(Some((header, batch))) => {
+                        proptest::prop_assert_eq!(batch.frames.len(), header.frames);
+                        proptest::prop_assert_eq!(batch.depth.len(), header.depth);
+                    }
+                    Ok(None) => {}
+                    Err(Broken(code, reason)) => {
+                        proptest::prop_assert!(code == close_code::POLICY || code == close_code::SIZE);
+                        proptest::prop_assert!(!reason.is_empty() && reason.len() <= super::super::events::MAX_CLOSE_REASON, "{}", reason);
+                        break;
+                    }
+                }
+            }
+        }
+    }
+
     #[test]
     fn bad_framing_is_a_policy_close_naming_the_fault() {
         let cases: [(&[Message], u16, &str); 6] = [
             (&[binary(3)], close_code::POLICY, "before its batch's header"),
-            (&[text("not json")], close_code::POLICY, "text header"),
+            (&[text("not json")], close_code::POLICY, "header is text"),
             (&[text(r#"{"frames": 0}"#)], close_code::POLICY, "1 to 16 frames"),
             (
                 &[text(r#"{"frames": 1, "depth": 2}"#)],

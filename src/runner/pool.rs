@@ -89,6 +89,8 @@ pub struct Job {
 pub struct SessionJob {
     pub batch: SessionBatch,
     pub at_ms: i64,
+    /// When the service had the whole batch (none after a restart): its decision's latency.
+    pub received: Option<Instant>,
 }
 
 /// The worker pool: hands queued runs to a fixed number of run tasks.
@@ -342,9 +344,7 @@ async fn execute(context: &Context, job: Job) -> (RunOutcome, Option<SessionWrit
     let RunOutcome::Succeeded(output) = &fast else {
         return (fast, None);
     };
-    let decided = keeper
-        .decide(session.batch, id, session.at_ms, &plan.fast, output)
-        .await;
+    let decided = keeper.decide(session, id, &plan.fast, output).await;
     let Some(full) = plan.full else {
         return (fast, decided);
     };

@@ -20,15 +20,14 @@ use uuid::Uuid;
 
 use super::budget::{Lease, MemoryBudget};
 use super::hub::EventHub;
-use super::pool::JournalError;
+use super::pool::{JournalError, SessionJob};
 use super::RunOutput;
 use crate::pipeline::buffers::Mask;
 use crate::pipeline::camera::GeoPosition;
 use crate::pipeline::options::{Method, RunOptions};
+use crate::pipeline::result::PadSource;
 use crate::session::evidence::MAX_REMEMBERED;
-use crate::session::{
-    amend, decide, Alert, Decision, Evidence, Observation, SessionBatch, SessionSettings, Sighting, Step, View,
-};
+use crate::session::{amend, Alert, AlertKind, Decision, SessionBatch, SessionSettings, Step, Tracker};
 
 /// Alerts a session keeps, latest first.
 pub const MAX_ALERTS: usize = 50;
@@ -84,17 +83,15 @@ pub struct BatchPlan {
 
 /// A session in memory.
 struct Live {
-    settings: SessionSettings,
-    decision: Option<Decision>,
+    tracker: Tracker,
     decided_batch: u64,
     alerts: VecDeque<Alert>,
     prompts: Option<Vec<String>>,
     /// When the last VLM round started (one at a time, at most every `vlm_interval_s`).
     vlm_started_ms: Option<i64>,
     vlm_at_ms: Option<i64>,
-    origin: Option<GeoPosition>,
-    evidence: Evidence,
-    /// The last batch raised an alert: the next VLM round is due at once.
+    /// The fast path of the last batch raised an alert (other than a better zone): the
+    /// next VLM round is due at once.
     threatened: bool,
     /// The evidence's bytes of the memory budget.
     lease: Option<Lease>,
@@ -104,20 +101,12 @@ impl Live {
     fn write(&self, batch: SessionBatch) -> Option<SessionWrite> {
         Some(SessionWrite {
             batch,
-            decision: self.decision.clone()?,
+            decision: self.tracker.decision.clone()?,
             alerts: self.alerts.iter().cloned().collect(),
             prompts: self.prompts.clone(),
             vlm_at_ms: self.vlm_at_ms,
-            origin: self.origin,
+            origin: self.tracker.origin,
         })
-    }
-}
-
-/// The view of a batch's decision frame on its session's plane.
-fn view_of(options: &RunOptions, width: usize, height: usize, origin: Option<GeoPosition>) -> View {
-    match &options.camera {
-        Some(camera) => View::camera(width, height, camera.model(width, height), origin),
-        None => View::pixels(width, height, [0.0, 0.0]),
     }
 }
 
@@ -143,6 +132,19 @@ struct DecisionEvent<'a> {
     changed: bool,
     /// True when the VLM agents amended the fast decision of this batch.
     amended: bool,
+    /// From the batch received (its last byte) to this decision sent, ms.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    latency_ms: Option<f64>,
+    /// The batch's run in process (its `timings_ms.total`), ms.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    run_ms: Option<f64>,
+}
+
+/// How long a decision took.
+#[derive(Default)]
+struct Timing {
+    latency_ms: Option<f64>,
+    run_ms: Option<f64>,
 }
 
 /// An `alert` event.
@@ -192,23 +194,28 @@ impl SessionKeeper {
             let Some(stored) = self.journal.load_session(id, MAX_REMEMBERED).await? else {
                 return Ok(None);
             };
-            let mut evidence = Evidence::new(stored.settings.evidence);
+            let mut tracker = Tracker::new(stored.settings);
+            tracker.origin = stored.origin;
             for batch in &stored.recent {
-                let (width, height) = (batch.unsafe_mask.width(), batch.unsafe_mask.height());
-                let view = view_of(&batch.options, width, height, stored.origin);
-                evidence.remember(Sighting::new(batch.at_ms as f64 / 1000.0, view, &batch.unsafe_mask));
+                tracker.remember(batch.at_ms, &batch.options, &batch.unsafe_mask);
             }
-            let lease = self.budget.as_ref().map(|b| b.lease_anyway(evidence.bytes() as u64));
+            tracker.vlm_pad = stored
+                .decision
+                .as_ref()
+                .map(|d| d.pad.clone())
+                .filter(|pad| pad.source == PadSource::Vlm);
+            tracker.decision = stored.decision;
+            let lease = self
+                .budget
+                .as_ref()
+                .map(|b| b.lease_anyway(tracker.evidence.bytes() as u64));
             *slot = Some(Live {
-                settings: stored.settings,
-                decision: stored.decision,
+                tracker,
                 decided_batch: stored.decided_batch,
                 alerts: stored.alerts.into(),
                 prompts: stored.prompts,
                 vlm_started_ms: stored.vlm_at_ms,
                 vlm_at_ms: stored.vlm_at_ms,
-                origin: stored.origin,
-                evidence,
                 threatened: false,
                 lease,
             });
@@ -229,7 +236,7 @@ impl SessionKeeper {
                 if fast_method(method) == method {
                     return BatchPlan { fast, full: None };
                 }
-                let interval_ms = (live.settings.vlm_interval_s * 1000.0) as i64;
+                let interval_ms = (live.tracker.settings.vlm_interval_s * 1000.0) as i64;
                 let due = live.threatened || live.vlm_started_ms.is_none_or(|t| now_ms - t >= interval_ms);
                 let full = due.then(|| {
                     live.vlm_started_ms = Some(now_ms);
@@ -260,23 +267,18 @@ impl SessionKeeper {
     /// decision and its alerts, and answers what to store with the run.
     pub async fn decide(
         &self,
-        batch: SessionBatch,
+        job: SessionJob,
         run: Uuid,
-        at_ms: i64,
         options: &RunOptions,
         output: &RunOutput,
     ) -> Option<SessionWrite> {
+        let SessionJob { batch, at_ms, received } = job;
         let session = batch.session;
         let budget = self.budget.clone();
         let decided = self.with_live(session, |live| {
-            let (width, height) = (output.safety_map.width(), output.safety_map.height());
-            if live.origin.is_none() {
-                live.origin = options.camera.as_ref().and_then(|c| c.position);
-            }
-            let view = view_of(options, width, height, live.origin);
             if batch.number <= live.decided_batch {
                 // Decided already (a batch that came late, or one run again after a restart).
-                let decision = live.decision.clone()?;
+                let decision = live.tracker.decision.clone()?;
                 return Some((
                     Step {
                         decision,
@@ -286,45 +288,37 @@ impl SessionKeeper {
                     live.write(batch),
                 ));
             }
-            let result = &output.result;
-            let tracks = result.motion.as_ref().map(|m| m.tracks.as_slice()).unwrap_or(&[]);
-            let observation = Observation {
-                batch: run,
-                at_ms,
-                view,
-                unsafe_mask: &output.safety_map,
-                zones: &result.zones,
-                pad: &result.pad,
-                tracks,
-                eta: options.eta,
-            };
-            let mut step = decide(
-                live.decision.as_ref(),
-                &live.evidence,
-                &observation,
-                &live.settings.hysteresis,
-            );
+            let mut step = live
+                .tracker
+                .observe(run, at_ms, options, &output.result, &output.safety_map);
             if let Some(vlm_at) = live.vlm_at_ms {
                 step.decision.vlm_at = Some(crate::domain::timestamp(vlm_at));
+                live.tracker.decision = Some(step.decision.clone());
             }
-            live.evidence
-                .remember(Sighting::new(at_ms as f64 / 1000.0, view, &output.safety_map));
             if let Some(budget) = &budget {
-                live.lease = Some(budget.lease_anyway(live.evidence.bytes() as u64));
+                live.lease = Some(budget.lease_anyway(live.tracker.evidence.bytes() as u64));
             }
-            live.threatened = !step.alerts.is_empty();
+            // A threat the fast path saw calls the VLM at once; a better zone does not.
+            live.threatened = step.alerts.iter().any(|a| a.kind != AlertKind::ZoneChanged);
             for alert in &step.alerts {
                 live.alerts.push_front(alert.clone());
             }
             live.alerts.truncate(MAX_ALERTS);
-            live.decision = Some(step.decision.clone());
             live.decided_batch = batch.number;
             let write = live.write(batch);
             Some((step, write))
         });
         match decided.await {
             Ok(Some(Some((step, write)))) => {
-                self.send(batch, run, &step, false);
+                let latency_ms = received.map(|r| r.elapsed().as_secs_f64() * 1000.0);
+                if let Some(ms) = latency_ms {
+                    metrics::histogram!("seesay_session_decision_seconds").record(ms / 1000.0);
+                }
+                let timing = Timing {
+                    latency_ms,
+                    run_ms: output.result.timings_ms.get("total").copied(),
+                };
+                self.send(batch, run, &step, timing);
                 write
             }
             Ok(_) => None,
@@ -345,14 +339,16 @@ impl SessionKeeper {
                     live.prompts = Some(refined.clone());
                 }
             }
-            let current = live.decision.as_ref()?;
+            let current = live.tracker.decision.as_ref()?;
             let step = amend(current, &result.pad, run, at_ms);
+            if result.pad.source == PadSource::Vlm {
+                live.tracker.vlm_pad = Some(step.decision.pad.clone());
+            }
             for alert in &step.alerts {
                 live.alerts.push_front(alert.clone());
             }
             live.alerts.truncate(MAX_ALERTS);
-            live.threatened |= !step.alerts.is_empty();
-            live.decision = Some(step.decision.clone());
+            live.tracker.decision = Some(step.decision.clone());
             let write = live.write(SessionBatch {
                 session: batch.session,
                 number: live.decided_batch,
@@ -361,7 +357,7 @@ impl SessionKeeper {
         });
         match amended.await {
             Ok(Some(Some((step, write)))) => {
-                self.send(batch, run, &step, true);
+                self.send(batch, run, &step, Timing::default());
                 write
             }
             Ok(_) => None,
@@ -372,8 +368,9 @@ impl SessionKeeper {
         }
     }
 
-    /// Sends a step's decision and alerts on the session's stream and every run's events.
-    fn send(&self, batch: SessionBatch, run: Uuid, step: &Step, amended: bool) {
+    /// Sends a step's decision and alerts on the session's stream and every run's events;
+    /// a decision without timing is an amendment (the VLM's answer).
+    fn send(&self, batch: SessionBatch, run: Uuid, step: &Step, timing: Timing) {
         let decision = DecisionEvent {
             kind: "decision",
             session: batch.session,
@@ -381,7 +378,9 @@ impl SessionKeeper {
             number: batch.number,
             decision: &step.decision,
             changed: step.changed,
-            amended,
+            amended: timing.run_ms.is_none(),
+            latency_ms: timing.latency_ms,
+            run_ms: timing.run_ms,
         };
         self.publish(batch.session, run, &decision);
         for alert in &step.alerts {

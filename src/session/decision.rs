@@ -213,6 +213,9 @@ pub struct Observation<'a> {
     pub tracks: &'a [Track],
     /// The run's `eta`: the least safe ratio of a zone.
     pub eta: f64,
+    /// The last VLM round's pad verdict, standing until the next round (batches between
+    /// rounds run without the VLM): an unsafe one holds over the batch's own.
+    pub vlm_pad: Option<&'a DecisionPad>,
 }
 
 impl Observation<'_> {
@@ -377,8 +380,14 @@ fn decision_zone(
     }
 }
 
-/// The pad's verdict in this batch, with the hazards seen on it recently.
+/// The pad's verdict in this batch, with the hazards seen on it recently and the last
+/// VLM round's verdict when that was unsafe.
 fn pad_verdict(observation: &Observation, evidence: &Evidence) -> DecisionPad {
+    if let Some(vlm) = observation.vlm_pad.filter(|v| v.safe == Some(false)) {
+        if observation.pad.safe != Some(false) {
+            return vlm.clone();
+        }
+    }
     let pad = observation.pad;
     let mut verdict = DecisionPad {
         safe: pad.safe,
@@ -776,6 +785,7 @@ mod tests {
                 pad: &batch.pad,
                 tracks: &batch.tracks,
                 eta: 0.95,
+                vlm_pad: None,
             };
             let step = decide(
                 steps.last().map(|s| &s.decision),
@@ -884,6 +894,7 @@ mod tests {
                 pad: &batch.pad,
                 tracks: &batch.tracks,
                 eta: 0.5,
+                vlm_pad: None,
             };
             let step = decide(eta_ok.last().map(|s| &s.decision), &evidence, &observation, &hysteresis);
             evidence.remember(Sighting::new(i as f64, view, &batch.mask));

@@ -30,8 +30,8 @@ pub struct EvidenceParams {
 impl Default for EvidenceParams {
     fn default() -> Self {
         Self {
-            half_life_s: 4.0,
-            threshold: 0.3,
+            half_life_s: 2.0,
+            threshold: 0.5,
         }
     }
 }
@@ -174,9 +174,9 @@ mod tests {
         let mut evidence = Evidence::new(EvidenceParams::default());
         evidence.remember(sighting(0.0, [0.0, 0.0], Some((10, 10))));
         assert_eq!(evidence.at([10.0, 10.0], 0.0), 1.0);
-        assert!((evidence.at([10.0, 10.0], 4.0) - 0.5).abs() < 1e-12);
-        assert!(evidence.is_unsafe([10.0, 10.0], 6.0), "0.35 is over the threshold");
-        assert!(!evidence.is_unsafe([10.0, 10.0], 8.0), "0.25 is under it");
+        assert!((evidence.at([10.0, 10.0], 1.0) - 0.5_f64.sqrt()).abs() < 1e-12);
+        assert!(evidence.is_unsafe([10.0, 10.0], 2.0), "0.5 is the threshold");
+        assert!(!evidence.is_unsafe([10.0, 10.0], 3.0), "0.35 is under it");
         assert_eq!(evidence.at([11.0, 10.0], 0.0), 0.0);
     }
 
@@ -188,7 +188,7 @@ mod tests {
             let drift = 2.0 * batch as f64;
             evidence.remember(sighting(batch as f64, [drift, 0.0], Some((20 - 2 * batch, 10))));
         }
-        let one = 0.5_f64.powf(8.0 / 4.0);
+        let one = 0.5_f64.powf(8.0 / 2.0);
         assert!(
             evidence.at([20.0, 10.0], 10.0) > one * 2.0,
             "three sightings outweigh one"

@@ -2,10 +2,12 @@
 //! decision it carries. Pure like the pipeline (no I/O, no async): each
 //! batch's run result goes in with where its frame lies ([`view`]), the
 //! hazards of the recent batches are remembered ([`evidence`]), and the
-//! decision moves only for a reason ([`decision`]).
+//! decision moves only for a reason ([`decision`]); [`tracker`] carries them
+//! from batch to batch.
 
 pub mod decision;
 pub mod evidence;
+pub mod tracker;
 pub mod view;
 
 use std::collections::BTreeMap;
@@ -16,6 +18,7 @@ use utoipa::ToSchema;
 
 pub use decision::{amend, decide, Aim, Alert, AlertKind, Decision, Hysteresis, Observation, Step};
 pub use evidence::{Evidence, EvidenceParams, Sighting};
+pub use tracker::Tracker;
 pub use view::{Plane, View};
 
 /// Where a session is in its life.

@@ -119,6 +119,7 @@ pub(super) fn block(layout: &Layout, b: &Block, canvas: &mut Canvas) {
     }
 }
 
+/// Where a walker's feet are `frames_before_end` frames before it reaches `end`.
 pub(super) fn walker_at(layout: &Layout, w: &Walker, frames_before_end: f64) -> (f64, f64) {
     let ppm = layout.camera.px_per_m(w.end.1);
     (
@@ -255,7 +256,8 @@ pub(super) fn hose(layout: &Layout, h: &Hose, canvas: &mut Canvas) {
     }
 }
 
-pub(super) fn render_frame(layout: &Layout, frame: usize, frames: usize) -> Canvas {
+/// Draws frame `frame` of a layout: everything still, the walkers where they are then.
+pub(super) fn render_frame(layout: &Layout, frame: usize) -> Canvas {
     let (width, height) = (layout.camera.width, layout.camera.height);
     let mut canvas = Canvas {
         width,
@@ -276,9 +278,8 @@ pub(super) fn render_frame(layout: &Layout, frame: usize, frames: usize) -> Canv
     if let Some(at) = layout.ball {
         ball(layout, at, &mut canvas);
     }
-    let before_end = (frames - 1 - frame) as f64;
     for w in &layout.walkers {
-        let foot = walker_at(layout, w, before_end);
+        let foot = walker_at(layout, w, w.at_frame - frame as f64);
         person(layout, w, foot, &mut canvas);
     }
     canvas

@@ -135,9 +135,10 @@ pub struct SyntheticBatch {
 
 mod draw;
 mod scene;
+pub mod sequence;
 
 use draw::render_frame;
-use scene::{layout_scene, Canvas, Surface};
+use scene::{layout_scene, Canvas, Layout, Surface};
 
 /// Generates scene number `index` of the set seeded by `seed`, its depth written in `convention`:
 /// inverse depth scaled to 16 bits (larger is nearer), z-depth scaled to 16 bits (larger is
@@ -151,8 +152,30 @@ pub fn generate_batch(
     convention: DepthConvention,
 ) -> SyntheticBatch {
     let scene_seed = mix64(seed ^ mix64(index as u64 + 1));
-    let layout = layout_scene(width, height, scene_seed);
-    let canvases: Vec<Canvas> = (0..frames).map(|f| render_frame(&layout, f, frames)).collect();
+    let layout = layout_scene(width, height, frames, scene_seed);
+    let canvases: Vec<Canvas> = (0..frames).map(|f| render_frame(&layout, f)).collect();
+    let canvases: Vec<&Canvas> = canvases.iter().collect();
+    let still = vec![(0, 0); frames];
+    batch_of(&layout, &canvases, 0, &still, layout.pad_safe, DEPTH_NOISE, convention)
+}
+
+/// The relative per-pixel noise of a single batch's depth (a sensor's).
+const DEPTH_NOISE: f64 = 0.0004;
+
+/// A batch from its frames' canvases: frame `first` (of the batch, or of a sequence)
+/// onwards, each seen shifted by its `drift` (pixels, the drone's hover), the decision
+/// frame last; its pad judged `pad_safe`, its depth with relative per-pixel noise of
+/// `depth_noise`.
+fn batch_of(
+    layout: &Layout,
+    canvases: &[&Canvas],
+    first: usize,
+    drift: &[(i64, i64)],
+    pad_safe: bool,
+    depth_noise: f64,
+    convention: DepthConvention,
+) -> SyntheticBatch {
+    let (width, height) = (layout.camera.width, layout.camera.height);
     // One depth scale for the batch, so the frames agree with each other.
     let max_disparity = canvases
         .iter()
@@ -170,15 +193,21 @@ pub fn generate_batch(
             DepthConvention::Millimetres => 1000.0 / disparity.max(1e-3),
         }
     };
-    let mut rgb_frames = Vec::with_capacity(frames);
-    let mut depth = Vec::with_capacity(frames);
-    for (f, canvas) in canvases.iter().enumerate() {
-        let frame_salt = layout.salt ^ mix64(f as u64 + 17);
+    // Where pixel (x, y) of a frame drifted by (dx, dy) is on its canvas (edges repeat).
+    let source = |x: usize, y: usize, (dx, dy): (i64, i64)| {
+        let sx = (x as i64 - dx).clamp(0, width as i64 - 1) as usize;
+        let sy = (y as i64 - dy).clamp(0, height as i64 - 1) as usize;
+        sy * width + sx
+    };
+    let mut rgb_frames = Vec::with_capacity(canvases.len());
+    let mut depth = Vec::with_capacity(canvases.len());
+    for (f, (canvas, &shift)) in canvases.iter().zip(drift).enumerate() {
+        let frame_salt = layout.salt ^ mix64((first + f) as u64 + 17);
         let mut rgb = RgbImage::new(width as u32, height as u32);
         let mut dep = ImageBuffer::<Luma<u16>, Vec<u16>>::new(width as u32, height as u32);
         for y in 0..height {
             for x in 0..width {
-                let i = y * width + x;
+                let i = source(x, y, shift);
                 let sensor = 3.0 * pixel_noise(x as i64, y as i64, frame_salt);
                 let c = canvas.rgb[i];
                 rgb.put_pixel(
@@ -190,7 +219,7 @@ pub fn generate_batch(
                         (c[2] + sensor).round().clamp(0.0, 255.0) as u8,
                     ]),
                 );
-                let noise = 1.0 + 0.0004 * pixel_noise(x as i64, y as i64, frame_salt ^ 0xD1);
+                let noise = 1.0 + depth_noise * pixel_noise(x as i64, y as i64, frame_salt ^ 0xD1);
                 let v = depth_value(canvas.disparity[i] * noise).round().clamp(0.0, 65_535.0) as u16;
                 dep.put_pixel(x as u32, y as u32, Luma([v]));
             }
@@ -213,32 +242,38 @@ pub fn generate_batch(
         }
     }
     let p = layout.pad;
-    if !layout.pad_safe {
+    if !pad_safe {
         for y in p.y0 as usize..p.y1 as usize {
             for x in p.x0 as usize..p.x1 as usize {
                 unsafe_px[y * width + x] = true;
             }
         }
     }
+    let (dx, dy) = *drift.last().expect("a drift per frame");
     let gt_unsafe = GrayImage::from_fn(width as u32, height as u32, |x, y| {
-        Luma([if unsafe_px[y as usize * width + x as usize] {
+        Luma([if unsafe_px[source(x as usize, y as usize, (dx, dy))] {
             255
         } else {
             0
         }])
     });
+    let (dx, dy) = (dx as f64, dy as f64);
     SyntheticBatch {
         frames: rgb_frames,
         depth,
         gt_unsafe,
         scene: SceneLabel {
-            pad_safe: layout.pad_safe,
-            pad_bbox: [p.x0, p.y0, p.x1 - p.x0, p.y1 - p.y0],
-            description: layout.description,
-            objects: layout.objects,
+            pad_safe,
+            pad_bbox: [p.x0 + dx, p.y0 + dy, p.x1 - p.x0, p.y1 - p.y0],
+            description: layout.description.clone(),
+            objects: layout.objects.clone(),
             camera: layout.camera.option(),
             depth_convention: convention,
-            people: last.people.clone(),
+            people: last
+                .people
+                .iter()
+                .map(|[x, y, w, h]| [x + dx, y + dy, *w, *h])
+                .collect(),
         },
     }
 }

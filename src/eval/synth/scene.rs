@@ -128,8 +128,11 @@ pub(super) struct Block {
 
 #[derive(Debug, Clone, Copy)]
 pub(super) struct Walker {
-    /// Foot position of the decision frame, in pixels.
+    /// Foot position at frame `at_frame`, in pixels.
     pub(super) end: (f64, f64),
+    /// The frame (of the batch, or of a sequence) at which the feet are at `end`: the
+    /// decision frame of a single batch.
+    pub(super) at_frame: f64,
     /// Movement per frame, in metres on the ground (x across, y along the view).
     pub(super) step_m: (f64, f64),
     pub(super) shirt: [f64; 3],
@@ -183,7 +186,8 @@ pub(super) fn shade(c: [f64; 3], k: f64) -> [f64; 3] {
     [c[0] * k, c[1] * k, c[2] * k]
 }
 
-pub(super) fn layout_scene(width: usize, height: usize, scene_seed: u64) -> Layout {
+/// The layout of a scene whose decision frame is frame `frames - 1`.
+pub(super) fn layout_scene(width: usize, height: usize, frames: usize, scene_seed: u64) -> Layout {
     let mut rng = SplitMix64::new(scene_seed);
     let pitch = rng.range(55.0, 70.0).to_radians();
     let camera = Camera {
@@ -396,6 +400,7 @@ pub(super) fn layout_scene(width: usize, height: usize, scene_seed: u64) -> Layo
         };
         walkers.push(Walker {
             end,
+            at_frame: frames as f64 - 1.0,
             step_m,
             shirt: SHIRTS[rng.int(0, SHIRTS.len() - 1)],
             skin: SKINS[rng.int(0, SKINS.len() - 1)],

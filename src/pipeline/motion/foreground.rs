@@ -4,7 +4,8 @@
 //! a cell of a frame is foreground when its most changed channel differs from it by
 //! more than `max(FLOOR, K × the frame's median difference)`, so noise, texture and
 //! misregistration raise the bar instead of passing it. Foreground cells make objects:
-//! 8-connected components of at least [`MIN_OBJECT_CELLS`] cells.
+//! 8-connected components of at least [`MIN_OBJECT_CELLS`] cells, after an opening that
+//! drops lines one cell thick (the edges a registration a pixel off lights up).
 
 use super::registration::Registered;
 use crate::pipeline::parallel::parallel_map;
@@ -52,7 +53,7 @@ pub(super) fn objects_per_frame(registered: &Registered) -> Vec<Vec<Object>> {
         let typical = median(&mut distance.clone()).unwrap_or(0.0);
         let threshold = FLOOR.max(K * typical);
         let foreground: Vec<bool> = distance.iter().map(|d| *d > threshold).collect();
-        objects(&foreground, gw, gh)
+        objects(&opened(&foreground, gw, gh), gw, gh)
     })
 }
 
@@ -65,6 +66,25 @@ pub(super) struct Object {
     pub centroid: (f64, f64),
     /// `(x0, y0, x1, y1)` in cells, ends exclusive.
     pub bbox: (usize, usize, usize, usize),
+}
+
+/// `foreground` opened by a 2 × 2 square: only cells of some wholly moving 2 × 2 block
+/// stay. A registration off by a pixel lights the edges of sharp still things (a pad's
+/// border, paving joints) as lines one cell thick; whatever really moves is thicker.
+fn opened(foreground: &[bool], width: usize, height: usize) -> Vec<bool> {
+    let at = |x: usize, y: usize| foreground[y * width + x];
+    let core = |x: usize, y: usize| {
+        x + 1 < width && y + 1 < height && at(x, y) && at(x + 1, y) && at(x, y + 1) && at(x + 1, y + 1)
+    };
+    (0..width * height)
+        .map(|i| {
+            let (x, y) = (i % width, i / width);
+            core(x, y)
+                || (x > 0 && core(x - 1, y))
+                || (y > 0 && core(x, y - 1))
+                || (x > 0 && y > 0 && core(x - 1, y - 1))
+        })
+        .collect()
 }
 
 /// 8-connected components of `foreground` (a grid of bools) of at least the smallest size.
