@@ -66,6 +66,16 @@ async fn post_json(server: &Server, path: &str, body: &Value) -> (u16, reqwest::
     )
 }
 
+/// The kinds of a session's alerts, latest first.
+fn alert_kinds(session: &Value) -> Vec<&str> {
+    session["alerts"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|a| a["kind"].as_str().unwrap())
+        .collect()
+}
+
 async fn open(server: &Server) -> String {
     let (status, headers, session) = post_json(
         server,
@@ -124,12 +134,7 @@ async fn a_session_keeps_its_zone_and_alerts_the_batch_a_hazard_enters_it() {
     let (status, session) = get_json(&server, &format!("/v1/sessions/{id}")).await;
     assert_eq!(status, 200);
     assert_eq!(session["batches"], 4);
-    let kinds: Vec<&str> = session["alerts"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|a| a["kind"].as_str().unwrap())
-        .collect();
+    let kinds = alert_kinds(&session);
     assert_eq!(
         kinds,
         vec!["zone_changed", "zone_compromised"],
@@ -371,11 +376,6 @@ async fn the_vlm_runs_at_the_sessions_cadence_and_amends_the_fast_decision() {
     assert_eq!(second["decision"]["aim"], "zone");
     let (_, session) = get_json(&server, &format!("/v1/sessions/{id}")).await;
     assert_eq!(session["prompts"], json!(["person", "child"]));
-    let kinds: Vec<&str> = session["alerts"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|a| a["kind"].as_str().unwrap())
-        .collect();
+    let kinds = alert_kinds(&session);
     assert!(kinds.contains(&"pad_unsafe"), "{kinds:?}");
 }

@@ -56,6 +56,9 @@ pub struct SceneInfo {
     /// How the batch's depth maps are read (the run option `depth_convention`).
     #[serde(default)]
     pub depth_convention: Option<DepthConvention>,
+    /// The boxes `[x, y, w, h]` of the people in view in the decision frame.
+    #[serde(default)]
+    pub people: Vec<[f64; 4]>,
 }
 
 /// One batch's files, checked.

@@ -66,6 +66,9 @@ pub struct Figures {
     pub zones_truly_safe: usize,
     /// Share of answered zones truly safe.
     pub truly_safe_rate: Option<f64>,
+    /// Answered zones that no person's box (`scene.json`'s `people`) reaches: what
+    /// motion and sessions are for, whatever a model-free method cannot see (a road).
+    pub clear_of_people: usize,
     pub switches: usize,
     /// Switches in the sequences where nothing moves (`story: static`).
     pub static_switches: usize,
@@ -148,6 +151,25 @@ fn run_zone_truth(truth: &Mask, view: &View, zone: &RankedZone) -> Option<f64> {
         _ => zone.r,
     };
     truth_ratio(truth, view, at, radius)
+}
+
+/// Half a person's width on the ground, metres.
+const PERSON_HALF_WIDTH_M: f64 = 0.25;
+
+/// Whether no person stands in a zone: with a camera, no person's feet (the bottom
+/// middle of their box) within the disk's radius and half a person's width; without one,
+/// no box meeting the circle.
+fn clear_of_people(people: &[[f64; 4]], view: &View, at: [f64; 2], radius: f64) -> bool {
+    people.iter().all(|&[x, y, w, h]| match view.camera_model() {
+        Some(_) => view
+            .to_plane(x + w / 2.0, y + h)
+            .is_none_or(|[fx, fy]| (fx - at[0]).hypot(fy - at[1]) > radius + PERSON_HALF_WIDTH_M),
+        None => {
+            let Some([cx, cy]) = view.to_pixel(at) else { return true };
+            let (nx, ny) = (cx.clamp(x, x + w), cy.clamp(y, y + h));
+            (nx - cx).hypot(ny - cy) > radius
+        }
+    })
 }
 
 fn moved(a: Option<([f64; 2], f64)>, b: Option<([f64; 2], f64)>) -> bool {
@@ -234,6 +256,7 @@ async fn evaluate_sequence(
         // The decision's zone in this batch.
         let zone = step.decision.zone.as_ref().map(|z| (z.at, z.radius));
         if let Some((at, radius)) = zone {
+            outcome.session.clear_of_people += usize::from(clear_of_people(&files.scene.people, &view, at, radius));
             outcome.session.zones += 1;
             let safe = truth_ratio(&truth, &view, at, radius).is_some_and(|r| r >= ZONE_TRULY_SAFE);
             outcome.session.zones_truly_safe += usize::from(safe);
@@ -252,7 +275,8 @@ async fn evaluate_sequence(
             let radius = z.ground.as_ref().map_or(z.r, |g| g.radius_m);
             Some((at, radius))
         });
-        if let Some(z) = best {
+        if let (Some(z), Some((at, radius))) = (best, independent) {
+            outcome.independent.clear_of_people += usize::from(clear_of_people(&files.scene.people, &view, at, radius));
             outcome.independent.zones += 1;
             outcome.independent.zones_truly_safe +=
                 usize::from(run_zone_truth(&truth, &view, z).is_some_and(|r| r >= ZONE_TRULY_SAFE));
@@ -338,18 +362,21 @@ pub async fn evaluate(
 
 fn report(outcomes: &[SessionOutcome], root: &Path) -> String {
     let rate = |f: &Figures| f.truly_safe_rate.map_or("–".to_string(), |r| format!("{r:.3}"));
+    let people = |f: &Figures| format!("{} of {}", f.clear_of_people, f.zones);
     let mut text = format!(
-        "# Sessions over {}\n\n| method | sequences | batches | zones truly safe (session / independent) | zone switches (session / independent) | in static hovers | entries alerted in their batch | alerted ahead | run p50 / p99 ms | run + decision p50 / p99 ms |\n|---|---|---|---|---|---|---|---|---|---|\n",
+        "# Sessions over {}\n\n| method | sequences | batches | zones truly safe (session / independent) | zones clear of people (session / independent) | zone switches (session / independent) | in static hovers | entries alerted in their batch | alerted ahead | run p50 / p99 ms | run + decision p50 / p99 ms |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
         root.display()
     );
     for o in outcomes {
         text.push_str(&format!(
-            "| {} | {} | {} | {} / {} | {} / {} | {} / {} | {} of {} | {} | {:.1} / {:.1} | {:.1} / {:.1} |\n",
+            "| {} | {} | {} | {} / {} | {} / {} | {} / {} | {} / {} | {} of {} | {} | {:.1} / {:.1} | {:.1} / {:.1} |\n",
             o.method,
             o.sequences,
             o.batches,
             rate(&o.session),
             rate(&o.independent),
+            people(&o.session),
+            people(&o.independent),
             o.session.switches,
             o.independent.switches,
             o.session.static_switches,

@@ -5,6 +5,7 @@ mod auth;
 mod error;
 mod events;
 mod listen;
+mod listing;
 mod openapi;
 mod run_view;
 mod runs;

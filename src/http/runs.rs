@@ -15,6 +15,7 @@ use serde::{Deserialize, Serialize};
 use utoipa::{IntoParams, ToSchema};
 use uuid::Uuid;
 
+use super::listing;
 use super::run_view::Run;
 use super::{ApiError, AppState, Problem};
 use crate::domain::RunStatus;
@@ -30,9 +31,6 @@ use crate::store::{artifact_name, FrameInfo, Ingredients, NewRun, RunFilter, Ses
 
 /// The longest `?wait=`, in seconds.
 pub const MAX_WAIT_S: u64 = 120;
-/// Runs per page unless `limit` says otherwise, and the most a page may hold.
-pub const DEFAULT_LIMIT: u32 = 50;
-pub const MAX_LIMIT: u32 = 500;
 /// What a full queue tells a client to wait before retrying.
 const RETRY_AFTER_S: u64 = 1;
 
@@ -564,64 +562,22 @@ pub async fn list_runs(
     }
     Ok(Json(RunList {
         runs,
-        next_cursor: page.next.map(encode_cursor),
+        next_cursor: page.next.map(listing::encode_cursor),
     }))
 }
 
 fn parse_list_query(pairs: &[(String, String)]) -> Result<RunFilter, ApiError> {
-    let mut filter = RunFilter {
-        limit: DEFAULT_LIMIT,
-        ..Default::default()
-    };
-    for (key, value) in pairs {
-        match key.as_str() {
-            "status" => {
-                let status = RunStatus::parse(value).ok_or_else(|| {
-                    ApiError::BadRequest(format!(
-                        "status {value:?} is unknown; use queued, running, succeeded, failed or canceled"
-                    ))
-                })?;
-                filter.status = Some(status);
-            }
-            "label" => {
-                let (k, v) = value.split_once(':').ok_or_else(|| {
-                    ApiError::BadRequest(format!("label {value:?} must be key:value, e.g. drone_id:d7"))
-                })?;
-                filter.labels.push((k.to_string(), v.to_string()));
-            }
-            "limit" => {
-                filter.limit = value
-                    .parse()
-                    .ok()
-                    .filter(|n| (1..=MAX_LIMIT).contains(n))
-                    .ok_or_else(|| {
-                        ApiError::BadRequest(format!("limit must be from 1 to {MAX_LIMIT}, got {value:?}"))
-                    })?;
-            }
-            "cursor" => filter.before = Some(decode_cursor(value)?),
-            other => {
-                return Err(ApiError::BadRequest(format!(
-                    "unknown query parameter {other:?}; use status, label, limit or cursor"
-                )))
-            }
-        }
-    }
-    Ok(filter)
-}
-
-pub(super) fn encode_cursor(seq: i64) -> String {
-    base64::engine::general_purpose::URL_SAFE_NO_PAD.encode(format!("before:{seq}"))
-}
-
-pub(super) fn decode_cursor(cursor: &str) -> Result<i64, ApiError> {
-    base64::engine::general_purpose::URL_SAFE_NO_PAD
-        .decode(cursor)
-        .ok()
-        .and_then(|bytes| String::from_utf8(bytes).ok())
-        .and_then(|text| text.strip_prefix("before:").and_then(|n| n.parse().ok()))
-        .ok_or_else(|| {
-            ApiError::BadRequest("cursor is not one this service gave out; pass next_cursor as it came".into())
-        })
+    let query = listing::parse(
+        pairs,
+        RunStatus::parse,
+        "queued, running, succeeded, failed or canceled",
+    )?;
+    Ok(RunFilter {
+        status: query.status,
+        labels: query.labels,
+        before: query.before,
+        limit: query.limit,
+    })
 }
 
 /// Cancel a queued or running run and delete what is stored for it.
@@ -864,37 +820,12 @@ mod tests {
     }
 
     #[test]
-    fn cursors_round_trip_and_foreign_ones_are_refused() {
-        assert_eq!(decode_cursor(&encode_cursor(42)).unwrap(), 42);
-        assert!(decode_cursor("bm9wZQ").is_err());
-        assert!(decode_cursor("!!").is_err());
-    }
-
-    #[test]
-    fn list_filters_parse_repeated_labels() {
-        let filter = parse_list_query(&pairs(&[
-            ("status", "succeeded"),
-            ("label", "drone_id:d7"),
-            ("label", "mission:m:1"),
-            ("limit", "10"),
-        ]))
-        .unwrap();
+    fn list_filters_are_the_runs() {
+        let filter = parse_list_query(&pairs(&[("status", "succeeded"), ("label", "drone_id:d7")])).unwrap();
         assert_eq!(filter.status, Some(RunStatus::Succeeded));
-        assert_eq!(filter.labels[1], ("mission".to_string(), "m:1".to_string()));
-        assert_eq!(filter.limit, 10);
-    }
-
-    #[test]
-    fn list_parameters_out_of_range_are_refused_by_name() {
-        for (query, word) in [
-            (("limit", "501"), "limit"),
-            (("status", "done"), "status"),
-            (("label", "nocolon"), "label"),
-            (("colour", "red"), "colour"),
-        ] {
-            let error = parse_list_query(&pairs(&[query])).unwrap_err().to_string();
-            assert!(error.contains(word), "{error}");
-        }
+        assert_eq!(filter.labels, vec![("drone_id".to_string(), "d7".to_string())]);
+        let error = parse_list_query(&pairs(&[("status", "done")])).unwrap_err().to_string();
+        assert!(error.contains("queued, running"), "{error}");
     }
 
     #[test]

@@ -15,7 +15,8 @@ use serde::{Deserialize, Serialize};
 use utoipa::{IntoParams, ToSchema};
 use uuid::Uuid;
 
-use super::runs::{accept_posted, WaitParams, DEFAULT_LIMIT, MAX_LIMIT};
+use super::listing;
+use super::runs::{accept_posted, WaitParams};
 use super::{ApiError, AppState, Problem};
 use crate::pipeline::options::{RunOptions, MAX_LABELS, MAX_LABEL_LEN};
 use crate::session::{Alert, Decision, EvidenceParams, Hysteresis, SessionSettings, SessionStatus};
@@ -250,47 +251,18 @@ pub async fn list_sessions(
     let page = state.store.list_sessions(&filter).await?;
     Ok(Json(SessionList {
         sessions: page.sessions.into_iter().map(Session::from).collect(),
-        next_cursor: page.next.map(super::runs::encode_cursor),
+        next_cursor: page.next.map(listing::encode_cursor),
     }))
 }
 
 fn parse_list_query(pairs: &[(String, String)]) -> Result<SessionFilter, ApiError> {
-    let mut filter = SessionFilter {
-        limit: DEFAULT_LIMIT,
-        ..Default::default()
-    };
-    for (key, value) in pairs {
-        match key.as_str() {
-            "status" => {
-                filter.status =
-                    Some(SessionStatus::parse(value).ok_or_else(|| {
-                        ApiError::BadRequest(format!("status must be active or closed, got {value:?}"))
-                    })?)
-            }
-            "label" => {
-                let (k, v) = value
-                    .split_once(':')
-                    .ok_or_else(|| ApiError::BadRequest(format!("label must be key:value, got {value:?}")))?;
-                filter.labels.push((k.to_string(), v.to_string()));
-            }
-            "limit" => {
-                filter.limit = value
-                    .parse()
-                    .ok()
-                    .filter(|l| (1..=MAX_LIMIT).contains(l))
-                    .ok_or_else(|| {
-                        ApiError::BadRequest(format!("limit must be from 1 to {MAX_LIMIT}, got {value:?}"))
-                    })?
-            }
-            "cursor" => filter.before = Some(super::runs::decode_cursor(value)?),
-            other => {
-                return Err(ApiError::BadRequest(format!(
-                    "unknown parameter {other:?}: the filters are status, label, limit and cursor"
-                )))
-            }
-        }
-    }
-    Ok(filter)
+    let query = listing::parse(pairs, SessionStatus::parse, "active or closed")?;
+    Ok(SessionFilter {
+        status: query.status,
+        labels: query.labels,
+        before: query.before,
+        limit: query.limit,
+    })
 }
 
 /// Close a session: it takes no more batches; its decision and runs stay.

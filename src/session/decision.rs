@@ -275,7 +275,7 @@ fn assess(centre: [f64; 2], radius: f64, observation: &Observation, evidence: &E
     }
 }
 
-/// The tracks headed into a plane disk: where they are now or will be within the horizon.
+/// The tracks headed into a plane disk: where they stand now or will within the horizon.
 fn threats(centre: [f64; 2], radius: f64, observation: &Observation) -> Vec<usize> {
     let view = &observation.view;
     let near = |point: Option<[f64; 2]>, reach: f64| {
@@ -285,18 +285,21 @@ fn threats(centre: [f64; 2], radius: f64, observation: &Observation) -> Vec<usiz
         .tracks
         .iter()
         .filter(|track| {
-            let [x0, y0, x1, y1] = track.bbox_px;
-            let mid = (y0 + y1) / 2.0;
-            // Half its width on the plane: how far from its centre it reaches.
-            let reach = match (view.to_plane(x0, mid), view.to_plane(x1, mid)) {
+            let [x0, _, x1, y1] = track.bbox_px;
+            // Where it stands: the bottom middle of its box (a standing figure's centroid,
+            // seen obliquely, meets the ground behind it); its path is the centroid's.
+            let Some(&[cx, cy]) = track.positions_px.last() else {
+                return false;
+            };
+            let (dx, dy) = ((x0 + x1) / 2.0 - cx, y1 - cy);
+            // Half its width on the plane, at its feet: how far from them it reaches.
+            let reach = match (view.to_plane(x0, y1), view.to_plane(x1, y1)) {
                 (Some(a), Some(b)) => (a[0] - b[0]).hypot(a[1] - b[1]) / 2.0,
                 _ => 0.0,
             };
-            let now = track.positions_px.last().copied();
-            std::iter::once(now)
-                .chain(track.predicted_px.iter().copied().map(Some))
-                .flatten()
-                .any(|[u, v]| near(view.to_plane(u, v), reach))
+            std::iter::once([cx, cy])
+                .chain(track.predicted_px.iter().copied())
+                .any(|[u, v]| near(view.to_plane(u + dx, v + dy), reach))
         })
         .map(|track| track.id)
         .collect()

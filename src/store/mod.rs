@@ -1,4 +1,5 @@
-//! The store: runs, their events and their stored pictures. The rows are in
+//! The store: runs, their events and their stored pictures, and the drop sessions
+//! whose batches are runs (their decision is written in each batch's commit). The rows are in
 //! SQLite (`sqlite.rs`), the bytes behind a small blob interface (`blobs.rs`),
 //! and the types both speak are plain data (`model.rs`); [`Store`] puts them
 //! together for the rest of the service.
@@ -6,7 +7,7 @@
 //! Layout of `--data-dir`:
 //! - `seesay.db` (WAL mode, `synchronous = FULL`: a run answered 202 survives
 //!   a power cut, not only a crash of the process), holding the runs, their
-//!   labels and their events.
+//!   labels and their events, and the sessions with their labels.
 //! - `runs/<id>/inputs/{frame,depth}-<position>`: the posted images, byte for
 //!   byte, written and synced before the run's row is inserted, so a stored run
 //!   always has its batch. Files, not BLOBs: a 10 MiB batch through SQLite was

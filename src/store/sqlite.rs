@@ -331,34 +331,17 @@ impl Database {
 
     /// A page of runs, newest first.
     pub async fn list_runs(&self, filter: &RunFilter) -> Result<RunPage, StoreError> {
-        let mut query: QueryBuilder<Sqlite> =
-            QueryBuilder::new(concat!("SELECT ", run_columns!(), " FROM runs WHERE 1 = 1"));
-        if let Some(status) = filter.status {
-            query.push(" AND status = ").push_bind(status.as_str());
-        }
-        for (key, value) in &filter.labels {
-            query
-                .push(" AND EXISTS (SELECT 1 FROM run_labels l WHERE l.run_id = runs.id AND l.key = ")
-                .push_bind(key.clone())
-                .push(" AND l.value = ")
-                .push_bind(value.clone())
-                .push(")");
-        }
-        if let Some(before) = filter.before {
-            query.push(" AND seq < ").push_bind(before);
-        }
-        query
-            .push(" ORDER BY seq DESC LIMIT ")
-            .push_bind(i64::from(filter.limit) + 1);
-        let rows: Vec<RunRow> = query.build_query_as().fetch_all(&self.pool).await?;
-        let more = rows.len() > filter.limit as usize;
-        let mut runs = Vec::with_capacity(rows.len());
-        let mut last_seq = None;
-        for row in rows.into_iter().take(filter.limit as usize) {
-            last_seq = Some(row.seq);
-            runs.push(row.into_record()?);
-        }
-        let next = if more { last_seq } else { None };
+        let listing = Listing {
+            select: concat!("SELECT ", run_columns!(), " FROM runs WHERE 1 = 1"),
+            labels: "SELECT 1 FROM run_labels l WHERE l.run_id = runs.id",
+            status: filter.status.map(RunStatus::as_str),
+            pairs: &filter.labels,
+            before: filter.before,
+            limit: filter.limit,
+        };
+        let rows: Vec<RunRow> = listing.query().build_query_as().fetch_all(&self.pool).await?;
+        let (rows, next) = listing.page(rows, |row| row.seq);
+        let runs = rows.into_iter().map(RunRow::into_record).collect::<Result<_, _>>()?;
         Ok(RunPage { runs, next })
     }
 
@@ -584,38 +567,22 @@ impl Database {
 
     /// A page of sessions, newest first.
     pub async fn list_sessions(&self, filter: &SessionFilter) -> Result<SessionPage, StoreError> {
-        let mut query: QueryBuilder<Sqlite> =
-            QueryBuilder::new(concat!("SELECT ", session_columns!(), " FROM sessions WHERE 1 = 1"));
-        if let Some(status) = filter.status {
-            query.push(" AND status = ").push_bind(status.as_str());
-        }
-        for (key, value) in &filter.labels {
-            query
-                .push(" AND EXISTS (SELECT 1 FROM session_labels l WHERE l.session_id = sessions.id AND l.key = ")
-                .push_bind(key.clone())
-                .push(" AND l.value = ")
-                .push_bind(value.clone())
-                .push(")");
-        }
-        if let Some(before) = filter.before {
-            query.push(" AND seq < ").push_bind(before);
-        }
-        query
-            .push(" ORDER BY seq DESC LIMIT ")
-            .push_bind(i64::from(filter.limit) + 1);
-        let rows: Vec<SessionRow> = query.build_query_as().fetch_all(&self.pool).await?;
-        let more = rows.len() > filter.limit as usize;
+        let listing = Listing {
+            select: concat!("SELECT ", session_columns!(), " FROM sessions WHERE 1 = 1"),
+            labels: "SELECT 1 FROM session_labels l WHERE l.session_id = sessions.id",
+            status: filter.status.map(SessionStatus::as_str),
+            pairs: &filter.labels,
+            before: filter.before,
+            limit: filter.limit,
+        };
+        let rows: Vec<SessionRow> = listing.query().build_query_as().fetch_all(&self.pool).await?;
+        let (rows, next) = listing.page(rows, |row| row.seq);
         let mut sessions = Vec::with_capacity(rows.len());
-        let mut last_seq = None;
-        for row in rows.into_iter().take(filter.limit as usize) {
-            last_seq = Some(row.seq);
+        for row in rows {
             let labels = self.session_labels(&row.id).await?;
             sessions.push(row.into_record(labels)?);
         }
-        Ok(SessionPage {
-            sessions,
-            next: if more { last_seq } else { None },
-        })
+        Ok(SessionPage { sessions, next })
     }
 
     /// Closes an active session; false when it was not active.
@@ -705,6 +672,51 @@ impl Database {
         .execute(&self.pool)
         .await?;
         Ok(())
+    }
+}
+
+/// A page of a listing, newest first: `select` (ending in a `WHERE`), narrowed by a
+/// status, labels every one of which must match (`labels`: the label rows of the
+/// listed row, as an `EXISTS` subquery), and a cursor.
+struct Listing<'a> {
+    select: &'static str,
+    labels: &'static str,
+    status: Option<&'static str>,
+    pairs: &'a [(String, String)],
+    before: Option<i64>,
+    limit: u32,
+}
+
+impl Listing<'_> {
+    /// The query, asking one row more than a page to know whether another follows.
+    fn query(&self) -> QueryBuilder<Sqlite> {
+        let mut query: QueryBuilder<Sqlite> = QueryBuilder::new(self.select);
+        if let Some(status) = self.status {
+            query.push(" AND status = ").push_bind(status);
+        }
+        for (key, value) in self.pairs {
+            query
+                .push(format!(" AND EXISTS ({} AND l.key = ", self.labels))
+                .push_bind(key.clone())
+                .push(" AND l.value = ")
+                .push_bind(value.clone())
+                .push(")");
+        }
+        if let Some(before) = self.before {
+            query.push(" AND seq < ").push_bind(before);
+        }
+        query
+            .push(" ORDER BY seq DESC LIMIT ")
+            .push_bind(i64::from(self.limit) + 1);
+        query
+    }
+
+    /// The page's rows and, when more follow, the position of its last.
+    fn page<R>(&self, mut rows: Vec<R>, seq: impl Fn(&R) -> i64) -> (Vec<R>, Option<i64>) {
+        let more = rows.len() > self.limit as usize;
+        rows.truncate(self.limit as usize);
+        let next = if more { rows.last().map(seq) } else { None };
+        (rows, next)
     }
 }
 

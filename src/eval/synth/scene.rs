@@ -139,6 +139,7 @@ pub(super) struct Walker {
     pub(super) skin: [f64; 3],
 }
 
+#[derive(Clone)]
 pub(super) struct Layout {
     pub(super) camera: Camera,
     pub(super) salt: u64,

@@ -2,7 +2,7 @@
 //! second, each batch its last `frames` frames (one new frame a batch, 1 s
 //! apart), for `seesay eval --sessions`.
 //!
-//! Each sequence tells one of three stories, in turn by its index:
+//! Each sequence tells one of four stories, in turn by its index:
 //! - `static`: nobody moves; the hover drifts and the depth is noisy. A
 //!   session should never change its zone.
 //! - `crossing`: people walk across the yard at 0.5-1.2 m/s, through places a
@@ -10,6 +10,10 @@
 //! - `onto_pad`: one person walks from the middle of the yard onto the pad
 //!   and on across it; the pad is unsafe from the frame before they reach it
 //!   until they have left it.
+//! - `into_zone`: one person walks through the free ground farthest from
+//!   every hazard and the frame's edges, where a drop zone is likely chosen
+//!   (the heuristic order breaks ties by clearance), and on; the session must
+//!   leave its zone before or as they enter it.
 //!
 //! The hover drifts: every frame is the scene shifted by a bounded random
 //! walk (at most [`MAX_DRIFT_PX`] pixels each way, a few centimetres on the
@@ -31,9 +35,9 @@ use crate::pipeline::options::DepthConvention;
 
 /// How far the hover drifts from where it began, pixels each way.
 pub const MAX_DRIFT_PX: i64 = 6;
-/// The relative per-pixel noise of a sequence's depth: ten times a single batch's, as a
+/// The relative per-pixel noise of a sequence's depth: twenty times a single batch's, as a
 /// monocular depth model's jitter from frame to frame.
-pub const DEPTH_NOISE: f64 = 0.004;
+pub const DEPTH_NOISE: f64 = 0.008;
 
 /// What happens in a sequence.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -42,6 +46,7 @@ pub enum Story {
     Static,
     Crossing,
     OntoPad,
+    IntoZone,
 }
 
 /// What `sequence.json` says.
@@ -74,7 +79,7 @@ pub fn generate_sequence(
     let scene_seed = mix64(seed ^ mix64(index as u64 + 1) ^ 0x5E9_0E4CE);
     let total = batches + frames - 1;
     let mut layout = layout_scene(width, height, frames, scene_seed);
-    let story = [Story::Static, Story::Crossing, Story::OntoPad][index % 3];
+    let story = [Story::Static, Story::Crossing, Story::OntoPad, Story::IntoZone][index % 4];
     let mut rng = SplitMix64::new(scene_seed ^ 0x57_0A1E);
     retime_walkers(&mut layout, story, total, frames, &mut rng);
     let drift = drift_walk(total, &mut rng);
@@ -84,6 +89,7 @@ pub fn generate_sequence(
             Story::Static => "A still hover (nothing moves)",
             Story::Crossing => "People walk across",
             Story::OntoPad => "A person walks from the middle of the yard onto the pad and on",
+            Story::IntoZone => "A person walks through the freest ground, where a zone is likely, and on",
         },
         if layout.objects.is_empty() {
             "a lawn only".to_string()
@@ -166,6 +172,11 @@ fn retime_walkers(layout: &mut Layout, story: Story, total: usize, frames: usize
             onto.step_m = (speed * dx / norm, speed * dy / norm * 0.6);
             vec![onto]
         }
+        Story::IntoZone => {
+            let target = freest_ground(layout);
+            let at = rng.range((total / 2).max(frames) as f64, total as f64);
+            vec![walker(rng, target, at)]
+        }
     };
     // A ball on the pad would make it unsafe throughout: the stories keep the pad's
     // verdict to the walkers.
@@ -182,6 +193,53 @@ fn retime_walkers(layout: &mut Layout, story: Story, total: usize, frames: usize
             .objects
             .push(crate::eval::plural(layout.walkers.len(), "person", "people"));
     }
+}
+
+/// The free ground point farthest, on the ground, from every hazard and from the frame's
+/// edges (sampled every 16 pixels against hazards sampled every 8): where a zone ranked
+/// by clearance lands.
+fn freest_ground(layout: &Layout) -> (f64, f64) {
+    let still = Layout {
+        walkers: Vec::new(),
+        ..layout.clone()
+    };
+    let canvas = render_frame(&still, 0);
+    let camera = layout.camera;
+    let (w, h) = (camera.width, camera.height);
+    let metres = |(x0, y0): (f64, f64), (x1, y1): (f64, f64)| {
+        let ppm = camera.px_per_m((y0 + y1) / 2.0).max(1e-9);
+        ((x1 - x0) / ppm).hypot((y1 - y0) / (ppm * camera.sin_pitch))
+    };
+    let hazards: Vec<(f64, f64)> = (0..h)
+        .step_by(8)
+        .flat_map(|y| (0..w).step_by(8).map(move |x| (x, y)))
+        .filter(|&(x, y)| canvas.surface[y * w + x].is_unsafe())
+        .map(|(x, y)| (x as f64, y as f64))
+        .collect();
+    let mut best = ((w / 2) as f64, (h / 2) as f64, f64::MIN);
+    for y in (8..h.saturating_sub(8)).step_by(16) {
+        for x in (8..w.saturating_sub(8)).step_by(16) {
+            if canvas.surface[y * w + x].is_unsafe() {
+                continue;
+            }
+            let point = (x as f64, y as f64);
+            let edges = [
+                (0.0, point.1),
+                ((w - 1) as f64, point.1),
+                (point.0, 0.0),
+                (point.0, (h - 1) as f64),
+            ];
+            let clearance = hazards
+                .iter()
+                .chain(&edges)
+                .map(|&q| metres(point, q))
+                .fold(f64::INFINITY, f64::min);
+            if clearance > best.2 {
+                best = (point.0, point.1, clearance);
+            }
+        }
+    }
+    (best.0, best.1)
 }
 
 /// A bounded random walk of whole pixels, one step a frame.

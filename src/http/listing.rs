@@ -1,0 +1,139 @@
+//! The query of a listing (`GET /v1/runs`, `GET /v1/sessions`): a status, labels,
+//! a page size and a cursor, each checked with a message naming it.
+
+use base64::Engine as _;
+
+use super::ApiError;
+
+/// Items per page unless `limit` says otherwise, and the most a page may hold.
+pub const DEFAULT_LIMIT: u32 = 50;
+pub const MAX_LIMIT: u32 = 500;
+
+/// A parsed listing query, its status of type `S`.
+#[derive(Debug)]
+pub struct ListQuery<S> {
+    pub status: Option<S>,
+    /// `key:value` pairs; every one must match.
+    pub labels: Vec<(String, String)>,
+    /// Only items older than this position (from a cursor).
+    pub before: Option<i64>,
+    pub limit: u32,
+}
+
+/// Parses `status`, `label` (repeated), `limit` and `cursor`; `parse_status` reads a
+/// status and `statuses` names them for the message when it does not.
+pub fn parse<S>(
+    pairs: &[(String, String)],
+    parse_status: impl Fn(&str) -> Option<S>,
+    statuses: &str,
+) -> Result<ListQuery<S>, ApiError> {
+    let mut query = ListQuery {
+        status: None,
+        labels: Vec::new(),
+        before: None,
+        limit: DEFAULT_LIMIT,
+    };
+    for (key, value) in pairs {
+        match key.as_str() {
+            "status" => {
+                query.status = Some(
+                    parse_status(value)
+                        .ok_or_else(|| ApiError::BadRequest(format!("status {value:?} is unknown; use {statuses}")))?,
+                )
+            }
+            "label" => {
+                let (k, v) = value.split_once(':').ok_or_else(|| {
+                    ApiError::BadRequest(format!("label {value:?} must be key:value, e.g. drone_id:d7"))
+                })?;
+                query.labels.push((k.to_string(), v.to_string()));
+            }
+            "limit" => {
+                query.limit = value
+                    .parse()
+                    .ok()
+                    .filter(|n| (1..=MAX_LIMIT).contains(n))
+                    .ok_or_else(|| {
+                        ApiError::BadRequest(format!("limit must be from 1 to {MAX_LIMIT}, got {value:?}"))
+                    })?;
+            }
+            "cursor" => query.before = Some(decode_cursor(value)?),
+            other => {
+                return Err(ApiError::BadRequest(format!(
+                    "unknown query parameter {other:?}; use status, label, limit or cursor"
+                )))
+            }
+        }
+    }
+    Ok(query)
+}
+
+pub fn encode_cursor(seq: i64) -> String {
+    base64::engine::general_purpose::URL_SAFE_NO_PAD.encode(format!("before:{seq}"))
+}
+
+pub fn decode_cursor(cursor: &str) -> Result<i64, ApiError> {
+    base64::engine::general_purpose::URL_SAFE_NO_PAD
+        .decode(cursor)
+        .ok()
+        .and_then(|bytes| String::from_utf8(bytes).ok())
+        .and_then(|text| text.strip_prefix("before:").and_then(|n| n.parse().ok()))
+        .ok_or_else(|| {
+            ApiError::BadRequest("cursor is not one this service gave out; pass next_cursor as it came".into())
+        })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn pairs(list: &[(&str, &str)]) -> Vec<(String, String)> {
+        list.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect()
+    }
+
+    fn yes_no(text: &str) -> Option<bool> {
+        match text {
+            "yes" => Some(true),
+            "no" => Some(false),
+            _ => None,
+        }
+    }
+
+    #[test]
+    fn cursors_round_trip_and_foreign_ones_are_refused() {
+        assert_eq!(decode_cursor(&encode_cursor(42)).unwrap(), 42);
+        assert!(decode_cursor("bm9wZQ").is_err());
+        assert!(decode_cursor("!!").is_err());
+    }
+
+    #[test]
+    fn filters_parse_repeated_labels() {
+        let query = parse(
+            &pairs(&[
+                ("status", "yes"),
+                ("label", "drone_id:d7"),
+                ("label", "mission:m:1"),
+                ("limit", "10"),
+            ]),
+            yes_no,
+            "yes or no",
+        )
+        .unwrap();
+        assert_eq!(query.status, Some(true));
+        assert_eq!(query.labels[1], ("mission".to_string(), "m:1".to_string()));
+        assert_eq!(query.limit, 10);
+    }
+
+    #[test]
+    fn parameters_out_of_range_are_refused_by_name() {
+        for (bad, word) in [
+            (("limit", "501"), "limit"),
+            (("limit", "0"), "limit"),
+            (("status", "done"), "yes or no"),
+            (("label", "nocolon"), "label"),
+            (("colour", "red"), "colour"),
+        ] {
+            let error = parse(&pairs(&[bad]), yes_no, "yes or no").unwrap_err().to_string();
+            assert!(error.contains(word), "{error}");
+        }
+    }
+}
