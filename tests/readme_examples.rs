@@ -68,6 +68,10 @@ fn every_route_has_a_tagged_example() {
         "metrics",
         "openapi",
         "api-key",
+        "open-session",
+        "session-batch",
+        "list-sessions",
+        "close-session",
     ] {
         assert!(
             names.iter().any(|n| n == expected),
