@@ -185,14 +185,22 @@ async fn bad_sessions_are_refused_by_name() {
         assert_problem(got, &headers, &problem, status);
         assert!(problem["detail"].as_str().unwrap().contains(words), "{body}: {problem}");
     }
-    // A session's camera may leave the pose to its batches.
-    let (status, _, _) = post_json(
+    // A session's camera may leave the pose to its batches; a batch without it is told so.
+    let (status, _, session) = post_json(
         &server,
         "/v1/sessions",
         &json!({"options": {"camera": {"hfov_deg": 70}}}),
     )
     .await;
     assert_eq!(status, 201);
+    let path = format!("/v1/sessions/{}/batches", session["id"].as_str().unwrap());
+    let (status, problem) = post(&server, &path, &batch(None, &json!({"camera": {"altitude_m": 4}}))).await;
+    assert_eq!(status, 422, "{problem}");
+    let detail = problem["detail"].as_str().unwrap();
+    assert!(
+        detail.contains("camera.pitch_deg") && !detail.contains("altitude_m"),
+        "{detail}"
+    );
     let missing = uuid::Uuid::now_v7();
     assert_eq!(get_json(&server, &format!("/v1/sessions/{missing}")).await.0, 404);
     assert_eq!(get_json(&server, "/v1/sessions/not-a-uuid").await.0, 400);

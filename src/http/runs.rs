@@ -145,11 +145,23 @@ impl BatchOf<'_> {
     pub(super) fn options(&self, posted: Option<serde_json::Value>) -> Result<RunOptions, ApiError> {
         match self {
             BatchOf::Run => Ok(posted.map(RunOptions::from_value).transpose()?.unwrap_or_default()),
-            BatchOf::Session(session) => Ok(RunOptions::from_value(crate::session::batch_options(
-                &session.options,
-                &session.labels,
-                posted.as_ref(),
-            ))?),
+            BatchOf::Session(session) => {
+                let options = crate::session::batch_options(&session.options, &session.labels, posted.as_ref());
+                if let Some(camera) = options.get("camera").and_then(|c| c.as_object()) {
+                    let missing: Vec<&str> = ["altitude_m", "pitch_deg"]
+                        .into_iter()
+                        .filter(|key| !camera.contains_key(*key))
+                        .collect();
+                    if !missing.is_empty() {
+                        return Err(ApiError::InvalidOptions(format!(
+                            "the session's camera has no pose: each batch sends camera.{} in its options \
+                             (and camera.yaw_deg and camera.position when it knows them)",
+                            missing.join(" and camera.")
+                        )));
+                    }
+                }
+                Ok(RunOptions::from_value(options)?)
+            }
         }
     }
 
