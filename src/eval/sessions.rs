@@ -199,7 +199,8 @@ async fn evaluate_sequence(
     let mut tracker = Tracker::new(SessionSettings::default());
     let mut answered = SequenceRun::default();
     let mut last_independent: Option<([f64; 2], f64)> = None;
-    let mut held_was_safe: Vec<bool> = Vec::new();
+    // Whether the last batch's zone was truly safe in that batch (no zone: nothing to enter).
+    let mut held_was_safe = true;
     // Alerts raised while the zone was truly safe: (batch index, the zone).
     let mut early: Vec<(usize, DecisionZone)> = Vec::new();
     let mut views_truths: Vec<(View, Mask)> = Vec::new();
@@ -244,8 +245,7 @@ async fn evaluate_sequence(
         // The held zone entered in this batch?
         if let Some(zone) = &held {
             let now_safe = truth_ratio(&truth, &view, zone.at, zone.radius).is_some_and(|r| r >= ZONE_TRULY_SAFE);
-            let before_safe = held_was_safe.last().copied().unwrap_or(true);
-            if before_safe && !now_safe {
+            if held_was_safe && !now_safe {
                 outcome.entries += 1;
                 outcome.entries_alerted += usize::from(kinds.contains(&AlertKind::ZoneCompromised));
             }
@@ -260,9 +260,9 @@ async fn evaluate_sequence(
             outcome.session.zones += 1;
             let safe = truth_ratio(&truth, &view, at, radius).is_some_and(|r| r >= ZONE_TRULY_SAFE);
             outcome.session.zones_truly_safe += usize::from(safe);
-            held_was_safe.push(safe);
+            held_was_safe = safe;
         } else {
-            held_was_safe.push(true);
+            held_was_safe = true;
         }
         if k > 0 && moved(zone, held.as_ref().map(|z| (z.at, z.radius))) {
             outcome.session.switches += 1;

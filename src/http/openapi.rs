@@ -71,7 +71,7 @@ use crate::{domain, runner, session};
         session::Aim,
         session::Alert,
         session::AlertKind,
-        session::decision::AlertEvidence,
+        session::alert::AlertEvidence,
         session::Hysteresis,
         session::EvidenceParams,
         session::Plane,

@@ -288,13 +288,10 @@ impl SessionKeeper {
                     live.write(batch),
                 ));
             }
-            let mut step = live
+            // The decision carries `vlm_at` on from the one before (set when the VLM amended it).
+            let step = live
                 .tracker
                 .observe(run, at_ms, options, &output.result, &output.safety_map);
-            if let Some(vlm_at) = live.vlm_at_ms {
-                step.decision.vlm_at = Some(crate::domain::timestamp(vlm_at));
-                live.tracker.decision = Some(step.decision.clone());
-            }
             if let Some(budget) = &budget {
                 live.lease = Some(budget.lease_anyway(live.tracker.evidence.bytes() as u64));
             }
@@ -318,7 +315,7 @@ impl SessionKeeper {
                     latency_ms,
                     run_ms: output.result.timings_ms.get("total").copied(),
                 };
-                self.send(batch, run, &step, timing);
+                self.send(batch, run, &step, false, timing);
                 write
             }
             Ok(_) => None,
@@ -357,7 +354,7 @@ impl SessionKeeper {
         });
         match amended.await {
             Ok(Some(Some((step, write)))) => {
-                self.send(batch, run, &step, Timing::default());
+                self.send(batch, run, &step, true, Timing::default());
                 write
             }
             Ok(_) => None,
@@ -369,8 +366,8 @@ impl SessionKeeper {
     }
 
     /// Sends a step's decision and alerts on the session's stream and every run's events;
-    /// a decision without timing is an amendment (the VLM's answer).
-    fn send(&self, batch: SessionBatch, run: Uuid, step: &Step, timing: Timing) {
+    /// `amended`: the VLM's answer amending the batch's fast decision.
+    fn send(&self, batch: SessionBatch, run: Uuid, step: &Step, amended: bool, timing: Timing) {
         let decision = DecisionEvent {
             kind: "decision",
             session: batch.session,
@@ -378,7 +375,7 @@ impl SessionKeeper {
             number: batch.number,
             decision: &step.decision,
             changed: step.changed,
-            amended: timing.run_ms.is_none(),
+            amended,
             latency_ms: timing.latency_ms,
             run_ms: timing.run_ms,
         };

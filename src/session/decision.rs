@@ -10,13 +10,17 @@
 //!   a row (hysteresis: depth noise does not move the drone).
 //!
 //! A new zone is the first of the run's ranked zones (its order honours the
-//! preference) that is safe with the session's evidence too.
+//! preference) that is safe with the session's evidence too. How a zone is
+//! judged in one batch is [`super::judge`]; what the decision raises,
+//! [`super::alert`].
 
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 use uuid::Uuid;
 
+pub use super::alert::{Alert, AlertEvidence, AlertKind};
 use super::evidence::Evidence;
+use super::judge::{assess, disk_samples, threats, zone_on_plane, Assessment, MIN_SEEN};
 use super::view::{Plane, View};
 use crate::domain::timestamp;
 use crate::pipeline::buffers::Mask;
@@ -144,62 +148,6 @@ pub struct Decision {
     pub challenger: Option<Challenger>,
 }
 
-/// The kinds of alert.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
-#[serde(rename_all = "snake_case")]
-pub enum AlertKind {
-    /// A hazard entered, or is predicted to enter, the chosen zone.
-    ZoneCompromised,
-    /// The pad's verdict turned unsafe.
-    PadUnsafe,
-    /// Nothing is safe: the decision has no zone.
-    NoZone,
-    /// The decision moved to another zone.
-    ZoneChanged,
-}
-
-impl AlertKind {
-    pub fn name(self) -> &'static str {
-        match self {
-            AlertKind::ZoneCompromised => "zone_compromised",
-            AlertKind::PadUnsafe => "pad_unsafe",
-            AlertKind::NoZone => "no_zone",
-            AlertKind::ZoneChanged => "zone_changed",
-        }
-    }
-}
-
-/// What an alert is based on.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
-pub struct AlertEvidence {
-    /// The zone concerned: its plane centre and radius.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub zone_at: Option<[f64; 2]>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub zone_radius: Option<f64>,
-    /// Its safe ratio in this batch with the session's evidence.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub safe_ratio: Option<f64>,
-    /// The moving objects (this batch's track ids) headed into it.
-    #[serde(default, skip_serializing_if = "Vec::is_empty")]
-    pub tracks: Vec<usize>,
-    /// Who judged the pad.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub pad_source: Option<PadSource>,
-}
-
-/// Something the drone must know now.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
-pub struct Alert {
-    pub kind: AlertKind,
-    /// The run (batch) that raised it.
-    pub batch: Uuid,
-    /// RFC 3339.
-    pub at: String,
-    pub detail: String,
-    pub evidence: AlertEvidence,
-}
-
 /// What one batch's run saw, as the decision reads it.
 pub struct Observation<'a> {
     pub batch: Uuid,
@@ -219,7 +167,7 @@ pub struct Observation<'a> {
 }
 
 impl Observation<'_> {
-    fn at_s(&self) -> f64 {
+    pub(super) fn at_s(&self) -> f64 {
         self.at_ms as f64 / 1000.0
     }
 }
@@ -231,93 +179,6 @@ pub struct Step {
     pub alerts: Vec<Alert>,
     /// True when the zone, the aim or the pad's verdict changed.
     pub changed: bool,
-}
-
-/// How much of a zone is seen, and safe, in one batch.
-#[derive(Debug, Clone, Copy, PartialEq)]
-struct Assessment {
-    /// Share of its sample points inside the frame.
-    seen: f64,
-    /// Share of the seen points that are safe.
-    safe_ratio: f64,
-}
-
-/// A zone must be this wholly in view to be checked.
-const MIN_SEEN: f64 = 0.9;
-/// Sample points across a zone's radius (both ways): 81 points in the disk.
-const SAMPLES_PER_RADIUS: i32 = 5;
-
-/// Samples a plane disk in this batch: the batch's own mask, and the evidence of the
-/// batches before it (`evidence` must not yet hold this one).
-fn assess(centre: [f64; 2], radius: f64, observation: &Observation, evidence: &Evidence) -> Assessment {
-    let (mut total, mut seen, mut safe) = (0usize, 0usize, 0usize);
-    let now = observation.at_s();
-    let step = radius / SAMPLES_PER_RADIUS as f64;
-    for i in -SAMPLES_PER_RADIUS..=SAMPLES_PER_RADIUS {
-        for j in -SAMPLES_PER_RADIUS..=SAMPLES_PER_RADIUS {
-            if i * i + j * j > SAMPLES_PER_RADIUS * SAMPLES_PER_RADIUS {
-                continue;
-            }
-            total += 1;
-            let point = [centre[0] + i as f64 * step, centre[1] + j as f64 * step];
-            let Some((x, y)) = observation.view.pixel_inside(point) else {
-                continue;
-            };
-            seen += 1;
-            if !observation.unsafe_mask.get(x, y) && !evidence.is_unsafe(point, now) {
-                safe += 1;
-            }
-        }
-    }
-    Assessment {
-        seen: seen as f64 / total.max(1) as f64,
-        safe_ratio: if seen == 0 { 0.0 } else { safe as f64 / seen as f64 },
-    }
-}
-
-/// The tracks headed into a plane disk: where they stand now or will within the horizon.
-fn threats(centre: [f64; 2], radius: f64, observation: &Observation) -> Vec<usize> {
-    let view = &observation.view;
-    let near = |point: Option<[f64; 2]>, reach: f64| {
-        point.is_some_and(|[x, y]| (x - centre[0]).hypot(y - centre[1]) <= radius + reach)
-    };
-    observation
-        .tracks
-        .iter()
-        .filter(|track| {
-            let [x0, _, x1, y1] = track.bbox_px;
-            // Where it stands: the bottom middle of its box (a standing figure's centroid,
-            // seen obliquely, meets the ground behind it); its path is the centroid's.
-            let Some(&[cx, cy]) = track.positions_px.last() else {
-                return false;
-            };
-            let (dx, dy) = ((x0 + x1) / 2.0 - cx, y1 - cy);
-            // Half its width on the plane, at its feet: how far from them it reaches.
-            let reach = match (view.to_plane(x0, y1), view.to_plane(x1, y1)) {
-                (Some(a), Some(b)) => (a[0] - b[0]).hypot(a[1] - b[1]) / 2.0,
-                _ => 0.0,
-            };
-            std::iter::once([cx, cy])
-                .chain(track.predicted_px.iter().copied())
-                .any(|[u, v]| near(view.to_plane(u + dx, v + dy), reach))
-        })
-        .map(|track| track.id)
-        .collect()
-}
-
-/// A run's zone on the plane: its centre and radius.
-fn zone_on_plane(zone: &RankedZone, view: &View) -> Option<([f64; 2], f64)> {
-    let centre = view.to_plane(zone.cx, zone.cy)?;
-    let radius = match (view.plane(), &zone.ground) {
-        (Plane::Ground, Some(ground)) => ground.radius_m,
-        // A pixel zone seen with a camera: its radius measured on the ground there.
-        (Plane::Ground, None) => {
-            let edge = view.to_plane(zone.cx + zone.r, zone.cy)?;
-            (edge[0] - centre[0]).hypot(edge[1] - centre[1])
-        }
-        (Plane::Pixels, _) => zone.r,
-    };
-    Some((centre, radius))
 }
 
 /// A zone the run proposed, judged with the session's evidence.
@@ -410,13 +271,7 @@ fn pad_verdict(observation: &Observation, evidence: &Evidence) -> DecisionPad {
             if let (Some(centre), Some(radius)) = (centre, radius) {
                 let now = observation.at_s();
                 let clear = assess(centre, radius, observation, evidence);
-                let step = radius / SAMPLES_PER_RADIUS as f64;
-                let remembered = (-SAMPLES_PER_RADIUS..=SAMPLES_PER_RADIUS).any(|i| {
-                    (-SAMPLES_PER_RADIUS..=SAMPLES_PER_RADIUS).any(|j| {
-                        i * i + j * j <= SAMPLES_PER_RADIUS * SAMPLES_PER_RADIUS
-                            && evidence.is_unsafe([centre[0] + i as f64 * step, centre[1] + j as f64 * step], now)
-                    })
-                });
+                let remembered = disk_samples(centre, radius).any(|point| evidence.is_unsafe(point, now));
                 if remembered && clear.safe_ratio < observation.eta {
                     verdict.safe = Some(false);
                     verdict.source = PadSource::Geometry;

@@ -5,8 +5,10 @@
 //! decision moves only for a reason ([`decision`]); [`tracker`] carries them
 //! from batch to batch.
 
+pub mod alert;
 pub mod decision;
 pub mod evidence;
+mod judge;
 pub mod tracker;
 pub mod view;
 
