@@ -49,7 +49,7 @@ fn whole_run(c: &mut Criterion) {
         group.bench_with_input(BenchmarkId::from_parameter(format!("{w}x{h}")), &input, |b, input| {
             b.iter(|| {
                 rt.block_on(async {
-                    let reads = runner.reads(&options, input.frames.len());
+                    let reads = runner.reads(&options, input.frames.len(), !input.depth.is_empty());
                     let decoded = decode(input, DecodeLimits::default(), &reads).unwrap();
                     runner
                         .execute(decoded.batch, decoded.decode_ms, &options, &NoEvents)

@@ -185,6 +185,10 @@ pub struct ServeArgs {
     /// Folder of the SQLite file and the stored pictures.
     #[arg(long, env = "SEESAY_DATA_DIR", default_value = "./data")]
     pub data_dir: PathBuf,
+    /// Keep the posted images and the pictures in an object store, s3://bucket/prefix
+    /// (region, credentials and endpoint from the AWS_* variables), instead of --data-dir.
+    #[arg(long, env = "SEESAY_BLOB_STORE")]
+    pub blob_store: Option<String>,
     /// CPU workers (default: the number of cores).
     #[arg(long, env = "SEESAY_WORKERS")]
     pub workers: Option<usize>,

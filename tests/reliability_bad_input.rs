@@ -328,10 +328,10 @@ fn cases() -> Vec<Case> {
             detail: "top_k",
         },
         Case {
-            name: "top_n above top_k",
-            send: with_options(json!({"top_k": 2, "top_n": 3})),
+            name: "top_n above 100",
+            send: with_options(json!({"top_n": 101})),
             status: 422,
-            detail: "top_n (3) must not exceed top_k (2)",
+            detail: "top_n must be from 1 to 100, got 101",
         },
         Case {
             name: "eta a string",

@@ -57,3 +57,59 @@ async fn readiness_lists_the_backends_and_metrics_are_prometheus_text() {
         assert!(metrics.contains(name), "{name} in\n{metrics}");
     }
 }
+
+/// Every numeric bound the document gives an option is the one the options parser
+/// enforces: the bound itself is taken, a step beyond it is refused.
+#[test]
+fn the_documented_option_bounds_are_the_enforced_ones() {
+    let document: serde_json::Value = serde_json::from_str(&seesay::http::openapi_json()).unwrap();
+    let schemas = &document["components"]["schemas"];
+    let mut checked = 0;
+    for (schema, nest) in [
+        ("RunOptions", None),
+        ("GradientParams", Some("gradient")),
+        ("ElevationParams", Some("elevation")),
+    ] {
+        let properties = schemas[schema]["properties"].as_object().unwrap();
+        for (field, property) in properties {
+            let bound = |key: &str| property[key].as_f64();
+            let integer = property["type"] == "integer"
+                || property["type"]
+                    .as_array()
+                    .is_some_and(|types| types.contains(&"integer".into()));
+            // A step that an f32 field still tells from the bound.
+            let step = |at: f64| if integer { 1.0 } else { 1e-4 * at.abs().max(1.0) };
+            let mut cases = Vec::new();
+            if let Some(min) = bound("minimum") {
+                cases.push((min, true));
+                cases.push((min - step(min), false));
+            }
+            if let Some(min) = bound("exclusiveMinimum") {
+                cases.push((min + step(min), true));
+                cases.push((min, false));
+            }
+            if let Some(max) = bound("maximum") {
+                cases.push((max, true));
+                cases.push((max + step(max), false));
+            }
+            for (value, taken) in cases {
+                if integer && value < 0.0 {
+                    continue; // not a value of an unsigned field at all
+                }
+                let value = if integer {
+                    serde_json::json!(value as i64)
+                } else {
+                    serde_json::json!(value)
+                };
+                let options = match nest {
+                    Some(nest) => serde_json::json!({ nest: { field.as_str(): value } }),
+                    None => serde_json::json!({ field.as_str(): value }),
+                };
+                let parsed = seesay::pipeline::options::RunOptions::from_json(&options.to_string());
+                assert_eq!(parsed.is_ok(), taken, "{schema}.{field} = {value}: {parsed:?}");
+                checked += 1;
+            }
+        }
+    }
+    assert!(checked >= 30, "only {checked} bounds were checked");
+}

@@ -112,6 +112,43 @@ async fn eager_pictures_are_drawn_at_the_runs_end() {
     assert!(!picture_file(&server, &id, "candidates_overlay").exists());
 }
 
+#[tokio::test]
+async fn a_run_that_reads_only_depth_leaves_the_frame_to_its_pictures() {
+    let server = Server::start(&[], &[]);
+    // The decision frame's header is sound and its pixel data cut short: a gradient run
+    // with posted depth never decodes it, so it is accepted and runs.
+    let mut parts = batch_parts(5, 64, 48, &gradient_options());
+    let whole = frame_png(64, 48, 4);
+    parts[4] = Part::png("frame", whole[..whole.len() * 2 / 3].to_vec());
+    let (status, _, run) = post_batch(&server, "?wait=60", &parts, None).await;
+    assert_eq!(status, 200, "{run}");
+    assert_eq!(run["status"], "succeeded", "{run}");
+    let id = run["id"].as_str().unwrap();
+    let fetch = |name: &str| {
+        client()
+            .get(server.url(&format!("/v1/runs/{id}/artifacts/{name}")))
+            .send()
+    };
+    assert_eq!(fetch("safety_map").await.unwrap().status(), 200);
+    assert_eq!(
+        fetch("depth").await.unwrap().status(),
+        200,
+        "the depth view needs no frame"
+    );
+    // A picture over the frame says the posted frame is broken: the client's data, not a 500.
+    let overlay = fetch("overlay").await.unwrap();
+    assert_eq!(overlay.status(), 422);
+    let problem: serde_json::Value = overlay.json().await.unwrap();
+    assert_eq!(problem["type"], "urn:seesay:problem:undecodable-input", "{problem}");
+    assert!(
+        problem["detail"]
+            .as_str()
+            .unwrap()
+            .contains("the posted decision frame"),
+        "{problem}"
+    );
+}
+
 #[test]
 fn an_unknown_eager_picture_is_refused_at_start() {
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_seesay"))

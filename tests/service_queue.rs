@@ -137,10 +137,41 @@ async fn a_delete_that_fails_leaves_the_running_run_to_finish() {
     // Not canceled behind the client's back: it runs to its end and stays readable.
     let finished = wait_until_final(&server, &id, Duration::from_secs(60)).await;
     assert_eq!(finished["status"], "succeeded", "{finished}");
-    let response = client()
-        .delete(server.url(&format!("/v1/runs/{id}")))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(response.status(), 204);
+    assert_eq!(delete_status(&server, &format!("/v1/runs/{id}")).await, 204);
+}
+
+#[tokio::test]
+async fn a_get_with_wait_follows_a_run_to_its_end_in_one_request() {
+    // The run waits on a detection task for about a second (two polls 500 ms apart).
+    let polls = vec![
+        support::dinox::status("running"),
+        support::dinox::status("running"),
+        support::dinox::success(vec![]),
+    ];
+    let detector = support::dinox::server(vec![support::dinox::task_created()], polls).await;
+    let server = Server::start(
+        &["--detector", "dinox", "--detector-url", &detector.base_url],
+        &[("DINOX_API_TOKEN", "wait-test-token")],
+    );
+    let options = serde_json::json!({"method": "detector", "radius_px": 6});
+    let (status, _, run) = post_batch(&server, "", &batch_parts(1, 64, 48, &options), None).await;
+    assert_eq!(status, 202, "{run}");
+    let id = run["id"].as_str().unwrap();
+    let (status, now) = get_json(&server, &format!("/v1/runs/{id}")).await;
+    assert_eq!(status, 200);
+    assert_ne!(now["status"], "succeeded", "still under way without a wait: {now}");
+    let (status, ended) = get_json(&server, &format!("/v1/runs/{id}?wait=60")).await;
+    assert_eq!(status, 200);
+    assert_eq!(ended["status"], "succeeded", "{ended}");
+    // A wait over a finished run answers at once; out of range it is refused.
+    assert_eq!(
+        get_json(&server, &format!("/v1/runs/{id}?wait=60")).await.1["status"],
+        "succeeded"
+    );
+    let (status, problem) = get_json(&server, &format!("/v1/runs/{id}?wait=121")).await;
+    assert_eq!(status, 400, "{problem}");
+    assert!(
+        problem["detail"].as_str().unwrap().contains("wait must be"),
+        "{problem}"
+    );
 }

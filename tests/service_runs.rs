@@ -125,21 +125,11 @@ async fn deleting_a_run_removes_it_and_its_pictures() {
     let id = run["id"].as_str().unwrap();
     let picture = server.url(&format!("/v1/runs/{id}/artifacts/safety_map"));
     assert_eq!(client().get(&picture).send().await.unwrap().status(), 200);
-    let deleted = client()
-        .delete(server.url(&format!("/v1/runs/{id}")))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(deleted.status(), 204);
+    assert_eq!(delete_status(&server, &format!("/v1/runs/{id}")).await, 204);
     assert_eq!(get_json(&server, &format!("/v1/runs/{id}")).await.0, 404);
     assert_eq!(client().get(&picture).send().await.unwrap().status(), 404);
     assert!(!server.data_dir.join("runs").join(id).exists());
-    let again = client()
-        .delete(server.url(&format!("/v1/runs/{id}")))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(again.status(), 404);
+    assert_eq!(delete_status(&server, &format!("/v1/runs/{id}")).await, 404);
 }
 
 #[tokio::test]
@@ -148,12 +138,7 @@ async fn canceling_an_active_run_frees_its_place_in_the_queue() {
     let server = Server::start(&["--workers", "1", "--queue-capacity", "1"], &[]);
     let (_, _, first) = post_batch(&server, "", &batch_parts(4, 640, 480, &gradient_options()), None).await;
     let id = first["id"].as_str().unwrap();
-    let deleted = client()
-        .delete(server.url(&format!("/v1/runs/{id}")))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(deleted.status(), 204);
+    assert_eq!(delete_status(&server, &format!("/v1/runs/{id}")).await, 204);
     assert_eq!(get_json(&server, &format!("/v1/runs/{id}")).await.0, 404);
     // Its place in the queue is free again.
     let (status, _, second) = post_batch(&server, "?wait=60", &batch_parts(1, 64, 48, &gradient_options()), None).await;
@@ -352,4 +337,14 @@ async fn an_answer_says_what_it_looked_with_and_never_calls_the_unchecked_safe()
     let (_, ready) = get_json(&server, "/readyz").await;
     let unseen = ready["coverage"]["unseen"].to_string();
     assert!(unseen.contains("people") && unseen.contains("preference"), "{ready}");
+}
+
+#[tokio::test]
+async fn a_null_options_part_means_the_defaults_as_in_a_json_batch() {
+    let server = Server::start(&[], &[]);
+    let mut parts = batch_parts(1, 64, 48, &gradient_options());
+    *parts.last_mut().unwrap() = Part::json("options", &Value::Null);
+    let (status, _, run) = post_batch(&server, "?wait=60", &parts, None).await;
+    assert_eq!(status, 200, "{run}");
+    assert_eq!(run["options"]["eta"], 0.95, "{run}");
 }

@@ -155,12 +155,7 @@ async fn a_session_keeps_its_zone_and_alerts_the_batch_a_hazard_enters_it() {
     let (status, refused) = post(&server, &format!("/v1/sessions/{id}/batches"), &batch(None, &json!({}))).await;
     assert_eq!(status, 409, "{refused}");
     assert!(refused["detail"].as_str().unwrap().contains("closed"));
-    let deleted = client()
-        .delete(server.url(&format!("/v1/sessions/{id}")))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(deleted.status(), 204);
+    assert_eq!(delete_status(&server, &format!("/v1/sessions/{id}")).await, 204);
     assert_eq!(get_json(&server, &format!("/v1/sessions/{id}")).await.0, 404);
     let run = first["id"].as_str().unwrap();
     assert_eq!(get_json(&server, &format!("/v1/runs/{run}")).await.0, 404);

@@ -162,6 +162,13 @@ struct InProcess {
     cpu_ms: f64,
 }
 
+/// A runner that does what `seesay serve` does on its defaults: it draws only the masks at
+/// a run's end (the other pictures wait for a client), so it decodes a frame only when a
+/// stage looks at it.
+fn same_work_as_the_service(workers: usize) -> Runner {
+    Runner::new(Backends::default(), CpuPool::new(workers), "landing pad with H".into()).with_eager_pictures(Vec::new())
+}
+
 /// The batch through decode and `Runner::execute`, first alone, then `workers` at a time
 /// for `duration`.
 async fn in_process(batch: &EncodedBatch, workers: usize, duration: Duration) -> anyhow::Result<InProcess> {
@@ -175,11 +182,7 @@ async fn in_process_with(
     duration: Duration,
     options: &str,
 ) -> anyhow::Result<InProcess> {
-    let runner = Arc::new(Runner::new(
-        Backends::default(),
-        CpuPool::new(workers),
-        "landing pad with H".into(),
-    ));
+    let runner = Arc::new(same_work_as_the_service(workers));
     let options: RunOptions = RunOptions::from_json(options)?;
     let once = |runner: Arc<Runner>, batch: EncodedBatch, options: RunOptions| async move {
         let started = Instant::now();
@@ -348,7 +351,7 @@ async fn poll(client: &reqwest::Client, url: &str, key: Option<&str>, id: &str) 
 /// The session figures: in process with the session's options, then each level of drones.
 async fn sessions(args: &Args, batch: &EncodedBatch, workers: usize) -> anyhow::Result<()> {
     let alone = |options: &'static str| async move {
-        let runner = Runner::new(Backends::default(), CpuPool::new(workers), "landing pad with H".into());
+        let runner = same_work_as_the_service(workers);
         let options = RunOptions::from_json(options)?;
         let mut times = Vec::new();
         // The first runs warm the allocator and the workers up: not counted.

@@ -54,7 +54,7 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         camera: files.scene.camera.clone(),
         ..RunOptions::default()
     };
-    let reads = runner.reads(&options, files.frames.len());
+    let reads = runner.reads(&options, files.frames.len(), !files.depth.is_empty());
     let decoded =
         decode(&files.encoded()?, DecodeLimits::default(), &reads).context("the demo batch cannot be decoded")?;
     let output = runner

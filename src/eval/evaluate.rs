@@ -110,7 +110,7 @@ async fn evaluate_batch(
     options.pad_bbox = files.scene.pad_bbox.or(options.pad_bbox);
     options.camera = files.scene.camera.clone().or(options.camera);
     options.depth_convention = files.scene.depth_convention.unwrap_or(options.depth_convention);
-    let reads = runner.reads(&options, files.frames.len());
+    let reads = runner.reads(&options, files.frames.len(), !files.depth.is_empty());
     let loaded = {
         let files = files.clone();
         blocking(move || -> anyhow::Result<_> {

@@ -214,7 +214,7 @@ async fn evaluate_sequence(
         options
             .validate_for_frame(files.width, files.height)
             .with_context(|| format!("{}/{}", sequence.name, files.name))?;
-        let reads = runner.reads(&options, files.frames.len());
+        let reads = runner.reads(&options, files.frames.len(), !files.depth.is_empty());
         let owned = files.clone();
         let (decoded, truth) = tokio::task::spawn_blocking(move || -> anyhow::Result<_> {
             let encoded = owned.encoded()?;

@@ -38,7 +38,7 @@ impl App {
     /// and starts the run pool. Nothing listens yet.
     pub async fn build(args: &ServeArgs) -> anyhow::Result<App> {
         let metrics = prometheus()?;
-        let store = Store::open(&args.data_dir)
+        let store = Store::open_with_blobs(&args.data_dir, args.blob_store.as_deref())
             .await
             .with_context(|| format!("opening the data folder {}", args.data_dir.display()))?;
         let cpu = match args.workers {

@@ -35,6 +35,10 @@ pub enum ApiError {
     /// The options are not valid.
     #[error("{0}")]
     InvalidOptions(String),
+    /// An image a run was posted with does not decode now that a picture is drawn from
+    /// it (a run that did not look at it checked only its header).
+    #[error("{0}")]
+    Undecodable(String),
     #[error("the run queue is full ({capacity} runs accepted and not finished); retry after {retry_after_s} s")]
     QueueFull { capacity: usize, retry_after_s: u64 },
     /// The memory budget is taken by the runs under way (`detail` says how much).
@@ -73,7 +77,7 @@ impl ApiError {
             ApiError::RequestTimeout(_) => StatusCode::REQUEST_TIMEOUT,
             ApiError::PayloadTooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
             ApiError::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
-            ApiError::InvalidOptions(_) => StatusCode::UNPROCESSABLE_ENTITY,
+            ApiError::InvalidOptions(_) | ApiError::Undecodable(_) => StatusCode::UNPROCESSABLE_ENTITY,
             ApiError::QueueFull { .. } | ApiError::MemoryFull { .. } => StatusCode::TOO_MANY_REQUESTS,
             ApiError::NotReady(_) | ApiError::AtLimit(_) => StatusCode::SERVICE_UNAVAILABLE,
             ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
@@ -91,6 +95,7 @@ impl ApiError {
             ApiError::PayloadTooLarge(_) => "payload-too-large",
             ApiError::UnsupportedMediaType(_) => "unsupported-media-type",
             ApiError::InvalidOptions(_) => "invalid-options",
+            ApiError::Undecodable(_) => "undecodable-input",
             ApiError::QueueFull { .. } => "queue-full",
             ApiError::MemoryFull { .. } => "memory-full",
             ApiError::NotReady(_) => "not-ready",

@@ -2,8 +2,15 @@
 //! a page size and a cursor, each checked with a message naming it.
 
 use base64::Engine as _;
+use utoipa::ToSchema;
 
 use super::ApiError;
+
+/// A label filter, `key:value` (the value may be empty, the colon may not be missing).
+#[derive(Debug, ToSchema)]
+#[schema(value_type = String, pattern = "^[^:]*:", example = "drone_id:d7")]
+#[allow(dead_code)] // only the API document reads it: the query is parsed by `parse`
+pub struct LabelFilter(String);
 
 /// Items per page unless `limit` says otherwise, and the most a page may hold.
 pub const DEFAULT_LIMIT: u32 = 50;

@@ -3,7 +3,7 @@
 use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::{Modify, OpenApi};
 
-use super::{error, events, run_view, runs, service, session_stream, sessions};
+use super::{error, events, listing, run_view, runs, service, session_stream, sessions};
 use crate::pipeline;
 use crate::{domain, runner, session};
 
@@ -38,6 +38,7 @@ use crate::{domain, runner, session};
         run_view::Run,
         run_view::FrameInfo,
         runs::RunList,
+        listing::LabelFilter,
         runs::CreateRunJson,
         runs::CreateRunMultipart,
         domain::RunStatus,

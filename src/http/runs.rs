@@ -26,7 +26,7 @@ use crate::runner::admission::{Permit, QueueFull};
 use crate::runner::budget::{Lease, OverBudget};
 use crate::runner::pool::{Job, SessionJob};
 use crate::runner::stages::decode::{decode, Decoded};
-use crate::runner::stages::pictures::StoredImages;
+use crate::runner::stages::pictures::{PictureError, StoredImages};
 use crate::store::{artifact_name, FrameInfo, Ingredients, NewRun, RunFilter, SessionRecord, ARTIFACT_NAMES};
 
 /// The longest `?wait=`, in seconds.
@@ -39,12 +39,13 @@ const RETRY_AFTER_S: u64 = 1;
 /// so a picture of a run that fitted fits).
 const PICTURE_BYTES_PER_PIXEL: u64 = 32;
 
-/// `?wait=` of `POST /v1/runs`.
+/// `?wait=` of `POST /v1/runs` and `GET /v1/runs/{id}`.
 #[derive(Debug, Default, Deserialize, IntoParams)]
 #[serde(deny_unknown_fields)]
 #[into_params(parameter_in = Query)]
 pub struct WaitParams {
     /// Hold the answer until the run ends or this many seconds (0-120) have passed.
+    #[param(minimum = 0, maximum = 120)]
     pub wait: Option<u64>,
 }
 
@@ -53,6 +54,7 @@ pub struct WaitParams {
 #[serde(deny_unknown_fields)]
 pub struct CreateRunJson {
     /// Base64 images (PNG, JPEG, WebP), oldest first; 1 to 16.
+    #[schema(min_items = 1, max_items = 16)]
     pub frames: Vec<String>,
     /// Base64 8- or 16-bit grayscale PNG depth maps, none or one per frame.
     #[serde(default)]
@@ -85,8 +87,9 @@ pub struct ListParams {
     /// Only runs with this status.
     status: Option<RunStatus>,
     /// `key:value`; repeat for several labels, every one must match.
-    label: Option<Vec<String>>,
+    label: Option<Vec<super::listing::LabelFilter>>,
     /// Runs per page, 1-500 (default 50).
+    #[param(minimum = 1, maximum = 500)]
     limit: Option<u32>,
     /// `next_cursor` of the previous page.
     cursor: Option<String>,
@@ -181,12 +184,7 @@ pub(super) async fn accept_posted(
     of: Option<&SessionRecord>,
 ) -> Result<Response, ApiError> {
     let of = of.map_or(BatchOf::Run, BatchOf::Session);
-    let wait = query?.0.wait.unwrap_or(0);
-    if wait > MAX_WAIT_S {
-        return Err(ApiError::BadRequest(format!(
-            "wait must be from 0 to {MAX_WAIT_S} seconds, got {wait}"
-        )));
-    }
+    let wait = checked_wait(query?.0)?;
     if state.shutting_down() {
         return Err(ApiError::NotReady(
             "the service is shutting down; retry on another instance".into(),
@@ -263,7 +261,9 @@ pub(super) async fn submit(
     // What decoding and running it will hold, from the headers; a batch whose headers do
     // not read is refused by the decode, before it allocates.
     check_counts(&batch)?;
-    let reads = state.runner.reads(&options, batch.frames.len());
+    let reads = state
+        .runner
+        .reads(&options, batch.frames.len(), !batch.depth.is_empty());
     let running_bytes = match batch_cost(&batch, state.limits, &reads) {
         Ok(cost) => {
             lease
@@ -345,12 +345,13 @@ async fn store_decoded(
 ) -> Result<(Stored, Arc<Batch>, f64), ApiError> {
     let written = Instant::now();
     let writing = async {
-        let outcome = state.store.write_inputs(id, batch).await;
+        let kept = state.runner.stored_frames(options, batch.frames.len());
+        let outcome = state.store.write_inputs(id, batch, kept).await;
         (outcome, written.elapsed().as_secs_f64() * 1000.0)
     };
     // Decoding is CPU work: off the async threads.
     let (encoded, limits) = (batch.clone(), state.limits);
-    let reads = state.runner.reads(options, batch.frames.len());
+    let reads = state.runner.reads(options, batch.frames.len(), !batch.depth.is_empty());
     let decoding = async {
         let _turn = state.decoding.acquire().await;
         tokio::task::spawn_blocking(move || decode(&encoded, limits, &reads)).await
@@ -381,6 +382,16 @@ async fn store_decoded(
     tracing::info!(run_id = %id, frames = frames.count, width = frames.width, height = frames.height,
         decode_ms, write_ms, "run accepted");
     Ok((stored, batch, decode_ms))
+}
+
+/// The `?wait=` asked for, within its bound.
+fn checked_wait(params: WaitParams) -> Result<u64, ApiError> {
+    match params.wait.unwrap_or(0) {
+        wait if wait > MAX_WAIT_S => Err(ApiError::BadRequest(format!(
+            "wait must be from 0 to {MAX_WAIT_S} seconds, got {wait}"
+        ))),
+        wait => Ok(wait),
+    }
 }
 
 async fn wait_for(state: &AppState, run: Run, wait: Duration) -> Result<Run, ApiError> {
@@ -474,7 +485,8 @@ async fn read_multipart(mut multipart: Multipart) -> Result<(EncodedBatch, Optio
             }
         }
     }
-    Ok((batch, options))
+    // `null` options are no options, as in a JSON batch.
+    Ok((batch, options.filter(|o| !o.is_null())))
 }
 
 /// A part's bytes, joined once at their final size (`Field::bytes` grows its buffer
@@ -531,9 +543,10 @@ fn read_json(body: &[u8]) -> Result<(EncodedBatch, Option<serde_json::Value>), A
     get,
     path = "/v1/runs/{id}",
     tag = "runs",
-    params(("id" = Uuid, Path, description = "The run's id")),
+    params(("id" = Uuid, Path, description = "The run's id"), WaitParams),
     responses(
-        (status = 200, description = "The run", body = Run),
+        (status = 200, description = "The run (with `?wait=`, once it ended or the wait is over)", body = Run),
+        (status = 400, description = "The id is not a UUID, or `wait` is out of range", body = Problem, content_type = "application/problem+json"),
         (status = 401, description = "Missing or wrong key", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such run", body = Problem, content_type = "application/problem+json"),
     ),
@@ -542,9 +555,18 @@ fn read_json(body: &[u8]) -> Result<(EncodedBatch, Option<serde_json::Value>), A
 pub async fn get_run(
     State(state): State<AppState>,
     path: Result<Path<String>, PathRejection>,
+    query: Result<Query<WaitParams>, QueryRejection>,
 ) -> Result<Json<Run>, ApiError> {
     let id = run_id(&path?.0)?;
-    current(&state, id).await?.map(Json).ok_or_else(|| no_run(id))
+    let wait = checked_wait(query?.0)?;
+    let run = current(&state, id).await?.ok_or_else(|| no_run(id))?;
+    // A client following a run holds one request instead of polling.
+    let run = if wait > 0 && !run.status.is_final() {
+        wait_for(&state, run, Duration::from_secs(wait)).await?
+    } else {
+        run
+    };
+    Ok(Json(run))
 }
 
 /// List runs, newest first.
@@ -600,6 +622,7 @@ fn parse_list_query(pairs: &[(String, String)]) -> Result<RunFilter, ApiError> {
     params(("id" = Uuid, Path, description = "The run's id")),
     responses(
         (status = 204, description = "Canceled (if it had not ended) and deleted"),
+        (status = 400, description = "The id is not a UUID", body = Problem, content_type = "application/problem+json"),
         (status = 401, description = "Missing or wrong key", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such run", body = Problem, content_type = "application/problem+json"),
     ),
@@ -641,8 +664,12 @@ pub async fn delete_run(
         (status = 200, description = "The picture (drawn when first fetched, then kept); `ETag` and \
             `Cache-Control: immutable`", content_type = "image/png"),
         (status = 304, description = "The picture has not changed (`If-None-Match` names its `ETag`)"),
+        (status = 400, description = "The id is not a UUID", body = Problem, content_type = "application/problem+json"),
         (status = 401, description = "Missing or wrong key", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such run, name, or picture of this run", body = Problem,
+            content_type = "application/problem+json"),
+        (status = 422, description = "The decision frame or depth map the run was posted with does not decode \
+            (a run that did not look at it checked only its header)", body = Problem,
             content_type = "application/problem+json"),
         (status = 429, description = "Drawing the picture does not fit in the memory budget now", body = Problem,
             content_type = "application/problem+json",
@@ -728,7 +755,12 @@ async fn draw_picture(
         })
         .await
         .map_err(|e| ApiError::Internal(format!("drawing {name} of run {id} stopped: {e}")))?
-        .map_err(|e| ApiError::Internal(format!("the stored pictures of run {id} cannot be read: {e}")))?;
+        .map_err(|e| match e {
+            PictureError::Posted(e) => ApiError::Undecodable(format!("{name} of run {id} cannot be drawn: {e}")),
+            PictureError::Stored(e) => {
+                ApiError::Internal(format!("the stored pictures of run {id} cannot be read: {e}"))
+            }
+        })?;
     let Some(png) = drawn.map(Bytes::from) else {
         return Ok(None);
     };

@@ -112,8 +112,9 @@ pub struct SessionListParams {
     /// Only sessions with this status.
     status: Option<SessionStatus>,
     /// `key:value`; repeat for several labels, every one must match.
-    label: Option<Vec<String>>,
+    label: Option<Vec<super::listing::LabelFilter>>,
     /// Sessions per page, 1-500 (default 50).
+    #[param(minimum = 1, maximum = 500)]
     limit: Option<u32>,
     /// `next_cursor` of the previous page.
     cursor: Option<String>,
@@ -218,6 +219,7 @@ pub async fn create_session(State(state): State<AppState>, body: Bytes) -> Resul
     params(("id" = Uuid, Path, description = "The session's id")),
     responses(
         (status = 200, description = "The session", body = Session),
+        (status = 400, description = "The id is not a UUID", body = Problem, content_type = "application/problem+json"),
         (status = 401, description = "Missing or wrong key", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such session", body = Problem, content_type = "application/problem+json"),
     ),
@@ -273,6 +275,7 @@ fn parse_list_query(pairs: &[(String, String)]) -> Result<SessionFilter, ApiErro
     params(("id" = Uuid, Path, description = "The session's id")),
     responses(
         (status = 200, description = "Closed (or closed already)", body = Session),
+        (status = 400, description = "The id is not a UUID", body = Problem, content_type = "application/problem+json"),
         (status = 401, description = "Missing or wrong key", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such session", body = Problem, content_type = "application/problem+json"),
     ),
@@ -312,6 +315,7 @@ pub(super) async fn close(state: &AppState, id: Uuid, reason: &str) -> Result<()
     params(("id" = Uuid, Path, description = "The session's id")),
     responses(
         (status = 204, description = "Deleted with its runs"),
+        (status = 400, description = "The id is not a UUID", body = Problem, content_type = "application/problem+json"),
         (status = 401, description = "Missing or wrong key", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such session", body = Problem, content_type = "application/problem+json"),
     ),

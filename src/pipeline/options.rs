@@ -139,8 +139,10 @@ pub struct ElevationParams {
     /// Look for elevation hazards when a camera is given (false: the paper's gradient step alone).
     pub enabled: bool,
     /// A pixel standing more than this above the ground is a hazard, metres.
+    #[schema(minimum = 0.01, maximum = 100.0)]
     pub max_height_m: f64,
     /// A pixel lying more than this below the ground is a hazard, metres.
+    #[schema(minimum = 0.01, maximum = 100.0)]
     pub max_depth_m: f64,
 }
 
@@ -170,16 +172,22 @@ impl ElevationParams {
 #[serde(default, deny_unknown_fields)]
 pub struct GradientParams {
     /// Gaussian σ in pixels (kernel radius 4σ).
+    #[schema(exclusive_minimum = 0.0, maximum = 20.0)]
     pub sigma: f32,
     /// The normalised depth is scaled by this before gradients (255: 8-bit levels).
+    #[schema(exclusive_minimum = 0.0, maximum = 65535.0)]
     pub depth_levels: f32,
     /// Gradient magnitude strictly below this is "flat enough".
+    #[schema(minimum = 0.0)]
     pub tau_g: f32,
     /// Side of the square window of the flat fraction (odd).
+    #[schema(minimum = 1, maximum = 101)]
     pub window: usize,
     /// A pixel is flat when at least this fraction of its window is sub-threshold.
+    #[schema(minimum = 0.0, maximum = 1.0)]
     pub gamma: f32,
     /// Side of the square kernel of the opening and closing (odd).
+    #[schema(minimum = 1, maximum = 101)]
     pub morph_kernel: usize,
     /// Flat components smaller than this become unsafe; default `round(0.001·W·H)`.
     pub min_flat_area_px: Option<usize>,
@@ -252,14 +260,19 @@ pub struct RunOptions {
     /// Initial hazard vocabulary; default VisDrone-10.
     pub prompts: Option<Vec<String>>,
     /// Minimum safe ratio of a feasible candidate.
+    #[schema(exclusive_minimum = 0.0, maximum = 1.0)]
     pub eta: f64,
     /// Candidate radius in pixels when no pad is found.
+    #[schema(minimum = 1.0, maximum = 10000.0)]
     pub radius_px: f64,
     /// Feasible candidates kept (and shown to the ranking agent).
+    #[schema(minimum = 1, maximum = 1000)]
     pub top_k: usize,
-    /// Zones returned.
+    /// Zones returned: at most this many, and no more than the `top_k` candidates kept.
+    #[schema(minimum = 1, maximum = 100)]
     pub top_n: usize,
     /// VLM refinement rounds.
+    #[schema(minimum = 0, maximum = 5)]
     pub refine_rounds: u32,
     /// Where the pad is, `[x, y, w, h]` in pixels of the decision frame, when the client knows.
     pub pad_bbox: Option<[f64; 4]>,
@@ -270,11 +283,13 @@ pub struct RunOptions {
     /// How depth values are read: the pictures, the VLM's depth images and the ground fit depend on it.
     pub depth_convention: DepthConvention,
     /// How many times agent 1 is asked (1-5); the majority verdict wins.
+    #[schema(minimum = 1, maximum = 5)]
     pub vlm_samples: u32,
     /// The drone's camera and pose; with it, heights above the ground and zones in metres.
     pub camera: Option<Camera>,
     /// The parcel's footprint plus margin, metres: candidates are ground disks of this radius
     /// (needs `camera`); default the pad's, else 0.5.
+    #[schema(minimum = 0.05, maximum = 50.0)]
     pub drop_radius_m: Option<f64>,
     /// Which heights above or below the ground are hazards (needs `camera`).
     pub elevation: ElevationParams,
@@ -377,9 +392,6 @@ impl RunOptions {
         }
         if self.top_n == 0 || self.top_n > 100 {
             return Err(format!("top_n must be from 1 to 100, got {}", self.top_n));
-        }
-        if self.top_n > self.top_k {
-            return Err(format!("top_n ({}) must not exceed top_k ({})", self.top_n, self.top_k));
         }
         if self.refine_rounds > 5 {
             return Err(format!("refine_rounds must be from 0 to 5, got {}", self.refine_rounds));

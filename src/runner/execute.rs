@@ -8,7 +8,7 @@ use thiserror::Error;
 use super::coverage::{self, Looked};
 use super::plan::Plan;
 use super::stages::decode::{self, Decoded};
-use super::stages::pictures::{DepthPicture, Pictures};
+use super::stages::pictures::{drawn_over_the_frame, DepthPicture, Pictures};
 use super::stages::refine::RefineInput;
 use super::stages::zones::ZoneInput;
 use super::stages::{self, depth, elevation, geometry, rank, refine, semantic, zones};
@@ -68,6 +68,9 @@ pub enum RunError {
     /// A CPU stage broke (a bug, not the client's fault).
     #[error(transparent)]
     Cpu(#[from] CpuError),
+    /// A stage needed an image its plan did not decode (a bug in the plan).
+    #[error("the run needed {0}, which its plan did not decode")]
+    NotDecoded(&'static str),
 }
 
 /// How runs are executed in this process: its backends and CPU workers.
@@ -112,9 +115,23 @@ impl Runner {
         Ok(self.cpu.run(work).await?)
     }
 
-    /// The images of a batch of `frame_count` frames a run with `options` reads.
-    pub fn reads(&self, options: &RunOptions, frame_count: usize) -> Reads {
-        Plan::resolve(options, &self.backends, frame_count).0.reads()
+    /// The images of a batch of `frame_count` frames (with depth maps or not) a run with
+    /// `options` reads: the decision frame only when a stage or a picture drawn at the
+    /// run's end looks at it.
+    pub fn reads(&self, options: &RunOptions, frame_count: usize, depth_posted: bool) -> Reads {
+        let frame_pictures = self
+            .eager_pictures
+            .as_ref()
+            .is_none_or(|names| names.iter().any(|name| drawn_over_the_frame(name)));
+        Plan::resolve(options, &self.backends, frame_count)
+            .0
+            .reads(depth_posted, frame_pictures)
+    }
+
+    /// How many of a batch's last frames are stored for its run (see [`Plan::stored_frames`]).
+    pub fn stored_frames(&self, options: &RunOptions, frame_count: usize) -> usize {
+        let method = options.method.unwrap_or_else(|| self.default_method());
+        Plan::stored_frames(method, options, frame_count)
     }
 
     /// Decodes on a CPU worker what a run of `encoded` with `options` reads.
@@ -124,7 +141,7 @@ impl Runner {
         limits: DecodeLimits,
         options: &RunOptions,
     ) -> Result<Decoded, RunError> {
-        let reads = self.reads(options, encoded.frames.len().max(1));
+        let reads = self.reads(options, encoded.frames.len().max(1), !encoded.depth.is_empty());
         Ok(self.cpu(move || decode::decode(&encoded, limits, &reads)).await??)
     }
 
@@ -158,7 +175,7 @@ impl Runner {
         run.ran_before(Stage::Decode, decode_ms);
         let (plan, fallback) = Plan::resolve(options, &self.backends, batch.frame_count());
         run.warnings.extend(fallback);
-        let decision = batch.decision_frame().clone();
+        let decision = batch.decision_frame().cloned();
         let initial_prompts = options.initial_prompts();
         let client_hazards = batch.hazard_mask.clone().map(Arc::new);
 
@@ -227,7 +244,7 @@ impl Runner {
         let semantic = semantic::hazards(
             self,
             plan.semantic,
-            &decision,
+            &batch,
             &initial_prompts,
             options.pad_bbox,
             client_hazards.clone(),

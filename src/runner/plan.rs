@@ -38,7 +38,8 @@ pub struct Plan {
     pub agent_ranking: bool,
     /// How many of the last frames motion compares; 0: no motion (disabled, or one frame).
     pub motion_frames: usize,
-    /// How many of the last frames are decoded.
+    /// How many of the last frames a VLM or motion looks at (0: none; whether the
+    /// decision frame is looked at otherwise is [`Plan::reads`]'s to say).
     pub frames_read: usize,
 }
 
@@ -57,6 +58,23 @@ impl Plan {
     pub fn resolve(options: &RunOptions, backends: &Backends, frame_count: usize) -> (Plan, Option<Warning>) {
         let asked = options.method.unwrap_or_else(|| Plan::default_method(backends));
         let (method, fallback) = runnable(asked, backends);
+        (Plan::of(method, options, frame_count), fallback)
+    }
+
+    /// How many of a batch's last frames (with their depth maps) are stored for its run:
+    /// those a run of `method` could read whatever backends it finds when it runs (a
+    /// restart may find a VLM the first process lacked; a fallback reads less than the
+    /// method it replaces), and at least the decision frame, which its pictures are drawn
+    /// from. The frames before them are checked from their headers and not kept: no run
+    /// of this method would read them.
+    pub fn stored_frames(method: Method, options: &RunOptions, frame_count: usize) -> usize {
+        Plan::of(method, options, frame_count)
+            .frames_read
+            .clamp(1, frame_count.max(1))
+    }
+
+    /// The plan of `method` with every backend it needs.
+    fn of(method: Method, options: &RunOptions, frame_count: usize) -> Plan {
         let agents = method == Method::Seesay;
         let geometry = matches!(
             method,
@@ -81,13 +99,13 @@ impl Plan {
             n if options.motion.enabled && n >= 2 => n,
             _ => 0,
         };
-        // A VLM sees every frame; motion the last few; the rest the decision frame.
+        // A VLM sees every frame; motion the last few.
         let frames_read = if refine_rounds > 0 || agents {
             frame_count
         } else {
-            motion_frames.max(1)
+            motion_frames
         };
-        let plan = Plan {
+        Plan {
             method,
             depth_frames,
             geometry,
@@ -97,17 +115,22 @@ impl Plan {
             agent_ranking: agents,
             motion_frames,
             frames_read,
-        };
-        (plan, fallback)
+        }
     }
 }
 
 impl Plan {
     /// The images of a batch this plan reads: every frame when a VLM sees them, the last
-    /// few when motion compares them, else the decision frame; the depth maps it uses.
-    pub fn reads(&self) -> Reads {
+    /// few when motion compares them, the decision frame when a stage looks at it (a
+    /// detector, a depth model for a batch posted without depth, `frame_pictures` drawn
+    /// at the run's end), else no frame; the depth maps it uses. A method that reads
+    /// the client's depth alone decodes one depth map: its pictures decode the stored
+    /// frame when they are drawn.
+    pub fn reads(&self, depth_posted: bool, frame_pictures: bool) -> Reads {
+        let looks_at_decision_frame =
+            self.semantic != Semantic::None || (!depth_posted && !self.depth_frames.is_empty()) || frame_pictures;
         Reads {
-            recent_frames: self.frames_read,
+            recent_frames: self.frames_read.max(usize::from(looks_at_decision_frame)),
             motion_frames: self.motion_frames,
             depth_of: self.depth_frames.clone(),
         }
@@ -158,6 +181,61 @@ mod tests {
             (plan.semantic, plan.refine_rounds, plan.agent_ranking),
             (Semantic::None, 0, false)
         );
+    }
+
+    #[test]
+    fn the_decision_frame_is_decoded_only_when_a_stage_looks_at_it() {
+        let (gradient, _) = plan(Method::Gradient, 5);
+        assert_eq!(gradient.reads(true, false).recent_frames, 0, "the client's depth alone");
+        assert_eq!(gradient.reads(false, false).recent_frames, 1, "a depth model sees it");
+        assert_eq!(gradient.reads(true, true).recent_frames, 1, "pictures drawn at the end");
+        let with_detector = Plan {
+            semantic: Semantic::Detector,
+            ..gradient.clone()
+        };
+        assert_eq!(with_detector.reads(true, false).recent_frames, 1, "a detector sees it");
+        let moving = RunOptions {
+            method: Some(Method::Gradient),
+            motion: crate::pipeline::motion::MotionParams {
+                enabled: true,
+                ..Default::default()
+            },
+            ..RunOptions::default()
+        };
+        let (motion, _) = Plan::resolve(&moving, &Backends::default(), 5);
+        assert_eq!(motion.reads(true, false).recent_frames, motion.motion_frames);
+        assert!(motion.motion_frames >= 2);
+    }
+
+    #[test]
+    fn a_batch_keeps_the_frames_its_method_could_read_with_every_backend() {
+        let options = RunOptions::default();
+        assert_eq!(Plan::stored_frames(Method::Gradient, &options, 5), 1);
+        assert_eq!(Plan::stored_frames(Method::DetectorGeometry, &options, 5), 1);
+        // Seesay falls back without its backends, but a restart may find them.
+        assert_eq!(Plan::stored_frames(Method::Seesay, &options, 5), 5);
+        let moving = RunOptions {
+            motion: crate::pipeline::motion::MotionParams {
+                enabled: true,
+                frames: 3,
+                ..Default::default()
+            },
+            ..RunOptions::default()
+        };
+        assert_eq!(Plan::stored_frames(Method::Gradient, &moving, 5), 3);
+        assert_eq!(Plan::stored_frames(Method::Gradient, &moving, 1), 1);
+        // Whatever the backends, a run reads no frame before the ones kept.
+        for method in [Method::Seesay, Method::VlmBoxes, Method::FlatGround, Method::Geometry] {
+            let asked = RunOptions {
+                method: Some(method),
+                ..moving.clone()
+            };
+            let (plan, _) = Plan::resolve(&asked, &Backends::default(), 5);
+            let reads = plan.reads(false, true);
+            let kept = Plan::stored_frames(method, &asked, 5);
+            assert!(reads.recent_frames <= kept, "{method}");
+            assert!(reads.depth_of.iter().all(|&i| i >= 5 - kept), "{method}");
+        }
     }
 
     #[test]

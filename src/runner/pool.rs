@@ -404,7 +404,9 @@ async fn decode_stored(
         .load_batch(id)
         .await
         .map_err(|e| RunFailure::new("storage", e.to_string()))?;
-    let reads = context.runner.reads(options, encoded.frames.len().max(1));
+    let reads = context
+        .runner
+        .reads(options, encoded.frames.len().max(1), !encoded.depth.is_empty());
     let (decoding, running) = batch_cost(&encoded, context.limits, &reads).map_or((0, 0), |c| (c.decoding, c.running));
     let mut share = context.budget.as_ref().map(|budget| budget.lease_anyway(decoding));
     let decoded = context.runner.decode(encoded, context.limits, options).await;

@@ -56,7 +56,7 @@ impl LocalBlobs {
 }
 
 /// `part` of `key`, when it names a file or folder inside its parent.
-fn checked<'a>(part: &'a str, key: &str) -> std::io::Result<&'a str> {
+pub(super) fn checked<'a>(part: &'a str, key: &str) -> std::io::Result<&'a str> {
     if matches!(part, "" | "." | "..") || part.contains('/') {
         return Err(std::io::Error::new(
             std::io::ErrorKind::InvalidInput,

@@ -8,9 +8,11 @@
 //! - `seesay.db` (WAL mode, `synchronous = FULL`: a run answered 202 survives
 //!   a power cut, not only a crash of the process), holding the runs, their
 //!   labels and their events, and the sessions with their labels.
-//! - `runs/<id>/inputs/{frame,depth}-<position>`: the posted images, byte for
-//!   byte, written and synced before the run's row is inserted, so a stored run
-//!   always has its batch. Files, not BLOBs: a 10 MiB batch through SQLite was
+//! - `runs/<id>/inputs/{frame,depth}-<position>` and `mask-0`: the posted images
+//!   a run of the batch's method may read (every frame for a VLM, the few motion
+//!   compares, else the decision frame; their depth maps; the hazard mask), byte
+//!   for byte, written and synced before the run's row is inserted, so a stored
+//!   run always has its batch. Files, not BLOBs: a 10 MiB batch through SQLite was
 //!   copied four times and written twice (WAL, then checkpoint), and the
 //!   checkpoint landed on an unlucky request's commit (`seesay-load`: 202 p99
 //!   112 ms before, see README). The `run_inputs` table of migration 0001 held
@@ -30,6 +32,7 @@
 
 mod blobs;
 mod model;
+mod objects;
 mod sqlite;
 
 use std::collections::BTreeMap;
@@ -54,6 +57,7 @@ pub use model::{
     artifact_name, DecidedBatch, FrameInfo, NewRun, NewSession, QueuedRun, Recovery, RunFilter, RunPage, RunRecord,
     SessionFilter, SessionPage, SessionRecord, StoreError, ARTIFACT_NAMES,
 };
+use objects::ObjectBlobs;
 use sqlite::{Database, Ending};
 
 /// The blob prefix of every run's files, and the folder of them in `--data-dir`.
@@ -77,7 +81,7 @@ fn input_name(kind: &str, position: usize) -> String {
 /// Reads back a name of [`input_name`].
 fn parse_input_name(name: &str) -> Option<(&str, usize)> {
     let (kind, position) = name.split_once('-')?;
-    matches!(kind, "frame" | "depth").then_some(())?;
+    matches!(kind, "frame" | "depth" | "mask").then_some(())?;
     Some((kind, position.parse().ok()?))
 }
 
@@ -97,13 +101,20 @@ impl Store {
     /// Opens (creating if needed) the database in `data_dir` and applies the migrations;
     /// the files live in the same folder.
     pub async fn open(data_dir: &Path) -> Result<Store, StoreError> {
+        Store::open_with_blobs(data_dir, None).await
+    }
+
+    /// [`Store::open`] with the blobs in the object store `blob_store` names
+    /// (`s3://bucket/prefix`) instead of the data folder.
+    pub async fn open_with_blobs(data_dir: &Path, blob_store: Option<&str>) -> Result<Store, StoreError> {
         // `runs/` exists from the first start on, empty or not (the layout above).
         tokio::fs::create_dir_all(data_dir.join(RUNS)).await?;
-        let database = Database::open(&data_dir.join("seesay.db")).await?;
-        let store = Store {
-            database,
-            blobs: Arc::new(LocalBlobs::new(data_dir)),
+        let blobs: Arc<dyn BlobStore> = match blob_store {
+            None => Arc::new(LocalBlobs::new(data_dir)),
+            Some(url) => Arc::new(ObjectBlobs::open(url).map_err(StoreError::BlobStore)?),
         };
+        let database = Database::open(&data_dir.join("seesay.db")).await?;
+        let store = Store { database, blobs };
         store.move_inputs_out_of_the_database().await?;
         Ok(store)
     }
@@ -130,17 +141,27 @@ impl Store {
         self.database.ping().await
     }
 
-    /// Writes a batch's images exactly as posted, each synced, into the folder of run `id`.
-    /// Its run is stored after this ([`Store::insert_run`]); until then nothing lists it.
-    pub async fn write_inputs(&self, id: Uuid, batch: &EncodedBatch) -> Result<(), StoreError> {
+    /// Writes the images of a batch its run may read exactly as posted, each synced, into
+    /// the folder of run `id`: the last `kept_frames` frames with their depth maps, and
+    /// the hazard mask. The frames before them no run of its method reads (see
+    /// `Plan::stored_frames`); a re-run reads the kept ones as its batch. Its run is
+    /// stored after this ([`Store::insert_run`]); until then nothing lists it.
+    pub async fn write_inputs(&self, id: Uuid, batch: &EncodedBatch, kept_frames: usize) -> Result<(), StoreError> {
+        let first = batch.frames.len().saturating_sub(kept_frames);
+        let mask = batch
+            .hazard_mask
+            .iter()
+            .map(|bytes| (input_name("mask", 0), bytes.clone()));
         let files = [("frame", &batch.frames), ("depth", &batch.depth)]
             .into_iter()
             .flat_map(|(kind, images)| {
                 images
                     .iter()
                     .enumerate()
+                    .skip(first)
                     .map(move |(position, bytes)| (input_name(kind, position), bytes.clone()))
             })
+            .chain(mask)
             .collect();
         Ok(self.blobs.put_all(&inputs_prefix(id), files).await?)
     }
@@ -450,6 +471,7 @@ impl RunJournal for Journal {
                 .ok_or_else(|| unreadable(std::io::ErrorKind::NotFound.into()))?;
             match kind.as_str() {
                 "frame" => batch.frames.push(bytes),
+                "mask" => batch.hazard_mask = Some(bytes),
                 _ => batch.depth.push(bytes),
             }
         }
@@ -550,7 +572,7 @@ mod tests {
             hazard_mask: None,
         };
         let id = Uuid::now_v7();
-        store.write_inputs(id, &batch).await.unwrap();
+        store.write_inputs(id, &batch, frames).await.unwrap();
         store
             .insert_run(NewRun {
                 id,
@@ -578,11 +600,37 @@ mod tests {
     }
 
     #[tokio::test]
+    async fn a_batch_keeps_the_frames_its_method_reads_with_their_depth_and_the_hazard_mask() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path()).await.unwrap();
+        let batch = EncodedBatch {
+            frames: (0..5).map(|i| shaded_png(8, 6, i)).collect(),
+            depth: (0..5).map(|i| shaded_png(8, 6, 100 + i)).collect(),
+            hazard_mask: Some(png(8, 6)),
+        };
+        let id = Uuid::now_v7();
+        store.write_inputs(id, &batch, 2).await.unwrap();
+        let mut stored: Vec<String> = std::fs::read_dir(dir.path().join(format!("runs/{id}/inputs")))
+            .unwrap()
+            .map(|e| e.unwrap().file_name().into_string().unwrap())
+            .collect();
+        stored.sort();
+        assert_eq!(stored, ["depth-3", "depth-4", "frame-3", "frame-4", "mask-0"]);
+        let back = journal(&store).load_batch(id).await.unwrap();
+        assert_eq!(back.frames, batch.frames[3..]);
+        assert_eq!(back.depth, batch.depth[3..]);
+        assert_eq!(
+            back.hazard_mask, batch.hazard_mask,
+            "a re-run keeps the client's hazards"
+        );
+    }
+
+    #[tokio::test]
     async fn a_batch_whose_run_was_never_stored_is_removed_at_start() {
         let (dir, store, kept) = store_with_run(2).await;
         let orphan = Uuid::now_v7();
         store
-            .write_inputs(orphan, &journal(&store).load_batch(kept).await.unwrap())
+            .write_inputs(orphan, &journal(&store).load_batch(kept).await.unwrap(), 2)
             .await
             .unwrap();
         std::fs::create_dir(dir.path().join("runs/not-a-run")).unwrap();

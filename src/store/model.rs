@@ -37,6 +37,9 @@ pub enum StoreError {
     Io(#[from] std::io::Error),
     #[error("stored data is damaged: {0}")]
     Corrupt(String),
+    /// `--blob-store` names no object store this service can use.
+    #[error("{0}")]
+    BlobStore(String),
     /// A batch for a session that is closed (or gone).
     #[error("session {0} is closed: it takes no more batches; open a new session")]
     SessionClosed(Uuid),
@@ -49,8 +52,12 @@ impl StoreError {
     /// True when the data folder cannot take writes (disk full, read-only, I/O failing):
     /// the service is unavailable for new runs, not broken, and recovers with the storage.
     pub fn is_storage_unavailable(&self) -> bool {
-        // ENOSPC, EROFS, EDQUOT, EIO.
-        let os_error = |e: &std::io::Error| matches!(e.raw_os_error(), Some(28 | 30 | 122 | 5));
+        // ENOSPC, EROFS, EDQUOT, EIO; an object store that failed.
+        let os_error = |e: &std::io::Error| {
+            matches!(e.raw_os_error(), Some(28 | 30 | 122 | 5))
+                || e.get_ref()
+                    .is_some_and(|inner| inner.is::<super::objects::ObjectStoreFailed>())
+        };
         match self {
             StoreError::Io(e) => os_error(e),
             StoreError::Database(sqlx::Error::Io(e)) => os_error(e),

@@ -301,6 +301,17 @@ pub async fn get_json(server: &Server, path: &str) -> (u16, Value) {
     (status, serde_json::from_str(&text).unwrap_or(Value::String(text)))
 }
 
+/// Sends `DELETE path`; answers the status.
+pub async fn delete_status(server: &Server, path: &str) -> u16 {
+    client()
+        .delete(server.url(path))
+        .send()
+        .await
+        .unwrap()
+        .status()
+        .as_u16()
+}
+
 /// Polls a run until it has ended; panics after `timeout`.
 pub async fn wait_until_final(server: &Server, id: &str, timeout: Duration) -> Value {
     let deadline = Instant::now() + timeout;

@@ -16,7 +16,16 @@ pub mod zones;
 
 use std::sync::Arc;
 
+use image::RgbImage;
+
+use crate::pipeline::decode::Batch;
 use crate::pipeline::Mask;
+use crate::runner::RunError;
+
+/// The batch's decision frame, for a stage that looks at it (its plan decoded it).
+pub fn decision_frame(batch: &Batch) -> Result<&Arc<RgbImage>, RunError> {
+    batch.decision_frame().ok_or(RunError::NotDecoded("the decision frame"))
+}
 
 /// `a ∨ b`, where a missing map counts as all safe (the pessimistic fusion).
 pub fn fuse(a: Option<&Mask>, b: Option<&Mask>, width: usize, height: usize) -> Mask {

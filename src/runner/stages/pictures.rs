@@ -44,7 +44,9 @@ pub struct DepthPicture {
 
 /// Everything the pictures of a run are drawn from.
 pub struct Pictures {
-    pub decision: Arc<RgbImage>,
+    /// The decision frame, when the run decoded it (else the pictures over it are drawn
+    /// when fetched, from the stored frame).
+    pub decision: Option<Arc<RgbImage>>,
     pub depth: Option<DepthPicture>,
     pub depth_convention: DepthConvention,
     /// What heights above the ground are measured from (with a camera and a trusted ground fit).
@@ -68,6 +70,11 @@ pub struct Pictures {
 /// The pictures that are masks, with the mask each shows: always drawn at the
 /// run's end, since the others are drawn from them.
 const MASK_PICTURES: [&str; 4] = ["safety_map", "gradient_mask", "detector_mask", "detector_mask_refined"];
+
+/// Whether picture `name` is drawn over the decision frame (all but the masks and the depth view).
+pub fn drawn_over_the_frame(name: &str) -> bool {
+    !MASK_PICTURES.contains(&name) && name != "depth"
+}
 
 /// The file holding the initial hazards when they differ from the final ones.
 pub const INITIAL_MASK_FILE: &str = "initial_unsafe.png";
@@ -206,8 +213,9 @@ impl Pictures {
 
     /// [`Pictures::draw`], with the final hazards washed over the frame once for every overlay.
     fn draw_with(&self, name: &str, wash: &OnceLock<RgbImage>) -> Option<Vec<u8>> {
-        let wash = || wash.get_or_init(|| render::hazard_wash(&self.decision, &self.final_unsafe));
         let caption = self.caption.as_str();
+        let frame = || self.decision.as_deref();
+        let wash = || frame().map(|frame| wash.get_or_init(|| render::hazard_wash(frame, &self.final_unsafe)));
         Some(match name {
             "depth" => {
                 let d = self.depth.as_ref()?;
@@ -216,7 +224,7 @@ impl Pictures {
             "height_map" => {
                 let source = self.heights.as_ref()?;
                 render::encode_png(&render::height_picture(
-                    &self.decision,
+                    frame()?,
                     &source.heights(),
                     &source.params,
                     &self.zones,
@@ -225,14 +233,14 @@ impl Pictures {
                 ))
             }
             "overlay_initial" if self.initial_unsafe != self.final_unsafe => render::encode_png(
-                &render::hazard_overlay(&render::hazard_wash(&self.decision, &self.initial_unsafe), caption),
+                &render::hazard_overlay(&render::hazard_wash(frame()?, &self.initial_unsafe), caption),
             ),
-            "overlay_initial" | "overlay" => render::encode_png(&render::hazard_overlay(wash(), caption)),
-            "ranked_overlay" => render::encode_png(&render::ranked_overlay(wash(), &self.zones, &self.pad, caption)),
-            "motion" => render::encode_png(&render::motion_picture(wash(), self.tracks.as_ref()?, caption)),
-            "no_candidate_overlay" => render::encode_png(&render::no_candidate_overlay(wash(), &self.pad, caption)),
+            "overlay_initial" | "overlay" => render::encode_png(&render::hazard_overlay(wash()?, caption)),
+            "ranked_overlay" => render::encode_png(&render::ranked_overlay(wash()?, &self.zones, &self.pad, caption)),
+            "motion" => render::encode_png(&render::motion_picture(wash()?, self.tracks.as_ref()?, caption)),
+            "no_candidate_overlay" => render::encode_png(&render::no_candidate_overlay(wash()?, &self.pad, caption)),
             "candidates_overlay" => render::encode_png(&render::candidates_overlay(
-                &render::safety_overlay(&self.decision, &self.final_unsafe),
+                &render::safety_overlay(frame()?, &self.final_unsafe),
                 &self.candidates,
             )),
             mask if MASK_PICTURES.contains(&mask) => render::encode_png(&render::mask_image(self.mask_of(mask)?)),
@@ -273,11 +281,24 @@ impl Pictures {
     }
 }
 
+/// Why a picture cannot be drawn from what its run stored.
+#[derive(Debug, thiserror::Error)]
+pub enum PictureError {
+    /// The frame or depth map as the client posted it does not decode: a run that did
+    /// not look at an image checked only its header when it was accepted.
+    #[error("{0}")]
+    Posted(PipelineError),
+    /// What the run stored itself (its masks) is missing or broken.
+    #[error("{0}")]
+    Stored(PipelineError),
+}
+
 impl PictureRecipe {
     /// What picture `name` of a run is drawn from, out of its recipe and stored
-    /// images: only what that picture shows is decoded (the depth map for the
-    /// depth pictures, the initial hazards for their overlay).
-    pub fn load(self, images: StoredImages<'_>, limits: DecodeLimits, name: &str) -> Result<Pictures, PipelineError> {
+    /// images: only what that picture shows is decoded (the decision frame for the
+    /// pictures over it, the depth map for the depth pictures, the initial hazards for
+    /// their overlay).
+    pub fn load(self, images: StoredImages<'_>, limits: DecodeLimits, name: &str) -> Result<Pictures, PictureError> {
         let depth_picture = matches!(name, "depth" | "height_map");
         let mask = |file: &str| -> Result<Option<Arc<Mask>>, PipelineError> {
             images
@@ -290,21 +311,24 @@ impl PictureRecipe {
             what: what.into(),
             reason: "it is missing".into(),
         };
-        let final_unsafe = mask("safety_map.png")?.ok_or_else(|| missing("the stored safety map"))?;
+        let final_unsafe = mask("safety_map.png")
+            .and_then(|m| m.ok_or_else(|| missing("the stored safety map")))
+            .map_err(PictureError::Stored)?;
         let initial_unsafe = if self.initial_differs && name == "overlay_initial" {
-            mask(INITIAL_MASK_FILE)?.ok_or_else(|| missing("the stored initial hazards"))?
+            mask(INITIAL_MASK_FILE)
+                .and_then(|m| m.ok_or_else(|| missing("the stored initial hazards")))
+                .map_err(PictureError::Stored)?
         } else {
             final_unsafe.clone()
         };
-        let decision = Arc::new(decode_frame(
-            images.decision_frame,
-            "the stored decision frame",
-            limits,
-        )?);
+        let decision = drawn_over_the_frame(name)
+            .then(|| decode_frame(images.decision_frame, "the posted decision frame", limits).map(Arc::new))
+            .transpose()
+            .map_err(PictureError::Posted)?;
         let raw = match (self.depth_posted, images.decision_depth) {
-            (true, Some(bytes)) if depth_picture => {
-                Some(Arc::new(decode_depth(bytes, "the stored depth map", limits)?))
-            }
+            (true, Some(bytes)) if depth_picture => Some(Arc::new(
+                decode_depth(bytes, "the posted depth map", limits).map_err(PictureError::Posted)?,
+            )),
             _ => None,
         };
         let depth = raw.as_ref().map(|raw| DepthPicture {
@@ -410,7 +434,7 @@ mod tests {
             ground: None,
         };
         let pictures = Pictures {
-            decision: Arc::new(frame.clone()),
+            decision: Some(Arc::new(frame.clone())),
             depth: Some(DepthPicture {
                 normalized: Arc::new(depth::normalize(&raw)),
                 posted: true,
@@ -518,7 +542,7 @@ mod tests {
     fn the_candidates_are_drawn_as_agent_2_sees_them() {
         let (pictures, _, _) = pictures(false);
         let seen = render::candidates_overlay(
-            &render::safety_overlay(&pictures.decision, &pictures.final_unsafe),
+            &render::safety_overlay(pictures.decision.as_ref().unwrap(), &pictures.final_unsafe),
             &pictures.candidates,
         );
         assert_eq!(pictures.draw("candidates_overlay").unwrap(), png_of(&seen));

@@ -6,6 +6,7 @@ use std::sync::Arc;
 
 use image::RgbImage;
 
+use super::decision_frame;
 use crate::backends::{CandidateForRanking, RankingRequest, Vlm};
 use crate::pipeline::candidates::Candidate;
 use crate::pipeline::decode::Batch;
@@ -45,7 +46,7 @@ pub async fn rank(
     };
     let draw = {
         let (decision, final_unsafe, feasible) =
-            (batch.decision_frame().clone(), final_unsafe.clone(), feasible.to_vec());
+            (decision_frame(batch)?.clone(), final_unsafe.clone(), feasible.to_vec());
         move || {
             Arc::new(render::candidates_overlay(
                 &render::safety_overlay(&decision, &final_unsafe),

@@ -7,8 +7,8 @@ use std::sync::Arc;
 
 use image::RgbImage;
 
-use super::fusing;
 use super::semantic::{detect, lists_pad, or_optional, split_pad};
+use super::{decision_frame, fusing};
 use crate::backends::{DepthView, PadAssessment, PadAssessmentRequest};
 use crate::pipeline::decode::Batch;
 use crate::pipeline::hazards;
@@ -68,7 +68,7 @@ pub async fn refine(
     if rounds == 0 {
         return Ok(refined);
     }
-    let decision = input.batch.decision_frame().clone();
+    let decision = decision_frame(input.batch)?.clone();
     let (width, height) = (decision.width() as usize, decision.height() as usize);
     let depth_views = {
         let (maps, convention) = (input.depth.clone(), options.depth_convention);

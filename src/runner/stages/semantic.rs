@@ -6,7 +6,9 @@ use std::sync::Arc;
 
 use image::RgbImage;
 
+use super::decision_frame;
 use crate::backends::detections::label;
+use crate::pipeline::decode::Batch;
 use crate::pipeline::hazards::{self, Detection};
 use crate::pipeline::result::{SemanticSource, WarningCode};
 use crate::pipeline::Mask;
@@ -58,13 +60,13 @@ impl Detected {
 pub async fn hazards(
     runner: &Runner,
     source: Semantic,
-    decision: &Arc<RgbImage>,
+    batch: &Batch,
     prompts: &[String],
     pad_bbox: Option<[f64; 4]>,
     client_hazards: Option<Arc<Mask>>,
     run: &mut RunState<'_>,
 ) -> Result<SemanticHazards, RunError> {
-    let (width, height) = (decision.width() as usize, decision.height() as usize);
+    let (width, height) = (batch.width(), batch.height());
     let mut found = SemanticHazards {
         unsafe_mask: client_hazards.clone(),
         pad_bbox,
@@ -79,7 +81,7 @@ pub async fn hazards(
             if pad_bbox.is_none() {
                 pass_prompts.push(runner.pad_prompt.clone());
             }
-            match detect(runner, Stage::Detect, decision, &pass_prompts, run).await {
+            match detect(runner, Stage::Detect, decision_frame(batch)?, &pass_prompts, run).await {
                 Ok(detected) => {
                     found.vocabulary = Some(detected.looked_for(prompts));
                     found.outside_vocabulary = detected.outside_vocabulary;
@@ -100,7 +102,7 @@ pub async fn hazards(
         }
         Semantic::FlatGround => {
             let prompts = [FLAT_GROUND_PROMPT.to_string()];
-            match detect(runner, Stage::Detect, decision, &prompts, run).await {
+            match detect(runner, Stage::Detect, decision_frame(batch)?, &prompts, run).await {
                 Ok(Detected {
                     detections,
                     outside_vocabulary,
@@ -129,7 +131,10 @@ pub async fn hazards(
         }
         Semantic::VlmBoxes => {
             let vlm = runner.backends.vlm.clone().expect("the plan checked the VLM");
-            match run.timed(Stage::Detect, vlm.unsafe_boxes(decision.clone())).await {
+            match run
+                .timed(Stage::Detect, vlm.unsafe_boxes(decision_frame(batch)?.clone()))
+                .await
+            {
                 Ok(mut boxes) => {
                     if boxes.len() > MAX_DETECTIONS {
                         run.warn(

@@ -1,12 +1,16 @@
-//! Frames, depth maps and hazard masks from encoded bytes, with size limits
-//! checked before any pixel buffer is allocated.
+//! A batch from its encoded images: its counts and sizes checked, what it costs
+//! from the headers, and the images its run reads decoded (`images.rs`: one
+//! image, its size checked against the limits before any pixel is allocated).
 
-use std::io::Cursor;
+mod images;
+
 use std::sync::Arc;
 
 use bytes::Bytes;
-use image::{DynamicImage, ExtendedColorType, ImageDecoder, ImageFormat, ImageReader, RgbImage};
+use image::{ImageDecoder, RgbImage};
 
+use self::images::{checked_decoder, depth_decoder, BYTES_PER_PIXEL_BUDGET};
+pub use self::images::{decode_depth, decode_frame, decode_mask};
 use super::motion::MOTION_BYTES_PER_PIXEL;
 use super::parallel::parallel_map;
 use super::{Mask, PipelineError, Plane};
@@ -51,7 +55,9 @@ pub struct EncodedBatch {
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Reads {
     /// How many of the last frames are decoded (the decision frame and those before it):
-    /// all of them when a VLM sees them, the few that motion compares, else 1.
+    /// all of them when a VLM sees them, the few that motion compares, 1 when only the
+    /// decision frame is looked at, 0 when no stage looks at a frame's pixels (a method
+    /// that reads the client's depth alone).
     pub recent_frames: usize,
     /// How many of those motion compares (0: none); each holds its grids while it runs.
     pub motion_frames: usize,
@@ -75,8 +81,8 @@ impl Reads {
 pub struct Batch {
     width: usize,
     height: usize,
-    /// RGB frames, oldest first, where the run reads them (the last, the decision
-    /// frame, always). Shared: stages and upstream requests take a frame without copying it.
+    /// RGB frames, oldest first, where the run reads them. Shared: stages and upstream
+    /// requests take a frame without copying it.
     pub frames: Vec<Option<Arc<RgbImage>>>,
     /// Raw (not normalised) depth per frame when the client gave it, where the run reads it.
     pub depth: Option<Vec<Option<Plane>>>,
@@ -95,11 +101,9 @@ impl Batch {
     pub fn frame_count(&self) -> usize {
         self.frames.len()
     }
-    pub fn decision_frame(&self) -> &Arc<RgbImage> {
-        self.frames
-            .last()
-            .and_then(Option::as_ref)
-            .expect("a batch's decision frame is always decoded")
+    /// The decision frame, when the run reads it.
+    pub fn decision_frame(&self) -> Option<&Arc<RgbImage>> {
+        self.frames.last().and_then(Option::as_ref)
     }
     /// The decoded frames, oldest first: all of them when the run reads every frame.
     pub fn decoded_frames(&self) -> Vec<Arc<RgbImage>> {
@@ -109,131 +113,6 @@ impl Batch {
     pub fn depth_of(&self, position: usize) -> Option<&Plane> {
         self.depth.as_ref()?.get(position)?.as_ref()
     }
-}
-
-/// The most bytes a decoder may hold per pixel (16-bit RGBA), with slack for its own tables.
-const BYTES_PER_PIXEL_BUDGET: u64 = 8;
-const DECODER_SLACK_BYTES: u64 = 64 * 1024 * 1024;
-
-fn undecodable(what: &str, reason: impl std::fmt::Display) -> PipelineError {
-    PipelineError::Undecodable {
-        what: what.to_string(),
-        reason: reason.to_string(),
-    }
-}
-
-/// A decoder for `bytes` (format sniffed from the content) whose size has
-/// been checked against the limit; no pixel buffer is allocated yet.
-fn checked_decoder<'a>(
-    bytes: &'a [u8],
-    what: &str,
-    limits: DecodeLimits,
-) -> Result<(ImageFormat, impl ImageDecoder + 'a), PipelineError> {
-    let reader = ImageReader::new(Cursor::new(bytes))
-        .with_guessed_format()
-        .map_err(|e| undecodable(what, e))?;
-    let Some(format) = reader.format() else {
-        return Err(undecodable(what, "the content is not a known image format"));
-    };
-    let mut reader = reader;
-    let mut header_limits = image::Limits::default();
-    header_limits.max_alloc = Some(DECODER_SLACK_BYTES);
-    reader.limits(header_limits);
-    let mut decoder = reader.into_decoder().map_err(|e| undecodable(what, e))?;
-    let (width, height) = decoder.dimensions();
-    if width as u64 * height as u64 > limits.max_pixels {
-        return Err(PipelineError::TooLarge {
-            what: what.to_string(),
-            width,
-            height,
-            limit: limits.max_pixels,
-        });
-    }
-    if width == 0 || height == 0 {
-        return Err(undecodable(what, format!("the image is {width}x{height} pixels")));
-    }
-    let mut pixel_limits = image::Limits::default();
-    pixel_limits.max_image_width = Some(width);
-    pixel_limits.max_image_height = Some(height);
-    pixel_limits.max_alloc = Some(width as u64 * height as u64 * BYTES_PER_PIXEL_BUDGET + DECODER_SLACK_BYTES);
-    decoder.set_limits(pixel_limits).map_err(|e| undecodable(what, e))?;
-    Ok((format, decoder))
-}
-
-fn decode_checked(bytes: &[u8], what: &str, limits: DecodeLimits) -> Result<DynamicImage, PipelineError> {
-    let (_, decoder) = checked_decoder(bytes, what, limits)?;
-    DynamicImage::from_decoder(decoder).map_err(|e| undecodable(what, e))
-}
-
-/// Decodes one RGB frame (PNG, JPEG or WebP; alpha and gray are converted).
-///
-/// The format is found from the content, not a name. Alpha is dropped (not
-/// composited); 16-bit channels are scaled to 8 bits.
-pub fn decode_frame(bytes: &[u8], what: &str, limits: DecodeLimits) -> Result<RgbImage, PipelineError> {
-    Ok(decode_checked(bytes, what, limits)?.into_rgb8())
-}
-
-/// Decodes a depth map: an 8- or 16-bit grayscale PNG, values as they are.
-///
-/// Anything else is refused with [`PipelineError::NotGrayscale`]: an RGB or
-/// gray-alpha PNG, and depth in JPEG or WebP (lossy, 8-bit colour). Taking
-/// the luminance of a colour picture would silently turn a colour-mapped
-/// depth visualisation into wrong depth, so it is not done. Gray PNGs of 1,
-/// 2 or 4 bits are read as their 8-bit expansion.
-pub fn decode_depth(bytes: &[u8], what: &str, limits: DecodeLimits) -> Result<Plane, PipelineError> {
-    let decoder = depth_decoder(bytes, what, limits)?;
-    let (width, height) = decoder.dimensions();
-    let data: Vec<f32> = match DynamicImage::from_decoder(decoder).map_err(|e| undecodable(what, e))? {
-        DynamicImage::ImageLuma8(img) => img.into_raw().into_iter().map(f32::from).collect(),
-        DynamicImage::ImageLuma16(img) => img.into_raw().into_iter().map(f32::from).collect(),
-        other => {
-            return Err(PipelineError::NotGrayscale {
-                what: what.to_string(),
-                found: format!("a PNG decoded as {:?}", other.color()),
-            })
-        }
-    };
-    Ok(Plane::from_vec(width as usize, height as usize, data))
-}
-
-/// A depth map's decoder, its header checked: a grayscale PNG within the limits.
-fn depth_decoder<'a>(
-    bytes: &'a [u8],
-    what: &str,
-    limits: DecodeLimits,
-) -> Result<impl ImageDecoder + 'a, PipelineError> {
-    let (format, decoder) = checked_decoder(bytes, what, limits)?;
-    let not_gray = |found: String| PipelineError::NotGrayscale {
-        what: what.to_string(),
-        found,
-    };
-    if format != ImageFormat::Png {
-        return Err(not_gray(format!("a {format:?} image")));
-    }
-    let original = decoder.original_color_type();
-    let gray = matches!(
-        original,
-        ExtendedColorType::L1
-            | ExtendedColorType::L2
-            | ExtendedColorType::L4
-            | ExtendedColorType::L8
-            | ExtendedColorType::L16
-    );
-    if !gray {
-        return Err(not_gray(format!("a PNG of colour type {original:?}")));
-    }
-    Ok(decoder)
-}
-
-/// Decodes a binary mask PNG: a pixel is set when its gray value is `>= 128`.
-///
-/// Colour masks are read by their luminance and 16-bit ones scaled to 8
-/// bits first; alpha is ignored.
-pub fn decode_mask(bytes: &[u8], what: &str, limits: DecodeLimits) -> Result<Mask, PipelineError> {
-    let gray = decode_checked(bytes, what, limits)?.into_luma8();
-    let (width, height) = (gray.width() as usize, gray.height() as usize);
-    let data = gray.into_raw().into_iter().map(|v| (v >= 128) as u8).collect();
-    Ok(Mask::from_vec(width, height, data))
 }
 
 fn size_mismatch(what: String, size: (usize, usize), expected_what: String, expected: (usize, usize)) -> PipelineError {
@@ -269,7 +148,7 @@ pub fn batch_cost(input: &EncodedBatch, limits: DecodeLimits, reads: &Reads) -> 
     let (width, height) = checked_frame_size(input, limits)?;
     let count = input.frames.len();
     let pixels = width as u64 * height as u64;
-    let frames = reads.recent_frames.clamp(1, count) as u64;
+    let frames = reads.recent_frames.min(count) as u64;
     let depth = if input.depth.is_empty() {
         0
     } else {
@@ -339,7 +218,7 @@ pub fn decode_batch(input: &EncodedBatch, limits: DecodeLimits, reads: &Reads) -
     // one-by-one decode.
     let mut jobs: Vec<(ImageKind, String, &[u8])> = Vec::with_capacity(2 * count + 1);
     jobs.extend(input.frames.iter().enumerate().map(|(i, b)| {
-        let read = i + reads.recent_frames.max(1) >= count;
+        let read = i + reads.recent_frames >= count;
         (ImageKind::Frame { read }, format!("frame {}", i + 1), &b[..])
     }));
     jobs.extend(input.depth.iter().enumerate().map(|(i, b)| {
@@ -419,161 +298,16 @@ enum Decoded {
 }
 
 #[cfg(test)]
+mod test_images;
+
+#[cfg(test)]
 mod tests {
+    use super::test_images::*;
     use super::*;
-    use image::codecs::jpeg::JpegEncoder;
-    use image::codecs::png::PngEncoder;
-    use image::codecs::webp::WebPEncoder;
-    use image::{ExtendedColorType, ImageEncoder};
-
-    fn png(width: u32, height: u32, colour: ExtendedColorType, data: &[u8]) -> Bytes {
-        let mut out = Vec::new();
-        PngEncoder::new(&mut out)
-            .write_image(data, width, height, colour)
-            .unwrap();
-        Bytes::from(out)
-    }
-
-    fn rgb_png(width: u32, height: u32) -> Bytes {
-        png(
-            width,
-            height,
-            ExtendedColorType::Rgb8,
-            &vec![90; (width * height * 3) as usize],
-        )
-    }
-
-    fn gray_png(width: u32, height: u32, value: u8) -> Bytes {
-        png(
-            width,
-            height,
-            ExtendedColorType::L8,
-            &vec![value; (width * height) as usize],
-        )
-    }
-
-    fn push_chunk(out: &mut Vec<u8>, kind: &[u8; 4], data: &[u8]) {
-        let mut chunk = kind.to_vec();
-        chunk.extend_from_slice(data);
-        out.extend_from_slice(&(data.len() as u32).to_be_bytes());
-        out.extend_from_slice(&chunk);
-        out.extend_from_slice(&crc32fast::hash(&chunk).to_be_bytes());
-    }
-
-    /// A PNG claiming `width × height` 8-bit RGB pixels, with an empty image data chunk.
-    fn png_header_only(width: u32, height: u32) -> Vec<u8> {
-        let mut out = b"\x89PNG\r\n\x1a\n".to_vec();
-        let mut header = width.to_be_bytes().to_vec();
-        header.extend_from_slice(&height.to_be_bytes());
-        header.extend_from_slice(&[8, 2, 0, 0, 0]);
-        push_chunk(&mut out, b"IHDR", &header);
-        push_chunk(&mut out, b"IDAT", &[]);
-        push_chunk(&mut out, b"IEND", &[]);
-        out
-    }
+    use image::ExtendedColorType;
 
     fn limits() -> DecodeLimits {
         DecodeLimits::default()
-    }
-
-    #[test]
-    fn frames_decode_from_png_jpeg_and_webp_by_content() {
-        for bytes in [rgb_png(8, 6).to_vec(), jpeg(8, 6), webp(8, 6)] {
-            let frame = decode_frame(&bytes, "frame 1", limits()).unwrap();
-            assert_eq!(frame.dimensions(), (8, 6));
-        }
-    }
-
-    #[test]
-    fn gray_and_alpha_frames_become_rgb() {
-        let rgba = png(2, 1, ExtendedColorType::Rgba8, &[10, 20, 30, 0, 40, 50, 60, 255]);
-        assert_eq!(
-            decode_frame(&rgba, "frame 1", limits()).unwrap().as_raw(),
-            &vec![10, 20, 30, 40, 50, 60]
-        );
-        let gray = gray_png(1, 1, 77);
-        assert_eq!(
-            decode_frame(&gray, "frame 1", limits()).unwrap().as_raw(),
-            &vec![77, 77, 77]
-        );
-    }
-
-    #[test]
-    fn bytes_that_are_no_image_are_refused_by_name() {
-        let err = decode_frame(b"hello, world", "frame 2", limits()).unwrap_err();
-        assert!(matches!(err, PipelineError::Undecodable { .. }));
-        assert!(err.to_string().contains("frame 2"), "{err}");
-        let mut truncated = rgb_png(20, 20).to_vec();
-        truncated.truncate(truncated.len() / 2);
-        assert!(matches!(
-            decode_frame(&truncated, "frame 1", limits()),
-            Err(PipelineError::Undecodable { .. })
-        ));
-    }
-
-    #[test]
-    fn a_huge_header_is_refused_before_any_pixel_is_allocated() {
-        let bytes = png_header_only(60_000, 60_000);
-        let err = decode_frame(&bytes, "frame 1", limits()).unwrap_err();
-        assert_eq!(
-            err,
-            PipelineError::TooLarge {
-                what: "frame 1".into(),
-                width: 60_000,
-                height: 60_000,
-                limit: 40_000_000
-            }
-        );
-        let tight = DecodeLimits {
-            max_pixels: 99,
-            ..DecodeLimits::default()
-        };
-        assert!(matches!(
-            decode_depth(&gray_png(10, 10, 0), "depth 1", tight),
-            Err(PipelineError::TooLarge { .. })
-        ));
-        assert!(decode_depth(&gray_png(9, 11, 0), "depth 1", tight).is_ok());
-    }
-
-    #[test]
-    fn depth_keeps_8_and_16_bit_values() {
-        let d8 = decode_depth(&png(2, 1, ExtendedColorType::L8, &[3, 250]), "depth 1", limits()).unwrap();
-        assert_eq!(d8.data, vec![3.0, 250.0]);
-        // 16-bit PNG samples are big-endian in the file; the encoder takes native order.
-        let samples: Vec<u8> = [1000u16, 65535].iter().flat_map(|v| v.to_ne_bytes()).collect();
-        let d16 = decode_depth(&png(2, 1, ExtendedColorType::L16, &samples), "depth 1", limits()).unwrap();
-        assert_eq!(d16.data, vec![1000.0, 65535.0]);
-    }
-
-    #[test]
-    fn colour_or_lossy_depth_is_refused_as_not_grayscale() {
-        let err = decode_depth(&rgb_png(4, 4), "depth 3", limits()).unwrap_err();
-        assert!(matches!(err, PipelineError::NotGrayscale { .. }), "{err}");
-        assert!(err.to_string().contains("depth 3"), "{err}");
-        let la = png(1, 1, ExtendedColorType::La8, &[1, 2]);
-        assert!(matches!(
-            decode_depth(&la, "depth 1", limits()),
-            Err(PipelineError::NotGrayscale { .. })
-        ));
-        let mut jpeg = Vec::new();
-        JpegEncoder::new(&mut jpeg)
-            .write_image(&[9; 16], 4, 4, ExtendedColorType::L8)
-            .unwrap();
-        assert!(matches!(
-            decode_depth(&jpeg, "depth 1", limits()),
-            Err(PipelineError::NotGrayscale { .. })
-        ));
-    }
-
-    #[test]
-    fn mask_pixels_are_set_from_128() {
-        let m = decode_mask(
-            &png(4, 1, ExtendedColorType::L8, &[0, 127, 128, 255]),
-            "hazard mask",
-            limits(),
-        )
-        .unwrap();
-        assert_eq!(m.data(), vec![0, 0, 1, 1]);
     }
 
     fn batch(frames: Vec<Bytes>, depth: Vec<Bytes>, hazard_mask: Option<Bytes>) -> EncodedBatch {
@@ -658,10 +392,36 @@ mod tests {
         let b = decode_batch(&input, limits(), &reads).unwrap();
         assert_eq!(b.frame_count(), 3);
         assert!(b.frames[0].is_none() && b.frames[1].is_none());
-        assert_eq!(b.decision_frame().dimensions(), (6, 4));
+        assert_eq!(b.decision_frame().unwrap().dimensions(), (6, 4));
         assert_eq!(b.decoded_frames().len(), 1);
         assert!(b.depth_of(0).is_none() && b.depth_of(1).is_none());
         assert_eq!(b.depth_of(2).unwrap().data[0], 3.0);
+    }
+
+    #[test]
+    fn a_method_that_reads_only_the_depth_decodes_no_frame() {
+        let input = batch(
+            vec![rgb_png(6, 4), rgb_png(6, 4)],
+            vec![gray_png(6, 4, 1), gray_png(6, 4, 2)],
+            None,
+        );
+        let depth_only = Reads {
+            recent_frames: 0,
+            motion_frames: 0,
+            depth_of: vec![1],
+        };
+        let b = decode_batch(&input, limits(), &depth_only).unwrap();
+        assert!(b.decision_frame().is_none() && b.decoded_frames().is_empty());
+        assert_eq!((b.width(), b.height()), (6, 4), "the size comes from the headers");
+        assert_eq!(b.depth_of(1).unwrap().data[0], 2.0);
+        let cost = batch_cost(&input, limits(), &depth_only).unwrap();
+        assert_eq!(cost.running, 24 * (4 + WORKING_BYTES_PER_PIXEL));
+        // The decision frame's header is still checked: a hollow one passes, a broken one is named.
+        let hollow = batch(vec![rgb_png(6, 4), Bytes::from(png_header_only(6, 4))], vec![], None);
+        assert!(decode_batch(&hollow, limits(), &depth_only).is_ok());
+        let broken = batch(vec![rgb_png(6, 4), Bytes::from_static(b"nope")], vec![], None);
+        let err = decode_batch(&broken, limits(), &depth_only).unwrap_err();
+        assert!(err.to_string().contains("frame 2"), "{err}");
     }
 
     #[test]
@@ -774,54 +534,6 @@ mod tests {
         let input = batch(vec![rgb_png(6, 4)], vec![Bytes::from_static(b"nope")], None);
         let err = decode_all(&input).unwrap_err();
         assert!(err.to_string().starts_with("depth 1 is not a decodable"), "{err}");
-    }
-
-    fn jpeg(width: u32, height: u32) -> Vec<u8> {
-        let data: Vec<u8> = (0..width * height * 3).map(|i| (i * 7 % 251) as u8).collect();
-        let mut out = Vec::new();
-        JpegEncoder::new(&mut out)
-            .write_image(&data, width, height, ExtendedColorType::Rgb8)
-            .unwrap();
-        out
-    }
-
-    fn webp(width: u32, height: u32) -> Vec<u8> {
-        let data: Vec<u8> = (0..width * height * 3).map(|i| (i * 5 % 253) as u8).collect();
-        let mut out = Vec::new();
-        WebPEncoder::new_lossless(&mut out)
-            .write_image(&data, width, height, ExtendedColorType::Rgb8)
-            .unwrap();
-        out
-    }
-
-    fn depth16_png(width: u32, height: u32) -> Vec<u8> {
-        let samples: Vec<u8> = (0..width * height)
-            .flat_map(|i| ((i * 977) as u16).to_ne_bytes())
-            .collect();
-        png(width, height, ExtendedColorType::L16, &samples).to_vec()
-    }
-
-    /// A small real JPEG whose frame header (SOF0) is changed to claim `width × height`.
-    fn jpeg_header_only(width: u16, height: u16) -> Vec<u8> {
-        let mut out = jpeg(16, 12);
-        let sof = out.windows(2).position(|w| w == [0xff, 0xc0]).unwrap();
-        out[sof + 5..sof + 7].copy_from_slice(&height.to_be_bytes());
-        out[sof + 7..sof + 9].copy_from_slice(&width.to_be_bytes());
-        out
-    }
-
-    /// A lossless WebP whose header claims `width × height` (at most 16384 a side).
-    fn webp_header_only(width: u32, height: u32) -> Vec<u8> {
-        let bits = (width - 1) | (height - 1) << 14;
-        let mut chunk = vec![0x2f];
-        chunk.extend_from_slice(&bits.to_le_bytes());
-        chunk.extend_from_slice(&[0; 8]);
-        let mut out = b"RIFF".to_vec();
-        out.extend_from_slice(&(4 + 8 + chunk.len() as u32).to_le_bytes());
-        out.extend_from_slice(b"WEBPVP8L");
-        out.extend_from_slice(&(chunk.len() as u32).to_le_bytes());
-        out.extend_from_slice(&chunk);
-        out
     }
 
     #[test]
