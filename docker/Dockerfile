@@ -3,7 +3,7 @@
 # (Not built on the development machine, which has no Docker.)
 
 # 1. The binary.
-FROM rust:1.85-bookworm AS build
+FROM rust:1.95-bookworm AS build
 WORKDIR /src
 COPY Cargo.toml Cargo.lock build.rs ./
 COPY src ./src

@@ -31,7 +31,7 @@ pub enum LogFormat {
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Run the HTTP and WebSocket service.
-    Serve(ServeArgs),
+    Serve(Box<ServeArgs>),
     /// Run one batch offline and write its result and pictures to a folder.
     Run(RunArgs),
     /// Evaluate methods on a labelled dataset and write metrics and a report.
@@ -185,6 +185,14 @@ pub struct ServeArgs {
     /// Folder of the SQLite file and the stored pictures.
     #[arg(long, env = "SEESAY_DATA_DIR", default_value = "./data")]
     pub data_dir: PathBuf,
+    /// Keep the runs and sessions in this Postgres database, postgres://user:password@host/db
+    /// (shared by every replica), instead of the SQLite file in --data-dir.
+    #[arg(long, env = "SEESAY_DATABASE_URL")]
+    pub database_url: Option<Secret>,
+    /// With --database-url: how long a replica's claim on a run holds unless renewed (it
+    /// renews three times a lease); a replica that dies has its runs re-run elsewhere after it.
+    #[arg(long, env = "SEESAY_RUN_LEASE", value_parser = humantime::parse_duration, default_value = "10s")]
+    pub run_lease: Duration,
     /// Keep the posted images and the pictures in an object store, s3://bucket/prefix
     /// (region, credentials and endpoint from the AWS_* variables), instead of --data-dir.
     #[arg(long, env = "SEESAY_BLOB_STORE")]

@@ -17,7 +17,7 @@ fn main() -> ExitCode {
         command => runtime().and_then(|rt| {
             rt.block_on(async move {
                 match command {
-                    Command::Serve(args) => seesay::http::serve(args).await,
+                    Command::Serve(args) => seesay::http::serve(*args).await,
                     Command::Run(args) => seesay::runner::offline::run_command(args).await,
                     Command::Eval(args) => seesay::eval::eval_command(args).await,
                     Command::Demo(args) => seesay::eval::demo_command(args).await,

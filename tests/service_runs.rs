@@ -287,11 +287,12 @@ async fn retention_deletes_finished_runs_past_their_age() {
     assert_eq!(status, 200, "{run}");
     let id = run["id"].as_str().unwrap();
     let deadline = std::time::Instant::now() + Duration::from_secs(20);
-    while get_json(&server, &format!("/v1/runs/{id}")).await.0 != 404 {
+    // The row goes first, then the files.
+    let folder = server.data_dir.join("runs").join(id);
+    while get_json(&server, &format!("/v1/runs/{id}")).await.0 != 404 || folder.exists() {
         assert!(std::time::Instant::now() < deadline, "run {id} outlived its retention");
         tokio::time::sleep(Duration::from_millis(200)).await;
     }
-    assert!(!server.data_dir.join("runs").join(id).exists());
 }
 
 #[tokio::test]

@@ -21,7 +21,7 @@ use crate::runner::coverage::ConfiguredCoverage;
 use crate::runner::pool::{Job, Pool, PoolConfig, SessionJob};
 use crate::runner::{CpuPool, Runner};
 use crate::secret::Secret;
-use crate::store::Store;
+use crate::store::{Store, StoreConfig};
 
 /// The service, ready to serve.
 pub struct App {
@@ -38,9 +38,17 @@ impl App {
     /// and starts the run pool. Nothing listens yet.
     pub async fn build(args: &ServeArgs) -> anyhow::Result<App> {
         let metrics = prometheus()?;
-        let store = Store::open_with_blobs(&args.data_dir, args.blob_store.as_deref())
+        let config = StoreConfig {
+            database: args.database_url.as_ref().map(Secret::expose),
+            blobs: args.blob_store.as_deref(),
+            lease: args.run_lease,
+        };
+        let store = Store::open_with(&args.data_dir, config)
             .await
-            .with_context(|| format!("opening the data folder {}", args.data_dir.display()))?;
+            .with_context(|| match config.database {
+                None => format!("opening the data folder {}", args.data_dir.display()),
+                Some(_) => "connecting to the database --database-url names".to_string(),
+            })?;
         let cpu = match args.workers {
             Some(workers) => CpuPool::new(workers),
             None => CpuPool::per_core(),
@@ -104,8 +112,14 @@ impl App {
                         at_ms: queued.created_at_ms,
                         received: None,
                     }),
+                    claimed: false,
                 },
             );
+        }
+        if store.is_shared() {
+            // Replicas on one database: runs any of them accepted run wherever a slot is free.
+            let queue = Arc::new(store.journal(Arc::new(super::run_view::json)));
+            pool.share(queue, args.run_lease, shutdown.clone());
         }
         if let Some(age) = args.retention {
             tokio::spawn(retention(store.clone(), age, shutdown.clone()));
@@ -126,6 +140,9 @@ impl App {
             shutdown,
         }));
         tokio::spawn(super::sessions::close_idle(state.clone(), args.session_idle));
+        super::relay::start(&state, state.shutdown.clone())
+            .await
+            .context("listening to the other replicas' events")?;
         let router = router(state.clone(), args.max_body, args.cors_origins.as_deref())?;
         tracing::info!(
             workers,

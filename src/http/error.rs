@@ -184,8 +184,8 @@ impl From<StoreError> for ApiError {
             // The full message (with paths) goes to the log; the caller learns what it can do.
             tracing::error!(%error, "storage unavailable");
             return ApiError::NotReady(
-                "the service's storage cannot be written (disk full or read-only); nothing was stored, \
-                 retry later"
+                "the service's storage cannot be written (disk full or read-only, or its database or \
+                 object store out of reach); nothing was stored, retry later"
                     .into(),
             );
         }

@@ -15,6 +15,12 @@ use super::runs::{no_run, run_id};
 use super::{ApiError, AppState, Problem};
 use crate::domain::{RunEvent, RunStatus, SentEvent};
 use crate::runner::hub::HeldEvent;
+use crate::store::RunRecord;
+
+/// How often a subscriber of a run under way on another replica reads its row again: the
+/// relayed events are lost while a replica's connection to the database is (its ending
+/// is in the row all the same).
+const ELSEWHERE_CHECK: Duration = Duration::from_secs(2);
 
 /// How long one message may take to reach a subscriber. One that reads slower is
 /// disconnected: it would hold its place and the events it has not read for good.
@@ -107,12 +113,26 @@ async fn history(state: &AppState, id: Uuid) -> Result<(Vec<SentEvent>, Option<R
     if let Some(subscription) = state.hub().subscribe(id) {
         return Ok((subscription.replay, Some(subscription.live)));
     }
+    // Under way on another replica: its events come relayed. Subscribed before the row is
+    // read, so that an ending between the two is not missed.
+    let elsewhere = state.store.is_shared().then(|| state.hub().subscribe_elsewhere(id));
     let mut events = state.store.events(id).await?;
     let Some(run) = state.store.get_run(id).await? else {
         return Ok((events, None));
     };
     let next = events.last().map(|e| e.seq).unwrap_or(0) + 1;
-    let last = match run.status {
+    match final_event(run)? {
+        Some(last) => {
+            events.push(SentEvent::new(id, next, last));
+            Ok((events, None))
+        }
+        None => Ok((events, elsewhere)),
+    }
+}
+
+/// The last event of a run that has ended, as its row tells it; None while it is under way.
+pub(super) fn final_event(run: RunRecord) -> Result<Option<RunEvent>, ApiError> {
+    Ok(match run.status {
         RunStatus::Succeeded => Some(RunEvent::Result {
             run: super::run_view::json(run).map_err(|e| ApiError::Internal(e.to_string()))?,
         }),
@@ -128,9 +148,7 @@ async fn history(state: &AppState, id: Uuid) -> Result<(Vec<SentEvent>, Option<R
         // Not read back from the store, which deletes a canceled run; answered as its event all the same.
         RunStatus::Canceled => Some(RunEvent::canceled()),
         RunStatus::Queued | RunStatus::Running => None,
-    };
-    events.extend(last.map(|event| SentEvent::new(id, next, event)));
-    Ok((events, None))
+    })
 }
 
 async fn follow_run(state: AppState, id: Uuid, mut socket: WebSocket) {
@@ -200,6 +218,18 @@ async fn follow_run(state: AppState, id: Uuid, mut socket: WebSocket) {
                     }
                 }
             },
+            // Under way elsewhere: the row again, now and then.
+            _ = tokio::time::sleep(ELSEWHERE_CHECK), if state.store.is_shared() => {
+                let Ok((events, next_live)) = history(&state, id).await else {
+                    close(&mut socket, close_code::ERROR, "the events could not be read").await;
+                    return;
+                };
+                live = next_live;
+                if send_new!(events) {
+                    close(&mut socket, close_code::NORMAL, "the run has ended").await;
+                    return;
+                }
+            }
             incoming = socket.recv() => match incoming {
                 Some(Ok(Message::Close(_))) | None | Some(Err(_)) => return,
                 Some(Ok(_)) => {}

@@ -7,6 +7,7 @@ mod events;
 mod listen;
 mod listing;
 mod openapi;
+mod relay;
 mod run_view;
 mod runs;
 mod service;

@@ -196,6 +196,17 @@ pub(super) async fn accept_posted(
     if let Err(full) = state.pool.admission().check_room() {
         return Err(refused_unread(request, queue_full(full)).await);
     }
+    // Replicas on one database: the queue capacity counts every replica's runs.
+    if state.store.is_shared() {
+        let capacity = state.pool.admission().capacity();
+        match state.store.unfinished_runs().await {
+            Ok(unfinished) if unfinished >= capacity as u64 => {
+                return Err(refused_unread(request, queue_full(QueueFull { capacity })).await);
+            }
+            Ok(_) => {}
+            Err(error) => return Err(refused_unread(request, error.into()).await),
+        }
+    }
     // Reading holds the body and the parts joined (or base64-decoded) from it: twice it.
     let body_bytes = 2 * request
         .headers()
@@ -313,6 +324,7 @@ async fn admit(
                     options,
                     decoded: Some((decoded, decode_ms)),
                     session,
+                    claimed: false,
                 },
             );
             Ok(run)
@@ -395,15 +407,31 @@ fn checked_wait(params: WaitParams) -> Result<u64, ApiError> {
 }
 
 async fn wait_for(state: &AppState, run: Run, wait: Duration) -> Result<Run, ApiError> {
+    let deadline = tokio::time::Instant::now() + wait;
+    let mut shutdown = state.shutdown.clone();
     if let Some(mut done) = state.hub().done(run.id) {
-        let mut shutdown = state.shutdown.clone();
         tokio::select! {
-            _ = tokio::time::timeout(wait, done.wait_for(|d| *d)) => {}
+            _ = tokio::time::timeout_at(deadline, done.wait_for(|d| *d)) => {}
             _ = crate::runner::pool::stopped(&mut shutdown) => {}
         }
     }
-    Ok(current(state, run.id).await?.unwrap_or(run))
+    let mut run = current(state, run.id).await?.unwrap_or(run);
+    // Under way on another replica: its row, until it ends.
+    while state.store.is_shared() && !run.status.is_final() && tokio::time::Instant::now() < deadline {
+        tokio::select! {
+            _ = tokio::time::sleep_until(deadline.min(tokio::time::Instant::now() + ELSEWHERE_POLL)) => {}
+            _ = crate::runner::pool::stopped(&mut shutdown) => break,
+        }
+        match current(state, run.id).await? {
+            Some(now) => run = now,
+            None => break,
+        }
+    }
+    Ok(run)
 }
+
+/// How often `?wait=` reads the row of a run under way on another replica.
+const ELSEWHERE_POLL: Duration = Duration::from_millis(100);
 
 /// The run as stored, with live progress while it is active.
 async fn current(state: &AppState, id: Uuid) -> Result<Option<Run>, ApiError> {

@@ -392,15 +392,18 @@ pub(super) async fn close_idle(state: AppState, idle: Duration) {
     let mut shutdown = state.shutdown.clone();
     let every = (idle / 10).clamp(Duration::from_secs(1), Duration::from_secs(30));
     loop {
-        match state.store.idle_sessions(idle).await {
-            Ok(ids) => {
-                for id in ids {
-                    if let Err(error) = close(&state, id, "idle").await {
-                        tracing::warn!(session = %id, %error, "could not close an idle session");
-                    }
+        let sweep = async {
+            for id in state.store.idle_sessions(idle).await? {
+                if let Err(error) = close(&state, id, "idle").await {
+                    tracing::warn!(session = %id, %error, "could not close an idle session");
                 }
             }
-            Err(error) => tracing::error!(%error, "the idle-session sweep failed"),
+            Ok::<_, crate::store::StoreError>(())
+        };
+        // One replica at a time.
+        match state.store.exclusively("close idle sessions", sweep).await {
+            Ok(None | Some(Ok(()))) => {}
+            Ok(Some(Err(error))) | Err(error) => tracing::error!(%error, "the idle-session sweep failed"),
         }
         tokio::select! {
             _ = tokio::time::sleep(every) => {}

@@ -7,12 +7,17 @@
 //!
 //! The events held (histories, and the rings that slow subscribers read behind) count
 //! against the memory budget for as long as anything holds them.
+//!
+//! Replicas sharing one database relay their events to each other (the `http` layer
+//! carries them through Postgres): every event published here also goes to the
+//! [`EventHub::relay_to`] outbox, and the events of runs under way elsewhere come in
+//! through [`EventHub::relayed`], to every run's subscribers and to those of that run.
 
 use std::collections::HashMap;
 use std::ops::Deref;
 use std::sync::{Arc, Mutex, MutexGuard};
 
-use tokio::sync::{broadcast, watch, Notify};
+use tokio::sync::{broadcast, mpsc, watch, Notify};
 use uuid::Uuid;
 
 use super::admission::Permit;
@@ -67,6 +72,10 @@ pub struct EventHub {
     global: broadcast::Sender<HeldEvent>,
     /// Where the events' bytes are leased from (none: not counted).
     budget: Option<MemoryBudget>,
+    /// Where this service's events go for the other replicas (none: alone).
+    outbox: Mutex<Option<mpsc::UnboundedSender<SentEvent>>>,
+    /// The subscribers of runs under way on other replicas, by run.
+    elsewhere: Mutex<HashMap<Uuid, broadcast::Sender<HeldEvent>>>,
 }
 
 impl EventHub {
@@ -75,6 +84,8 @@ impl EventHub {
             runs: Mutex::new(HashMap::new()),
             global: broadcast::channel(GLOBAL_RING).0,
             budget,
+            outbox: Mutex::new(None),
+            elsewhere: Mutex::new(HashMap::new()),
         };
         hub.update_gauges();
         hub
@@ -107,39 +118,82 @@ impl EventHub {
             };
         }
         let sent = SentEvent::new(id, run.log.len() as u64 + 1, event);
-        // Taken even past the budget: the event exists already, and new requests wait instead.
-        let bytes = self
-            .budget
-            .as_ref()
-            .map(|budget| Arc::new(budget.lease_anyway((sent.json.len() + EVENT_OVERHEAD_BYTES) as u64)));
-        let held = HeldEvent {
-            event: sent.clone(),
-            _bytes: bytes,
-        };
+        let held = self.held(sent.clone());
         run.log.push(held.clone());
         // No receivers is fine: nobody is watching.
         let _ = run.live.send(held.clone());
         let _ = self.global.send(held);
+        drop(runs);
+        self.send_out(&sent);
         Some(sent)
+    }
+
+    /// Sends every event published from now on to `outbox` too, for the other replicas.
+    pub fn relay_to(&self, outbox: mpsc::UnboundedSender<SentEvent>) {
+        *self.outbox.lock().unwrap_or_else(|e| e.into_inner()) = Some(outbox);
+    }
+
+    fn send_out(&self, event: &SentEvent) {
+        if let Some(outbox) = &*self.outbox.lock().unwrap_or_else(|e| e.into_inner()) {
+            // A relay that stopped loses the other replicas this event, not this one's run.
+            let _ = outbox.send(event.clone());
+        }
+    }
+
+    /// The event with its bytes leased from the budget, taken even past it: the event
+    /// exists already, and new requests wait instead.
+    fn held(&self, event: SentEvent) -> HeldEvent {
+        let bytes = self
+            .budget
+            .as_ref()
+            .map(|budget| Arc::new(budget.lease_anyway((event.json.len() + EVENT_OVERHEAD_BYTES) as u64)));
+        HeldEvent { event, _bytes: bytes }
+    }
+
+    /// An event of another replica: to the subscribers of every run's events and of its
+    /// run. A run queued here that another replica runs now is no longer this one's to
+    /// run: its entry closes (its waiters read it from the store from then on).
+    pub fn relayed(&self, event: SentEvent) {
+        let id = event.run_id;
+        let held = self.held(event);
+        let _ = self.global.send(held.clone());
+        let taken = {
+            let runs = self.lock();
+            runs.get(&id).is_some_and(|run| !run.started)
+        };
+        if taken {
+            self.close(id);
+        }
+        let mut elsewhere = self.elsewhere.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(live) = elsewhere.get(&id) {
+            if held.terminal || live.send(held).is_err() {
+                // The run has ended, or nobody here is watching it any more.
+                elsewhere.remove(&id);
+            }
+        }
+    }
+
+    /// Live events of a run under way on another replica, as they are relayed here.
+    pub fn subscribe_elsewhere(&self, id: Uuid) -> broadcast::Receiver<HeldEvent> {
+        let mut elsewhere = self.elsewhere.lock().unwrap_or_else(|e| e.into_inner());
+        elsewhere.retain(|_, live| live.receiver_count() > 0);
+        elsewhere
+            .entry(id)
+            .or_insert_with(|| broadcast::channel(RUN_RING).0)
+            .subscribe()
     }
 
     /// Sends a message that belongs to no run's history (a session's decision or alert,
     /// about batch `run_id`) to the subscribers of every run's events.
     pub fn broadcast(&self, run_id: Uuid, json: Arc<str>) {
-        let bytes = self
-            .budget
-            .as_ref()
-            .map(|budget| Arc::new(budget.lease_anyway((json.len() + EVENT_OVERHEAD_BYTES) as u64)));
-        let held = HeldEvent {
-            event: SentEvent {
-                run_id,
-                seq: 0,
-                json,
-                terminal: false,
-            },
-            _bytes: bytes,
+        let event = SentEvent {
+            run_id,
+            seq: 0,
+            json,
+            terminal: false,
         };
-        let _ = self.global.send(held);
+        self.send_out(&event);
+        let _ = self.global.send(self.held(event));
     }
 
     /// The history and a live receiver, taken together so that nothing falls between them.
@@ -217,6 +271,11 @@ impl EventHub {
             let _ = run.done.send(true);
         }
         self.update_gauges();
+    }
+
+    /// Every active run: queued or running here.
+    pub fn active(&self) -> Vec<Uuid> {
+        self.lock().keys().copied().collect()
     }
 
     /// Active runs that have been started.

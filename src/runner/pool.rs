@@ -46,26 +46,66 @@ pub enum JournalError {
     Permanent(String),
 }
 
+/// What came of claiming a queued run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Claim {
+    /// It is this service's to run: marked running, the attempt counted, the lease held.
+    Claimed,
+    /// Another replica claimed it first (or it ended already).
+    Elsewhere,
+    /// There is no such run (deleted).
+    Gone,
+}
+
+/// What came of storing a run's outcome.
+#[derive(Debug)]
+pub enum Stored {
+    /// Stored; the run as the API shows it now.
+    Run(serde_json::Value),
+    /// The run was deleted while it ran.
+    Gone,
+    /// Another replica holds the run now (this one's lease expired): its outcome counts.
+    NotHeld,
+}
+
 /// What the pool needs kept durable. Implemented by the store.
 #[async_trait]
 pub trait RunJournal: Send + Sync + 'static {
-    /// Marks the run running and counts the attempt; false when the run no longer exists.
-    async fn mark_running(&self, id: Uuid) -> Result<bool, JournalError>;
+    /// Claims the queued run: marks it running, counts the attempt, takes its lease.
+    async fn mark_running(&self, id: Uuid) -> Result<Claim, JournalError>;
     /// The stored encoded batch (after a restart, when no decoded one is in memory).
     async fn load_batch(&self, id: Uuid) -> Result<EncodedBatch, JournalError>;
     /// Stores the outcome, its pictures and the run's events, and the decision of its
-    /// session after it (in one commit, after the pictures are on disk); answers the run as
-    /// it now reads, or None when it was deleted.
+    /// session after it (in one commit, after the pictures are on disk), while this
+    /// service holds the run's lease.
     async fn finish(
         &self,
         id: Uuid,
         outcome: &RunOutcome,
         events: &[SentEvent],
         session: Option<&SessionWrite>,
-    ) -> Result<Option<serde_json::Value>, JournalError>;
+    ) -> Result<Stored, JournalError>;
     /// Puts a run cut off by a shutdown back in the queue without counting the attempt.
     async fn requeue(&self, id: Uuid) -> Result<(), JournalError>;
 }
+
+/// The queue that replicas share (runs in Postgres): runs are claimed from it, the
+/// leases of running runs renewed, and the runs of a replica that died taken back.
+#[async_trait]
+pub trait SharedQueue: Send + Sync + 'static {
+    /// Claims the oldest queued run accepted before `accepted_before_ms` that is not one
+    /// of `here` (the runs this service has already), as a job ready to run.
+    async fn claim_next(&self, accepted_before_ms: i64, here: &[Uuid]) -> Result<Option<Job>, JournalError>;
+    /// Renews the leases of the runs this service runs.
+    async fn renew_leases(&self) -> Result<(), JournalError>;
+    /// Queues again the runs whose lease expired (failing those interrupted too often);
+    /// answers how many were queued.
+    async fn expire_leases(&self) -> Result<usize, JournalError>;
+}
+
+/// How long a queued run is left to the replica that accepted it (which has it decoded)
+/// before another replica with a free slot claims it.
+const LEFT_TO_ITS_REPLICA_MS: i64 = 500;
 
 /// Resolves once `shutdown` turns true (or its sender is gone).
 pub async fn stopped(shutdown: &mut watch::Receiver<bool>) {
@@ -82,6 +122,8 @@ pub struct Job {
     pub decoded: Option<(Arc<Batch>, f64)>,
     /// The session it is a batch of.
     pub session: Option<SessionJob>,
+    /// Claimed already (from the shared queue): it runs without claiming it again.
+    pub claimed: bool,
 }
 
 /// A run's place in its session, and when its batch arrived (ms since the epoch).
@@ -183,6 +225,12 @@ impl Pool {
         self.run_slots
     }
 
+    /// Takes runs from the queue replicas share whenever this service has a free run slot,
+    /// and keeps the leases of its running runs, until `shutdown`.
+    pub fn share(self: &Arc<Pool>, queue: Arc<dyn SharedQueue>, lease: Duration, shutdown: watch::Receiver<bool>) {
+        tokio::spawn(take_from_the_shared_queue(self.clone(), queue, lease, shutdown));
+    }
+
     /// Queues a stored run; its place, `permit`, is held until the run has ended.
     pub fn enqueue(&self, permit: Permit, job: Job) {
         let id = job.id;
@@ -256,6 +304,50 @@ async fn dispatch(
     }
 }
 
+async fn take_from_the_shared_queue(
+    pool: Arc<Pool>,
+    queue: Arc<dyn SharedQueue>,
+    lease: Duration,
+    mut shutdown: watch::Receiver<bool>,
+) {
+    // Renewed three times a lease: a renewal may fail twice before the lease runs out.
+    let renew_every = lease / 3;
+    let tick = (lease / 10).clamp(Duration::from_millis(50), Duration::from_millis(500));
+    let mut renewed = Instant::now();
+    loop {
+        tokio::select! {
+            _ = tokio::time::sleep(tick) => {}
+            _ = stopped(&mut shutdown) => return,
+        }
+        if renewed.elapsed() >= renew_every {
+            if let Err(error) = queue.renew_leases().await {
+                tracing::warn!(%error, "could not renew the leases of the running runs");
+            }
+            match queue.expire_leases().await {
+                Ok(0) => {}
+                Ok(runs) => tracing::info!(runs, "queued again: their replica stopped renewing their lease"),
+                Err(error) => tracing::warn!(%error, "could not take back runs whose lease expired"),
+            }
+            renewed = Instant::now();
+        }
+        while pool.admission.in_flight() < pool.run_slots && !*shutdown.borrow() {
+            let here = pool.hub.active();
+            match queue.claim_next(now_ms() - LEFT_TO_ITS_REPLICA_MS, &here).await {
+                Ok(Some(job)) => {
+                    tracing::info!(run_id = %job.id, "claimed from the shared queue");
+                    let permit = pool.admission.reserve_recovered();
+                    pool.enqueue(permit, job);
+                }
+                Ok(None) => break,
+                Err(error) => {
+                    tracing::warn!(%error, "could not claim a run from the shared queue");
+                    break;
+                }
+            }
+        }
+    }
+}
+
 /// Aborts a task when dropped, so that a canceled or cut-off run stops its stages.
 struct AbortOnDrop(tokio::task::AbortHandle);
 
@@ -272,10 +364,22 @@ async fn run_job(context: &Context, job: Job) {
         let Some(cancel) = context.hub.start(id) else {
             return;
         };
-        match context.journal.mark_running(id).await {
-            Ok(true) => {}
-            Ok(false) => {
+        let claim = if job.claimed {
+            Ok(Claim::Claimed)
+        } else {
+            context.journal.mark_running(id).await
+        };
+        match claim {
+            Ok(Claim::Claimed) => {}
+            Ok(Claim::Gone) => {
                 context.hub.publish(id, RunEvent::canceled());
+                context.hub.close(id);
+                return;
+            }
+            Ok(Claim::Elsewhere) => {
+                // Another replica had a free slot first; its events reach subscribers here
+                // from the rows.
+                tracing::info!("claimed by another replica");
                 context.hub.close(id);
                 return;
             }
@@ -423,7 +527,7 @@ async fn decode_stored(
 async fn finish(context: &Context, id: Uuid, outcome: RunOutcome, session: Option<SessionWrite>) {
     let history = context.hub.history(id);
     let terminal = match store_outcome(context, id, &outcome, &history, session.as_ref()).await {
-        Ok(Some(run)) => match &outcome {
+        Ok(Stored::Run(run)) => match &outcome {
             RunOutcome::Succeeded(_) => {
                 tracing::info!("run succeeded");
                 metrics::counter!("seesay_runs_finished_total", "status" => "succeeded").increment(1);
@@ -438,7 +542,12 @@ async fn finish(context: &Context, id: Uuid, outcome: RunOutcome, session: Optio
                 }
             }
         },
-        Ok(None) => RunEvent::canceled(),
+        Ok(Stored::Gone) => RunEvent::canceled(),
+        Ok(Stored::NotHeld) => {
+            tracing::warn!("the run's lease expired while it ran and another replica took it up; its outcome counts");
+            context.hub.close(id);
+            return;
+        }
         Err(error) => {
             tracing::error!(%error, "could not store the outcome; the run is retried after a restart");
             RunEvent::Error {
@@ -461,7 +570,7 @@ async fn store_outcome(
     outcome: &RunOutcome,
     history: &[SentEvent],
     session: Option<&SessionWrite>,
-) -> Result<Option<serde_json::Value>, JournalError> {
+) -> Result<Stored, JournalError> {
     let mut pause = Duration::from_millis(250);
     let mut shutdown = context.shutdown.clone();
     loop {
@@ -520,11 +629,11 @@ mod tests {
 
     #[async_trait]
     impl RunJournal for FaultyJournal {
-        async fn mark_running(&self, _: Uuid) -> Result<bool, JournalError> {
+        async fn mark_running(&self, _: Uuid) -> Result<Claim, JournalError> {
             if self.panic_on_start {
                 panic!("the journal broke");
             }
-            Ok(true)
+            Ok(Claim::Claimed)
         }
         async fn load_batch(&self, _: Uuid) -> Result<EncodedBatch, JournalError> {
             Err(JournalError::Permanent("no batch here".into()))
@@ -535,14 +644,14 @@ mod tests {
             outcome: &RunOutcome,
             _: &[SentEvent],
             _: Option<&SessionWrite>,
-        ) -> Result<Option<serde_json::Value>, JournalError> {
+        ) -> Result<Stored, JournalError> {
             *self.finish_calls.lock().unwrap() += 1;
             if self.panic_on_start {
                 let RunOutcome::Failed(failure) = outcome else {
                     panic!("expected a failure")
                 };
                 self.finished.lock().unwrap().push((id, failure.message.clone()));
-                return Ok(Some(serde_json::json!({"id": id})));
+                return Ok(Stored::Run(serde_json::json!({"id": id})));
             }
             Err(JournalError::Permanent("the database file is damaged".into()))
         }
@@ -596,6 +705,7 @@ mod tests {
                 options: RunOptions::default(),
                 decoded: None,
                 session: None,
+                claimed: false,
             },
         );
         ended(&pool, id).await;
@@ -620,6 +730,7 @@ mod tests {
                 options: RunOptions::default(),
                 decoded: None,
                 session: None,
+                claimed: false,
             },
         );
         ended(&pool, id).await;

@@ -1,13 +1,14 @@
 //! The store: runs, their events and their stored pictures, and the drop sessions
 //! whose batches are runs (their decision is written in each batch's commit). The rows are in
-//! SQLite (`sqlite.rs`), the bytes behind a small blob interface (`blobs.rs`),
-//! and the types both speak are plain data (`model.rs`); [`Store`] puts them
-//! together for the rest of the service.
+//! SQLite or Postgres (`database.rs`), the bytes behind a small blob interface (`blobs.rs`:
+//! the data folder; `objects.rs`: an object store), and the types both speak are plain
+//! data (`model.rs`); [`Store`] puts them together for the rest of the service.
 //!
 //! Layout of `--data-dir`:
 //! - `seesay.db` (WAL mode, `synchronous = FULL`: a run answered 202 survives
 //!   a power cut, not only a crash of the process), holding the runs, their
-//!   labels and their events, and the sessions with their labels.
+//!   labels and their events, and the sessions with their labels; with
+//!   `--database-url` these rows are in Postgres instead (committed there before 202).
 //! - `runs/<id>/inputs/{frame,depth}-<position>` and `mask-0`: the posted images
 //!   a run of the batch's method may read (every frame for a VLM, the few motion
 //!   compares, else the decision frame; their depth maps; the hazard mask), byte
@@ -31,11 +32,12 @@
 //! storing its run) is removed at the next start.
 
 mod blobs;
+mod database;
 mod model;
 mod objects;
-mod sqlite;
 
 use std::collections::BTreeMap;
+use std::future::Future;
 use std::path::Path;
 use std::sync::Arc;
 use std::time::Duration;
@@ -48,17 +50,18 @@ use crate::domain::SentEvent;
 use crate::pipeline::decode::EncodedBatch;
 use crate::pipeline::decode::{decode_mask, DecodeLimits};
 use crate::pipeline::result::ArtifactRef;
-use crate::runner::pool::{JournalError, RunJournal, RunOutcome};
+use crate::runner::pool::{Claim, Job, JournalError, RunJournal, RunOutcome, SessionJob, SharedQueue, Stored};
 use crate::runner::sessions::{RecentBatch, SessionJournal, SessionWrite, StoredSession};
 use crate::runner::stages::pictures::{PictureRecipe, INITIAL_MASK_FILE, RECIPE_FILE};
 use blobs::{BlobStore, LocalBlobs};
+use database::{Database, Ending, Finished};
+pub use database::{ReplicaMessages, DEFAULT_LEASE, MAX_REPLICA_MESSAGE};
 use model::artifact_url;
 pub use model::{
     artifact_name, DecidedBatch, FrameInfo, NewRun, NewSession, QueuedRun, Recovery, RunFilter, RunPage, RunRecord,
     SessionFilter, SessionPage, SessionRecord, StoreError, ARTIFACT_NAMES,
 };
 use objects::ObjectBlobs;
-use sqlite::{Database, Ending};
 
 /// The blob prefix of every run's files, and the folder of them in `--data-dir`.
 const RUNS: &str = "runs";
@@ -90,6 +93,30 @@ fn picture_name(artifact: &str) -> String {
     format!("{artifact}.png")
 }
 
+/// Where a store keeps what is not in its data folder (the rows in Postgres,
+/// `postgres://...`; the files in an object store, `s3://bucket/prefix`), and how long a
+/// claim on a running run holds unless renewed.
+#[derive(Debug, Clone, Copy)]
+pub struct StoreConfig<'a> {
+    pub database: Option<&'a str>,
+    pub blobs: Option<&'a str>,
+    pub lease: Duration,
+}
+
+impl Default for StoreConfig<'_> {
+    fn default() -> Self {
+        StoreConfig {
+            database: None,
+            blobs: None,
+            lease: DEFAULT_LEASE,
+        }
+    }
+}
+
+/// How old a batch's folder without a run must be before a replica sharing the rows
+/// removes it: another replica may be between writing a batch and storing its run.
+const SHARED_ORPHAN_AGE: Duration = Duration::from_secs(600);
+
 /// The runs' rows and their files, as the rest of the service uses them.
 #[derive(Clone)]
 pub struct Store {
@@ -101,19 +128,23 @@ impl Store {
     /// Opens (creating if needed) the database in `data_dir` and applies the migrations;
     /// the files live in the same folder.
     pub async fn open(data_dir: &Path) -> Result<Store, StoreError> {
-        Store::open_with_blobs(data_dir, None).await
+        Store::open_with(data_dir, StoreConfig::default()).await
     }
 
-    /// [`Store::open`] with the blobs in the object store `blob_store` names
-    /// (`s3://bucket/prefix`) instead of the data folder.
-    pub async fn open_with_blobs(data_dir: &Path, blob_store: Option<&str>) -> Result<Store, StoreError> {
+    /// [`Store::open`] with the rows in the Postgres database and the blobs in the object
+    /// store that `config` names, each instead of the data folder.
+    pub async fn open_with(data_dir: &Path, config: StoreConfig<'_>) -> Result<Store, StoreError> {
         // `runs/` exists from the first start on, empty or not (the layout above).
         tokio::fs::create_dir_all(data_dir.join(RUNS)).await?;
-        let blobs: Arc<dyn BlobStore> = match blob_store {
+        let blobs: Arc<dyn BlobStore> = match config.blobs {
             None => Arc::new(LocalBlobs::new(data_dir)),
             Some(url) => Arc::new(ObjectBlobs::open(url).map_err(StoreError::BlobStore)?),
         };
-        let database = Database::open(&data_dir.join("seesay.db")).await?;
+        let database = match config.database {
+            None => Database::open_sqlite(&data_dir.join("seesay.db")).await?,
+            Some(url) => Database::connect_postgres(url).await?,
+        }
+        .with_lease(config.lease);
         let store = Store { database, blobs };
         store.move_inputs_out_of_the_database().await?;
         Ok(store)
@@ -139,6 +170,42 @@ impl Store {
     /// Checks the database answers.
     pub async fn ping(&self) -> Result<(), StoreError> {
         self.database.ping().await
+    }
+
+    /// True when other replicas share the rows (Postgres).
+    pub fn is_shared(&self) -> bool {
+        self.database.is_shared()
+    }
+
+    /// Runs accepted and not finished, by every replica.
+    pub async fn unfinished_runs(&self) -> Result<u64, StoreError> {
+        self.database.unfinished_runs().await
+    }
+
+    /// This service's name among the replicas (new at every start).
+    pub fn replica(&self) -> &str {
+        self.database.owner()
+    }
+
+    /// Sends `message` (at most [`MAX_REPLICA_MESSAGE`] bytes) to every replica.
+    pub async fn notify_replicas(&self, message: &str) -> Result<(), StoreError> {
+        self.database.notify_replicas(message).await
+    }
+
+    /// The messages replicas send from now on; None when there are none (SQLite).
+    pub async fn replica_messages(&self) -> Result<Option<ReplicaMessages>, StoreError> {
+        self.database.replica_messages().await
+    }
+
+    /// Runs `job` unless another replica is running the job of that name; answers its
+    /// answer, or None when it was another's turn.
+    pub async fn exclusively<T>(&self, name: &str, job: impl Future<Output = T>) -> Result<Option<T>, StoreError> {
+        let Some(lock) = self.database.job_lock(name).await? else {
+            return Ok(None);
+        };
+        let answer = job.await;
+        lock.release().await;
+        Ok(Some(answer))
     }
 
     /// Writes the images of a batch its run may read exactly as posted, each synced, into
@@ -255,10 +322,15 @@ impl Store {
     }
 
     /// At start: queued runs stay queued, interrupted runs are queued again, a run
-    /// interrupted for the third time fails, and batches without a run go.
+    /// interrupted for the third time fails, and batches without a run go (shared: the
+    /// runs whose lease expired, and batches without a run older than ten minutes, by
+    /// one replica at a time).
     pub async fn recover(&self) -> Result<Recovery, StoreError> {
         let mut recovery = self.database.recover().await?;
-        recovery.orphans_removed = self.remove_orphan_folders().await?;
+        let removed = self
+            .exclusively("remove orphan folders", self.remove_orphan_folders())
+            .await?;
+        recovery.orphans_removed = removed.transpose()?.unwrap_or(0);
         Ok(recovery)
     }
 
@@ -266,10 +338,21 @@ impl Store {
     /// stopped before it stored their run (or refused and not yet cleaned).
     async fn remove_orphan_folders(&self) -> Result<usize, StoreError> {
         let stored = self.database.run_ids().await?;
+        let old_enough = |id: Uuid| {
+            if !self.is_shared() {
+                return true;
+            }
+            // Run ids are UUIDv7: they tell when the batch came.
+            let Some(made) = id.get_timestamp().map(|t| t.to_unix()) else {
+                return true;
+            };
+            let made = std::time::UNIX_EPOCH + Duration::new(made.0, made.1);
+            made.elapsed().is_ok_and(|age| age >= SHARED_ORPHAN_AGE)
+        };
         let mut removed = 0;
         for name in self.blobs.list(RUNS).await? {
             // Only folders named by a run id are ours to judge.
-            if Uuid::parse_str(&name).is_ok() && !stored.contains(&name) {
+            if Uuid::parse_str(&name).is_ok_and(old_enough) && !stored.contains(&name) {
                 self.blobs.remove_prefix(&format!("{RUNS}/{name}")).await?;
                 removed += 1;
             }
@@ -319,15 +402,18 @@ impl Store {
         Ok(deleted)
     }
 
-    /// Deletes finished runs created before `age` ago; answers how many.
+    /// Deletes finished runs created before `age` ago (one replica at a time); answers how many.
     pub async fn delete_older_than(&self, age: Duration) -> Result<usize, StoreError> {
-        let mut deleted = 0;
-        for id in self.database.finished_before(age).await? {
-            if self.delete_run(id).await? {
-                deleted += 1;
+        let sweep = async {
+            let mut deleted = 0;
+            for id in self.database.finished_before(age).await? {
+                if self.delete_run(id).await? {
+                    deleted += 1;
+                }
             }
-        }
-        Ok(deleted)
+            Ok::<_, StoreError>(deleted)
+        };
+        Ok(self.exclusively("retention", sweep).await?.transpose()?.unwrap_or(0))
     }
 
     /// The store as the worker pool's journal; `view` makes the JSON of a finished run
@@ -340,14 +426,14 @@ impl Store {
     }
 
     /// Stores a run's outcome: its pictures first, then its row and events in one
-    /// commit; answers the run as it now reads, or None when it was deleted while it ran.
+    /// commit, while this service holds the run's lease.
     async fn finish(
         &self,
         id: Uuid,
         outcome: &RunOutcome,
         events: &[SentEvent],
         session: Option<&SessionWrite>,
-    ) -> Result<Option<RunRecord>, StoreError> {
+    ) -> Result<Finished, StoreError> {
         let finished = match outcome {
             RunOutcome::Succeeded(output) => {
                 // Every picture the run has, drawn now or when first fetched.
@@ -384,17 +470,22 @@ impl Store {
             }
             RunOutcome::Failed(failure) => self.database.finish(id, Ending::Failed(failure), events, None).await?,
         };
-        let Some(run) = finished else {
-            // Deleted while it ran: drop what was just written.
-            self.blobs.remove_prefix(&run_prefix(id)).await?;
-            return Ok(None);
+        let run = match finished {
+            Finished::Stored(run) => run,
+            Finished::Gone => {
+                // Deleted while it ran: drop what was just written.
+                self.blobs.remove_prefix(&run_prefix(id)).await?;
+                return Ok(Finished::Gone);
+            }
+            // Another replica runs it now, from the batch as stored: leave its files.
+            Finished::NotHeld => return Ok(Finished::NotHeld),
         };
         // Context frames are no longer needed; the decision frame and its depth stay.
         // After the commit: a run that could still be retried keeps its whole batch.
         if let Err(error) = self.drop_context_frames(id, run.frames.count as usize).await {
             tracing::warn!(run_id = %id, %error, "could not drop the context frames of a finished run");
         }
-        Ok(Some(run))
+        Ok(Finished::Stored(run))
     }
 
     /// The context frames (and their depth maps) of a run with `count` frames: all but the last.
@@ -438,7 +529,7 @@ pub struct Journal {
 
 #[async_trait]
 impl RunJournal for Journal {
-    async fn mark_running(&self, id: Uuid) -> Result<bool, JournalError> {
+    async fn mark_running(&self, id: Uuid) -> Result<Claim, JournalError> {
         Ok(self.store.database.mark_running(id).await?)
     }
 
@@ -489,15 +580,49 @@ impl RunJournal for Journal {
         outcome: &RunOutcome,
         events: &[SentEvent],
         session: Option<&SessionWrite>,
-    ) -> Result<Option<serde_json::Value>, JournalError> {
-        let Some(run) = self.store.finish(id, outcome, events, session).await? else {
-            return Ok(None);
-        };
-        Ok(Some((self.view)(run).map_err(StoreError::from)?))
+    ) -> Result<Stored, JournalError> {
+        Ok(match self.store.finish(id, outcome, events, session).await? {
+            Finished::Stored(run) => Stored::Run((self.view)(*run).map_err(StoreError::from)?),
+            Finished::Gone => Stored::Gone,
+            Finished::NotHeld => Stored::NotHeld,
+        })
     }
 
     async fn requeue(&self, id: Uuid) -> Result<(), JournalError> {
         Ok(self.store.database.requeue(id).await?)
+    }
+}
+
+#[async_trait]
+impl SharedQueue for Journal {
+    async fn claim_next(&self, accepted_before_ms: i64, here: &[Uuid]) -> Result<Option<Job>, JournalError> {
+        let Some(run) = self.store.database.claim_next(accepted_before_ms, here).await? else {
+            return Ok(None);
+        };
+        Ok(Some(Job {
+            id: run.id,
+            options: run.options,
+            decoded: None,
+            session: run.session.map(|batch| SessionJob {
+                batch,
+                at_ms: run.created_at_ms,
+                received: None,
+            }),
+            claimed: true,
+        }))
+    }
+
+    async fn renew_leases(&self) -> Result<(), JournalError> {
+        self.store.database.renew_leases().await?;
+        Ok(())
+    }
+
+    async fn expire_leases(&self) -> Result<usize, JournalError> {
+        let recovery = self.store.database.expire_leases().await?;
+        for id in &recovery.failed {
+            tracing::warn!(run_id = %id, "failed: interrupted too often");
+        }
+        Ok(recovery.queued.len())
     }
 }
 
@@ -655,7 +780,7 @@ mod tests {
                 .bind(kind)
                 .bind(position)
                 .bind(bytes.as_ref())
-                .execute(store.database.pool())
+                .execute(store.database.sqlite_pool())
                 .await
                 .unwrap();
         }
@@ -664,7 +789,7 @@ mod tests {
         let batch = journal(&store).load_batch(id).await.unwrap();
         assert_eq!((batch.frames, batch.depth), (frames, vec![png(8, 6)]));
         let left: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM run_inputs")
-            .fetch_one(store.database.pool())
+            .fetch_one(store.database.sqlite_pool())
             .await
             .unwrap();
         assert_eq!(left, 0);
@@ -675,7 +800,9 @@ mod tests {
         let (_dir, store, id) = store_with_run(3).await;
         store.database.mark_running(id).await.unwrap();
         let outcome = RunOutcome::Failed(RunFailure::new("internal", "boom"));
-        let run = journal(&store).finish(id, &outcome, &[], None).await.unwrap().unwrap();
+        let Stored::Run(run) = journal(&store).finish(id, &outcome, &[], None).await.unwrap() else {
+            panic!("the outcome is stored")
+        };
         assert_eq!(run["status"], "failed");
         assert_eq!(run["error"]["message"], "boom");
         let kept = journal(&store).load_batch(id).await.unwrap().frames;

@@ -37,6 +37,9 @@ pub enum StoreError {
     Io(#[from] std::io::Error),
     #[error("stored data is damaged: {0}")]
     Corrupt(String),
+    /// `--database-url` names no database this service can use.
+    #[error("--database-url: {0}")]
+    DatabaseUrl(String),
     /// `--blob-store` names no object store this service can use.
     #[error("{0}")]
     BlobStore(String),
@@ -49,41 +52,63 @@ pub enum StoreError {
 }
 
 impl StoreError {
-    /// True when the data folder cannot take writes (disk full, read-only, I/O failing):
-    /// the service is unavailable for new runs, not broken, and recovers with the storage.
+    /// True when the storage cannot take writes (disk full, read-only, I/O failing, the
+    /// database server out of reach or out of room): the service is unavailable for new
+    /// runs, not broken, and recovers with the storage.
     pub fn is_storage_unavailable(&self) -> bool {
-        // ENOSPC, EROFS, EDQUOT, EIO; an object store that failed.
+        // ENOSPC, EROFS, EDQUOT, EIO; ECONNREFUSED, ECONNRESET, EPIPE, ETIMEDOUT (a
+        // database server gone); an object store that failed.
         let os_error = |e: &std::io::Error| {
-            matches!(e.raw_os_error(), Some(28 | 30 | 122 | 5))
+            matches!(e.raw_os_error(), Some(28 | 30 | 122 | 5 | 111 | 104 | 32 | 110))
                 || e.get_ref()
                     .is_some_and(|inner| inner.is::<super::objects::ObjectStoreFailed>())
         };
         match self {
             StoreError::Io(e) => os_error(e),
             StoreError::Database(sqlx::Error::Io(e)) => os_error(e),
-            StoreError::Database(sqlx::Error::Database(e)) => {
+            StoreError::Database(sqlx::Error::Database(e)) => match engine_code(e.as_ref()) {
                 // SQLite's primary result codes are the low byte of the extended ones:
                 // IOERR 10, FULL 13, READONLY 8, CANTOPEN 14.
-                let code = e.code().and_then(|c| c.parse::<i32>().ok()).unwrap_or(0);
-                matches!(code & 0xff, 8 | 10 | 13 | 14)
-            }
+                EngineCode::Sqlite(code) => matches!(code & 0xff, 8 | 10 | 13 | 14),
+                // SQLSTATE class 53, insufficient resources (disk full, out of memory,
+                // too many connections); 57P01-03, the server shutting down or starting.
+                EngineCode::Postgres(state) => state.starts_with("53") || state.starts_with("57P"),
+            },
             _ => false,
         }
     }
 
     /// True when trying again later may succeed: storage unavailable, or the database
-    /// busy or its pool timed out.
+    /// busy (a lock, a serialization conflict, a deadlock) or its pool timed out.
     pub fn is_transient(&self) -> bool {
         let busy = match self {
             StoreError::Database(sqlx::Error::PoolTimedOut) => true,
-            StoreError::Database(sqlx::Error::Database(e)) => {
+            StoreError::Database(sqlx::Error::Database(e)) => match engine_code(e.as_ref()) {
                 // SQLITE_BUSY 5, SQLITE_LOCKED 6.
-                let code = e.code().and_then(|c| c.parse::<i32>().ok()).unwrap_or(0);
-                matches!(code & 0xff, 5 | 6)
-            }
+                EngineCode::Sqlite(code) => matches!(code & 0xff, 5 | 6),
+                // 40001 serialization failure, 40P01 deadlock, 55P03 lock not available.
+                EngineCode::Postgres(state) => matches!(state.as_str(), "40001" | "40P01" | "55P03"),
+            },
             _ => false,
         };
         busy || self.is_storage_unavailable()
+    }
+}
+
+/// A database error's code in its engine's terms.
+enum EngineCode {
+    /// SQLite's extended result code.
+    Sqlite(i32),
+    /// Postgres' SQLSTATE.
+    Postgres(String),
+}
+
+fn engine_code(error: &dyn sqlx::error::DatabaseError) -> EngineCode {
+    let code = error.code().unwrap_or_default();
+    if error.try_downcast_ref::<sqlx::postgres::PgDatabaseError>().is_some() {
+        EngineCode::Postgres(code.into_owned())
+    } else {
+        EngineCode::Sqlite(code.parse().unwrap_or(0))
     }
 }
 

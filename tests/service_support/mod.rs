@@ -11,6 +11,31 @@ use std::time::{Duration, Instant};
 use image::{ImageBuffer, Luma, Rgb, RgbImage};
 use serde_json::Value;
 
+/// A new empty database on the test Postgres server (`SEESAY_TEST_POSTGRES`, as
+/// `tests/postgres start` prints it), as a URL for `--database-url`; None when no server
+/// is given, unless `SEESAY_REQUIRE_POSTGRES=1` (then the test fails).
+pub async fn postgres_database() -> Option<String> {
+    use sqlx::Connection as _;
+    let Ok(server) = std::env::var("SEESAY_TEST_POSTGRES") else {
+        assert_ne!(
+            std::env::var("SEESAY_REQUIRE_POSTGRES").as_deref(),
+            Ok("1"),
+            "SEESAY_REQUIRE_POSTGRES=1 but SEESAY_TEST_POSTGRES is not set (see tests/run)"
+        );
+        eprintln!("SEESAY_TEST_POSTGRES is not set: skipped");
+        return None;
+    };
+    let name = format!("seesay_{}", uuid::Uuid::new_v4().simple());
+    let mut admin = sqlx::PgConnection::connect(&format!("{server}/postgres"))
+        .await
+        .unwrap();
+    sqlx::raw_sql(sqlx::AssertSqlSafe(format!("CREATE DATABASE {name}")))
+        .execute(&mut admin)
+        .await
+        .unwrap();
+    Some(format!("{server}/{name}"))
+}
+
 /// A running `seesay serve`, killed when dropped.
 pub struct Server {
     child: Child,
