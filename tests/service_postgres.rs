@@ -4,6 +4,7 @@
 
 mod service_support;
 
+use std::path::PathBuf;
 use std::process::Command;
 use std::time::Duration;
 
@@ -110,4 +111,76 @@ async fn a_database_it_cannot_use_stops_the_start_with_a_message_that_keeps_the_
         assert!(stderr.contains("database"), "{url}: {stderr}");
         assert!(!stderr.contains("hunter2"), "{url}: {stderr}");
     }
+}
+
+/// A Postgres cluster of the test's own (`tests/postgres`), since it is stopped and
+/// started again; removed when dropped.
+struct OwnCluster {
+    dir: PathBuf,
+    server: String,
+}
+
+impl OwnCluster {
+    /// None where the tests have no Postgres (`SEESAY_TEST_POSTGRES` unset).
+    async fn start() -> Option<OwnCluster> {
+        postgres_database().await?;
+        let dir = std::env::temp_dir().join(format!("seesay-own-postgres-{}", uuid::Uuid::new_v4().simple()));
+        let output = Command::new("bash")
+            .arg("tests/postgres")
+            .arg("start")
+            .arg(&dir)
+            .output()
+            .unwrap();
+        assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+        let server = String::from_utf8(output.stdout).unwrap().trim().to_string();
+        Some(OwnCluster { dir, server })
+    }
+
+    fn run(&self, command: &str) {
+        let status = Command::new("bash")
+            .arg("tests/postgres")
+            .arg(command)
+            .arg(&self.dir)
+            .status()
+            .unwrap();
+        assert!(status.success(), "tests/postgres {command}");
+    }
+}
+
+impl Drop for OwnCluster {
+    fn drop(&mut self) {
+        let _ = Command::new("bash")
+            .arg("tests/postgres")
+            .arg("stop")
+            .arg(&self.dir)
+            .status();
+    }
+}
+
+#[tokio::test]
+async fn while_postgres_is_away_posts_are_503_and_the_service_takes_up_again_when_it_is_back() {
+    let Some(cluster) = OwnCluster::start().await else {
+        return;
+    };
+    let url = format!("{}/postgres", cluster.server);
+    let server = Server::start(&["--database-url", &url], &[]);
+    let (status, _, run) = post_batch(&server, "?wait=60", &batch_parts(1, 64, 48, &gradient_options()), None).await;
+    assert_eq!((status, run["status"].as_str()), (200, Some("succeeded")), "{run}");
+
+    cluster.run("halt");
+    let (status, headers, problem) = post_batch(&server, "", &batch_parts(1, 64, 48, &gradient_options()), None).await;
+    assert_problem(status, &headers, &problem, 503);
+    assert!(problem["detail"].as_str().unwrap().contains("nothing was"), "{problem}");
+    let (status, _) = get_json(&server, &format!("/v1/runs/{}", run["id"].as_str().unwrap())).await;
+    assert_eq!(status, 503, "a read answers that the storage is away, not 500");
+
+    cluster.run("resume");
+    let (status, _, again) = post_batch(&server, "?wait=60", &batch_parts(1, 64, 48, &gradient_options()), None).await;
+    assert_eq!((status, again["status"].as_str()), (200, Some("succeeded")), "{again}");
+    let (_, page) = get_json(&server, "/v1/runs").await;
+    assert_eq!(
+        page["runs"].as_array().unwrap().len(),
+        2,
+        "the refused post stored nothing"
+    );
 }

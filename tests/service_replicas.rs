@@ -1,5 +1,5 @@
 //! Replicas on one Postgres (and one shared folder for the batches) against the real
-//! server: one queue, runs posted to either finish once, a replica killed with SIGKILL
+//! server: one queue, runs posted to any finish once, a replica killed with SIGKILL
 //! loses none (its runs are claimed again once their lease expires), a WebSocket on one
 //! replica sees the runs another finishes, and the queue capacity counts every replica.
 
@@ -47,12 +47,13 @@ async fn post(server: &Server, query: &str) -> String {
 }
 
 #[tokio::test]
-async fn two_replicas_lose_no_run_when_one_is_killed_and_each_sees_the_others_results() {
+async fn three_replicas_lose_no_run_when_one_is_killed_and_each_sees_the_others_results() {
     let Some(url) = postgres_database().await else { return };
     let shared = tempfile::tempdir().unwrap();
     let args = ["--workers", "1", "--database-url", &url, "--run-lease", "1s"];
     let mut a = Server::start_in(shared.path(), &args, &[]);
     let b = Server::start_in(shared.path(), &args, &[]);
+    let c = Server::start_in(shared.path(), &args, &[]);
     let (socket, _) = tokio_tungstenite::connect_async(b.ws_url("/v1/events")).await.unwrap();
     let seen_on_b = results_seen(socket);
 
@@ -61,8 +62,9 @@ async fn two_replicas_lose_no_run_when_one_is_killed_and_each_sees_the_others_re
     for _ in 0..5 {
         by_a.push(post(&a, "?wait=60").await);
     }
-    // Then 35 more at once, alternately, without waiting; A is killed with its share under way.
-    let posts = (0..35).map(|n| post(if n % 2 == 0 { &a } else { &b }, ""));
+    // Then 35 more at once, round-robin, without waiting; A is killed with its share under way.
+    let replicas = [&a, &b, &c];
+    let posts = (0..35).map(|n| post(replicas[n % 3], ""));
     let mut ids = by_a.clone();
     ids.extend(futures_util::future::join_all(posts).await);
     let mut connection = sqlx::PgConnection::connect(&url).await.unwrap();
@@ -73,8 +75,8 @@ async fn two_replicas_lose_no_run_when_one_is_killed_and_each_sees_the_others_re
     a.kill();
     assert!(under_way > 0, "runs are under way at the kill");
 
-    for id in &ids {
-        let run = wait_until_final(&b, id, Duration::from_secs(180)).await;
+    for (n, id) in ids.iter().enumerate() {
+        let run = wait_until_final(if n % 2 == 0 { &b } else { &c }, id, Duration::from_secs(180)).await;
         assert_eq!(run["status"], "succeeded", "{run}");
     }
     let rows: Vec<(String, String, i64)> = sqlx::query_as("SELECT id, status, attempts FROM runs")

@@ -285,7 +285,7 @@ pub async fn evaluate(runner: &Runner, dataset: &Dataset, plan: &EvalPlan) -> an
                 );
                 if terminal {
                     eprint!("\r{line}   ");
-                } else if n == total || n % total.div_ceil(10) == 0 {
+                } else if n == total || n.is_multiple_of(total.div_ceil(10)) {
                     eprintln!("{line}");
                 }
                 Ok((m, b, frame))

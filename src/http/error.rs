@@ -191,7 +191,9 @@ impl From<StoreError> for ApiError {
         }
         if error.is_transient() {
             tracing::warn!(%error, "storage busy");
-            return ApiError::NotReady("the service's database is busy; nothing was changed, retry shortly".into());
+            return ApiError::NotReady(
+                "the service's database is busy or did not answer in time; nothing was changed, retry shortly".into(),
+            );
         }
         ApiError::Internal(error.to_string())
     }

@@ -9,6 +9,7 @@
 
 use std::sync::Arc;
 
+use futures_util::FutureExt as _;
 use tokio::sync::{mpsc, watch};
 use uuid::Uuid;
 
@@ -17,6 +18,12 @@ use super::AppState;
 use crate::domain::SentEvent;
 use crate::runner::pool::stopped;
 use crate::store::MAX_REPLICA_MESSAGE;
+
+/// The most events relayed in one commit.
+const RELAYED_AT_ONCE: usize = 64;
+
+/// How long the first event of a burst waits for the rest before they are relayed.
+const RELAY_LINGER: std::time::Duration = std::time::Duration::from_millis(5);
 
 /// Starts relaying this service's events to the other replicas and theirs to its
 /// subscribers, until `shutdown`.
@@ -28,11 +35,22 @@ pub(super) async fn start(state: &AppState, shutdown: watch::Receiver<bool>) -> 
     state.hub().relay_to(outbox);
     let sender = state.clone();
     tokio::spawn(async move {
-        // One sender, so the others get this replica's events in the order they happened.
-        while let Some(event) = outgoing.recv().await {
-            let message = encode(sender.store.replica(), &event);
-            if let Err(error) = sender.store.notify_replicas(&message).await {
-                tracing::warn!(%error, run_id = %event.run_id, "could not relay an event to the other replicas");
+        // One sender, so the others get this replica's events in the order they happened;
+        // what piled up while it sent goes in the next commit together.
+        let mut events = Vec::new();
+        while outgoing.recv_many(&mut events, RELAYED_AT_ONCE).await > 0 {
+            // A run's events come in bursts (a stage ends, the next starts): a moment's
+            // wait sends a burst in one commit, not one commit an event.
+            tokio::time::sleep(RELAY_LINGER).await;
+            while events.len() < RELAYED_AT_ONCE
+                && outgoing
+                    .recv_many(&mut events, RELAYED_AT_ONCE)
+                    .now_or_never()
+                    .is_some_and(|n| n > 0)
+            {}
+            let messages: Vec<String> = events.drain(..).map(|e| encode(sender.store.replica(), &e)).collect();
+            if let Err(error) = sender.store.notify_replicas(&messages).await {
+                tracing::warn!(%error, events = messages.len(), "could not relay events to the other replicas");
             }
         }
     });

@@ -398,7 +398,7 @@ mod tests {
                 state ^= state >> 7;
                 state ^= state << 17;
                 let (x, y) = (i % width, i / width);
-                u8::from(state % 7 == 0 || (x / 5 + y / 3) % 3 == 0)
+                u8::from(state.is_multiple_of(7) || (x / 5 + y / 3) % 3 == 0)
             })
             .collect();
         Mask::from_vec(width, height, data)

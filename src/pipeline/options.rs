@@ -230,7 +230,7 @@ impl GradientParams {
                 self.tau_g
             ));
         }
-        if self.window == 0 || self.window % 2 == 0 || self.window > 101 {
+        if self.window == 0 || self.window.is_multiple_of(2) || self.window > 101 {
             return Err(format!(
                 "gradient.window must be an odd number from 1 to 101, got {}",
                 self.window
@@ -239,7 +239,7 @@ impl GradientParams {
         if !(self.gamma.is_finite() && (0.0..=1.0).contains(&self.gamma)) {
             return Err(format!("gradient.gamma must be in [0, 1], got {}", self.gamma));
         }
-        if self.morph_kernel == 0 || self.morph_kernel % 2 == 0 || self.morph_kernel > 101 {
+        if self.morph_kernel == 0 || self.morph_kernel.is_multiple_of(2) || self.morph_kernel > 101 {
             return Err(format!(
                 "gradient.morph_kernel must be an odd number from 1 to 101, got {}",
                 self.morph_kernel

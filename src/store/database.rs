@@ -266,7 +266,8 @@ impl Database {
         let options = PgConnectOptions::from_str(url).map_err(|e| StoreError::DatabaseUrl(e.to_string()))?;
         let pool = PgPoolOptions::new()
             .max_connections(16)
-            .acquire_timeout(Duration::from_secs(10))
+            // A database out of reach answers 503 within this, not a client's patience later.
+            .acquire_timeout(Duration::from_secs(5))
             .connect_with(options)
             .await?;
         sqlx::migrate!("migrations/postgres").run(&pool).await?;
@@ -685,17 +686,26 @@ impl Database {
         &self.owner
     }
 
-    /// Sends `message` to every replica listening ([`Database::replica_messages`]),
-    /// this one included; nothing on SQLite.
-    pub async fn notify_replicas(&self, message: &str) -> Result<(), StoreError> {
+    /// Sends `messages`, in order, to every replica listening
+    /// ([`Database::replica_messages`]), this one included; nothing on SQLite.
+    pub async fn notify_replicas(&self, messages: &[String]) -> Result<(), StoreError> {
         let Engine::Postgres(pool) = &self.engine else {
             return Ok(());
         };
-        sqlx::query("SELECT pg_notify($1, $2)")
-            .bind(REPLICAS_CHANNEL)
-            .bind(message)
-            .execute(pool)
+        // One commit for them all, not waiting for its WAL to reach the disk: a message
+        // lost to a crash of Postgres is a missed progress event, never a lost run.
+        let mut tx = pool.begin().await?;
+        sqlx::query("SET LOCAL synchronous_commit TO OFF")
+            .execute(&mut *tx)
             .await?;
+        sqlx::query(
+            "SELECT pg_notify($1, message) FROM unnest($2::text[]) WITH ORDINALITY AS m(message, n) ORDER BY n",
+        )
+        .bind(REPLICAS_CHANNEL)
+        .bind(messages)
+        .execute(&mut *tx)
+        .await?;
+        tx.commit().await?;
         Ok(())
     }
 
@@ -784,13 +794,16 @@ impl Database {
                     .bind(&key)
                     .execute(&mut *tx)
                     .await?;
-                for event in events.iter().filter(|e| !e.terminal) {
-                    sqlx::query("INSERT INTO events (run_id, seq, body) VALUES ($1, $2, $3)")
-                        .bind(&key)
-                        .bind(event.seq as i64)
-                        .bind(event.json.as_ref())
-                        .execute(&mut *tx)
-                        .await?;
+                // A statement for many rows: the round trips, not the rows, cost on Postgres.
+                let kept: Vec<&SentEvent> = events.iter().filter(|e| !e.terminal).collect();
+                for rows in kept.chunks(EVENT_ROWS_AT_ONCE) {
+                    let mut insert = QueryBuilder::new("INSERT INTO events (run_id, seq, body) ");
+                    insert.push_values(rows, |mut row, event| {
+                        row.push_bind(key.clone())
+                            .push_bind(event.seq as i64)
+                            .push_bind(event.json.to_string());
+                    });
+                    insert.build().execute(&mut *tx).await?;
                 }
                 if let Some(write) = &decision {
                     // On the run, and on the session unless a later batch decided already.
@@ -1006,6 +1019,10 @@ impl Database {
         Ok(())
     }
 }
+
+/// The most event rows one statement writes (three values each, well under SQLite's
+/// 32 766 variables).
+const EVENT_ROWS_AT_ONCE: usize = 500;
 
 /// The Postgres channel of the replicas' messages.
 const REPLICAS_CHANNEL: &str = "seesay_replicas";

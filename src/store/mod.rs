@@ -187,9 +187,9 @@ impl Store {
         self.database.owner()
     }
 
-    /// Sends `message` (at most [`MAX_REPLICA_MESSAGE`] bytes) to every replica.
-    pub async fn notify_replicas(&self, message: &str) -> Result<(), StoreError> {
-        self.database.notify_replicas(message).await
+    /// Sends `messages` (each at most [`MAX_REPLICA_MESSAGE`] bytes), in order, to every replica.
+    pub async fn notify_replicas(&self, messages: &[String]) -> Result<(), StoreError> {
+        self.database.notify_replicas(messages).await
     }
 
     /// The messages replicas send from now on; None when there are none (SQLite).
