@@ -182,6 +182,20 @@ async fn follow_run(state: AppState, id: Uuid, mut socket: WebSocket) {
             ended
         }};
     }
+    // Reads the history again (and a new live receiver), sending what was not sent.
+    macro_rules! catch_up {
+        () => {{
+            let Ok((events, next_live)) = history(&state, id).await else {
+                close(&mut socket, close_code::ERROR, "the events could not be read").await;
+                return;
+            };
+            live = next_live;
+            if send_new!(events) {
+                close(&mut socket, close_code::NORMAL, "the run has ended").await;
+                return;
+            }
+        }};
+    }
     if send_new!(replay) {
         close(&mut socket, close_code::NORMAL, "the run has ended").await;
         return;
@@ -206,30 +220,10 @@ async fn follow_run(state: AppState, id: Uuid, mut socket: WebSocket) {
                     }
                 }
                 // Fell behind, or the run left the hub: catch up from the history, skipping what was sent.
-                Err(RecvError::Lagged(_)) | Err(RecvError::Closed) => {
-                    let Ok((events, next_live)) = history(&state, id).await else {
-                        close(&mut socket, close_code::ERROR, "the events could not be read").await;
-                        return;
-                    };
-                    live = next_live;
-                    if send_new!(events) {
-                        close(&mut socket, close_code::NORMAL, "the run has ended").await;
-                        return;
-                    }
-                }
+                Err(RecvError::Lagged(_)) | Err(RecvError::Closed) => catch_up!(),
             },
             // Under way elsewhere: the row again, now and then.
-            _ = tokio::time::sleep(ELSEWHERE_CHECK), if state.store.is_shared() => {
-                let Ok((events, next_live)) = history(&state, id).await else {
-                    close(&mut socket, close_code::ERROR, "the events could not be read").await;
-                    return;
-                };
-                live = next_live;
-                if send_new!(events) {
-                    close(&mut socket, close_code::NORMAL, "the run has ended").await;
-                    return;
-                }
-            }
+            _ = tokio::time::sleep(ELSEWHERE_CHECK), if state.store.is_shared() => catch_up!(),
             incoming = socket.recv() => match incoming {
                 Some(Ok(Message::Close(_))) | None | Some(Err(_)) => return,
                 Some(Ok(_)) => {}

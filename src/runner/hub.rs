@@ -96,10 +96,19 @@ impl EventHub {
         self.runs.lock().unwrap_or_else(|e| e.into_inner())
     }
 
-    /// Opens the entry of a stored run, which holds its place until it closes.
-    pub fn open(&self, id: Uuid, permit: Permit) {
-        self.lock().insert(id, ActiveRun::new(permit));
+    /// Opens the entry of a stored run, which holds its place until it closes; false
+    /// (and the place given back) when the run has one already: it is queued or running
+    /// here once.
+    pub fn open(&self, id: Uuid, permit: Permit) -> bool {
+        let opened = match self.lock().entry(id) {
+            std::collections::hash_map::Entry::Occupied(_) => false,
+            std::collections::hash_map::Entry::Vacant(entry) => {
+                entry.insert(ActiveRun::new(permit));
+                true
+            }
+        };
         self.update_gauges();
+        opened
     }
 
     /// True while the run is queued or running here.
@@ -330,7 +339,7 @@ mod tests {
 
     fn opened(hub: &EventHub, admission: &Admission) -> Uuid {
         let id = Uuid::new_v4();
-        hub.open(id, admission.try_reserve().unwrap());
+        assert!(hub.open(id, admission.try_reserve().unwrap()));
         id
     }
 
@@ -356,6 +365,38 @@ mod tests {
         assert_eq!(budget.used(), held(&sent[0]), "the event read is held by its reader");
         drop(read);
         assert_eq!(budget.used(), 0);
+    }
+
+    #[test]
+    fn a_run_is_open_once_and_a_second_place_for_it_is_given_back() {
+        let (hub, admission) = (EventHub::new(None), Admission::new(2));
+        let id = opened(&hub, &admission);
+        assert!(!hub.open(id, admission.try_reserve().unwrap()));
+        assert_eq!(admission.in_flight(), 1);
+    }
+
+    #[test]
+    fn an_event_from_another_replica_reaches_every_subscriber_and_closes_a_run_queued_here() {
+        let (hub, admission) = (EventHub::new(None), Admission::new(2));
+        let queued_here = opened(&hub, &admission);
+        let mut all = hub.subscribe_all();
+        let elsewhere = Uuid::new_v4();
+        let mut one = hub.subscribe_elsewhere(elsewhere);
+        let status = |id| {
+            SentEvent::new(
+                id,
+                1,
+                RunEvent::Status {
+                    status: crate::domain::RunStatus::Running,
+                },
+            )
+        };
+        hub.relayed(status(elsewhere));
+        assert_eq!(one.try_recv().unwrap().run_id, elsewhere);
+        assert_eq!(all.try_recv().unwrap().run_id, elsewhere);
+        hub.relayed(status(queued_here));
+        assert!(!hub.is_active(queued_here), "another replica runs it now");
+        assert_eq!(admission.in_flight(), 0);
     }
 
     #[test]

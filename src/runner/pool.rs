@@ -234,7 +234,12 @@ impl Pool {
     /// Queues a stored run; its place, `permit`, is held until the run has ended.
     pub fn enqueue(&self, permit: Permit, job: Job) {
         let id = job.id;
-        self.hub.open(id, permit);
+        if !self.hub.open(id, permit) {
+            // Claimed from the shared queue in the moment between its post's commit and
+            // this: the first job runs it.
+            tracing::info!(run_id = %id, "queued here already");
+            return;
+        }
         self.hub.publish(
             id,
             RunEvent::Status {
