@@ -101,6 +101,9 @@ pub trait SharedQueue: Send + Sync + 'static {
     /// Queues again the runs whose lease expired (failing those interrupted too often);
     /// answers how many were queued.
     async fn expire_leases(&self) -> Result<usize, JournalError>;
+    /// Gives back a claim this service will not run (the run is queued again, the
+    /// attempt not counted).
+    async fn release(&self, id: Uuid) -> Result<(), JournalError>;
 }
 
 /// How long a queued run is left to the replica that accepted it (which has it decoded)
@@ -231,14 +234,13 @@ impl Pool {
         tokio::spawn(take_from_the_shared_queue(self.clone(), queue, lease, shutdown));
     }
 
-    /// Queues a stored run; its place, `permit`, is held until the run has ended.
-    pub fn enqueue(&self, permit: Permit, job: Job) {
+    /// Queues a stored run; its place, `permit`, is held until the run has ended. False
+    /// (the job dropped) when the run is queued or running here already: one job runs it.
+    pub fn enqueue(&self, permit: Permit, job: Job) -> bool {
         let id = job.id;
         if !self.hub.open(id, permit) {
-            // Claimed from the shared queue in the moment between its post's commit and
-            // this: the first job runs it.
             tracing::info!(run_id = %id, "queued here already");
-            return;
+            return false;
         }
         self.hub.publish(
             id,
@@ -252,6 +254,7 @@ impl Pool {
             tracing::info!(run_id = %id, "queued while shutting down; it runs after the next start");
             self.hub.close(id);
         }
+        true
     }
 }
 
@@ -339,9 +342,15 @@ async fn take_from_the_shared_queue(
             let here = pool.hub.active();
             match queue.claim_next(now_ms() - LEFT_TO_ITS_REPLICA_MS, &here).await {
                 Ok(Some(job)) => {
-                    tracing::info!(run_id = %job.id, "claimed from the shared queue");
+                    let id = job.id;
+                    tracing::info!(run_id = %id, "claimed from the shared queue");
                     let permit = pool.admission.reserve_recovered();
-                    pool.enqueue(permit, job);
+                    if !pool.enqueue(permit, job) {
+                        // Its post queued it here in the meantime: that job runs it.
+                        if let Err(error) = queue.release(id).await {
+                            tracing::warn!(run_id = %id, %error, "could not give back a claim; it runs when its lease expires");
+                        }
+                    }
                 }
                 Ok(None) => break,
                 Err(error) => {

@@ -617,6 +617,10 @@ impl SharedQueue for Journal {
         Ok(())
     }
 
+    async fn release(&self, id: Uuid) -> Result<(), JournalError> {
+        Ok(self.store.database.requeue(id).await?)
+    }
+
     async fn expire_leases(&self) -> Result<usize, JournalError> {
         let recovery = self.store.database.expire_leases().await?;
         for id in &recovery.failed {
