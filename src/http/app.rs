@@ -117,6 +117,13 @@ impl App {
             );
         }
         if store.is_shared() {
+            if args.blob_store.is_none() {
+                tracing::warn!(
+                    data_dir = %args.data_dir.display(),
+                    "the rows are shared (--database-url) and the batches are in --data-dir: every \
+                     replica must use this same folder (a shared file system), or --blob-store"
+                );
+            }
             // Replicas on one database: runs any of them accepted run wherever a slot is free.
             let queue = Arc::new(store.journal(Arc::new(super::run_view::json)));
             pool.share(queue, args.run_lease, shutdown.clone());

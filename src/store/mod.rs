@@ -567,8 +567,14 @@ impl RunJournal for Journal {
             }
         }
         if batch.frames.is_empty() {
+            // Replicas sharing the rows must share the bytes too: say so where it shows.
+            let hint = if self.store.is_shared() {
+                " here (replicas sharing a database must share --data-dir or --blob-store)"
+            } else {
+                ""
+            };
             return Err(JournalError::Permanent(format!(
-                "the stored batch of run {id} has no frames"
+                "the stored batch of run {id} has no frames{hint}"
             )));
         }
         Ok(batch)
