@@ -4,7 +4,7 @@
 //! at its end. The system allocator gives such blocks back to the kernel at
 //! once, so the next run faults every page in again (and the kernel zeroes
 //! it): decoding a 5-frame 1280×720 batch took 48 ms with 182 000 page
-//! faults, 40 ms with 2 000 under mimalloc (`perf stat`, README). Set here, in
+//! faults, 40 ms with 2 000 under mimalloc (`perf stat`, docs/performance.md). Set here, in
 //! the library, so the binaries, benches and tests all measure the same thing.
 
 #[global_allocator]

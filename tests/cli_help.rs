@@ -1,5 +1,5 @@
-//! The README and `--help` agree: every flag a command takes is documented in
-//! the README, and every flag of the README's `seesay serve` table exists.
+//! The docs and `--help` agree: every flag a command takes is documented in the
+//! README or docs/, and every flag of the `seesay serve` table (docs/operations.md) exists.
 
 use std::collections::BTreeSet;
 use std::process::Command;
@@ -34,8 +34,20 @@ fn help(command: &str) -> String {
     String::from_utf8(output.stdout).unwrap()
 }
 
+/// The README and every page of docs/, one after the other.
 fn readme() -> String {
-    std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/README.md")).unwrap()
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let mut text = std::fs::read_to_string(root.join("README.md")).unwrap();
+    let mut pages: Vec<_> = std::fs::read_dir(root.join("docs"))
+        .unwrap()
+        .map(|entry| entry.unwrap().path())
+        .filter(|path| path.extension().is_some_and(|e| e == "md"))
+        .collect();
+    pages.sort();
+    for page in pages {
+        text.push_str(&std::fs::read_to_string(page).unwrap());
+    }
+    text
 }
 
 #[test]
@@ -47,7 +59,10 @@ fn every_flag_of_every_command_is_in_the_readme() {
             .into_iter()
             .filter(|f| f != "--help" && f != "--version" && !documented.contains(f))
             .collect();
-        assert!(missing.is_empty(), "seesay {command}: {missing:?} are not in README.md");
+        assert!(
+            missing.is_empty(),
+            "seesay {command}: {missing:?} are not in README.md or docs/"
+        );
     }
 }
 

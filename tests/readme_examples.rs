@@ -1,7 +1,9 @@
-//! The curl examples of the README run against a real server, so they never rot.
+//! The curl examples of the README and the API guide run against a real server, so they
+//! never rot.
 //!
-//! The examples live between `<!-- api-examples:start -->` and `<!-- api-examples:end -->`
-//! in README.md.
+//! The examples live between `<!-- readme-examples:start -->` and `<!-- readme-examples:end -->`
+//! in README.md and between `<!-- api-examples:start -->` and `<!-- api-examples:end -->` in
+//! docs/api.md.
 //! Each ```sh block whose first line is `# example: NAME` runs with bash in a folder
 //! holding a small batch, with `SEESAY` (the base URL), `RUN` (a fresh finished run) and
 //! `SEESAY_KEY` set. Blocks that use `$SEESAY_KEY` run against a server that requires it.
@@ -13,8 +15,8 @@ use std::process::Command;
 
 use service_support::*;
 
-const START: &str = "<!-- api-examples:start -->";
-const END: &str = "<!-- api-examples:end -->";
+/// Each file with examples, and the name of its markers.
+const EXAMPLES: [(&str, &str); 2] = [("README.md", "readme-examples"), ("docs/api.md", "api-examples")];
 
 struct Example {
     name: String,
@@ -23,10 +25,18 @@ struct Example {
 
 fn examples_text() -> String {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let text = std::fs::read_to_string(root.join("README.md")).expect("README.md exists");
-    let start = text.find(START).expect("the examples section starts with its marker");
-    let end = text.find(END).expect("the examples section ends with its marker");
-    text[start..end].to_string()
+    let mut all = String::new();
+    for (file, marker) in EXAMPLES {
+        let text = std::fs::read_to_string(root.join(file)).unwrap_or_else(|e| panic!("{file}: {e}"));
+        let start = text
+            .find(&format!("<!-- {marker}:start -->"))
+            .unwrap_or_else(|| panic!("{file}'s examples start with their marker"));
+        let end = text
+            .find(&format!("<!-- {marker}:end -->"))
+            .unwrap_or_else(|| panic!("{file}'s examples end with their marker"));
+        all.push_str(&text[start..end]);
+    }
+    all
 }
 
 fn parse_examples(text: &str) -> Vec<Example> {
@@ -58,6 +68,7 @@ fn write_batch(dir: &Path) {
 fn every_route_has_a_tagged_example() {
     let names: Vec<String> = parse_examples(&examples_text()).into_iter().map(|e| e.name).collect();
     for expected in [
+        "first-run",
         "create-run",
         "create-run-json",
         "get-run",

@@ -56,7 +56,7 @@ struct Shared {
     /// The largest request body (`--max-body`), named in a 413.
     max_body: usize,
     /// One posted batch decodes at a time: each already spreads over every core, and
-    /// more at once only crowd out the runs (`seesay-load`, README).
+    /// more at once only crowd out the runs (`seesay-load`, docs/performance.md).
     decoding: tokio::sync::Semaphore,
     /// `--memory-budget`: the bytes posted bodies and runs under way may hold.
     budget: MemoryBudget,

@@ -518,7 +518,7 @@ async fn read_multipart(mut multipart: Multipart) -> Result<(EncodedBatch, Optio
 }
 
 /// A part's bytes, joined once at their final size (`Field::bytes` grows its buffer
-/// chunk by chunk, copying a 2 MB image about twice; `seesay-load` profile, README).
+/// chunk by chunk, copying a 2 MB image about twice; `seesay-load` profile, docs/performance.md).
 async fn read_part(mut field: Field<'_>) -> Result<Bytes, MultipartError> {
     let mut chunks = Vec::new();
     while let Some(chunk) = field.chunk().await? {

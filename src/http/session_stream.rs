@@ -1,7 +1,7 @@
 //! `/v1/sessions/{id}/stream`: one WebSocket for a whole approach. The drone
 //! sends batches and receives the session's decisions and alerts.
 //!
-//! Framing (README, "Drop sessions"): a batch is one text message, its header
+//! Framing (docs/sessions.md): a batch is one text message, its header
 //! `{"frames": N, "depth": M, "options": {...}}`, then N binary messages (the
 //! frames, oldest first) and M (the depth maps, in the same order). The server
 //! sends JSON text messages: `session` first (the session as `GET` answers

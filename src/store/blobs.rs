@@ -147,7 +147,7 @@ const DIRECT_ALIGN: usize = 4096;
 /// Writes a new file around the page cache (O_DIRECT) where the file system allows it,
 /// else through it. The bytes are written once to disk and read back rarely, so caching
 /// them only costs: on the development machine a buffered 10 MiB batch took 10.6 ms of
-/// CPU and 46 ms at p90 to write and sync, O_DIRECT 1.2 ms and 9 ms (README).
+/// CPU and 46 ms at p90 to write and sync, O_DIRECT 1.2 ms and 9 ms (docs/performance.md).
 fn write_uncached(path: &Path, bytes: &[u8], scratch: &mut Vec<u8>) -> std::io::Result<std::fs::File> {
     #[cfg(target_os = "linux")]
     {

@@ -16,7 +16,7 @@
 //!   run always has its batch. Files, not BLOBs: a 10 MiB batch through SQLite was
 //!   copied four times and written twice (WAL, then checkpoint), and the
 //!   checkpoint landed on an unlucky request's commit (`seesay-load`: 202 p99
-//!   112 ms before, see README). The `run_inputs` table of migration 0001 held
+//!   112 ms before, see docs/performance.md). The `run_inputs` table of migration 0001 held
 //!   them before; [`Store::open`] moves whatever an older folder left there.
 //! - `runs/<id>/<artifact>.png`: the pictures of a finished run, each written
 //!   to a temporary file, synced and renamed into place: those drawn at the

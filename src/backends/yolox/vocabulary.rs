@@ -12,7 +12,7 @@ pub const COCO_CLASSES: &str = include_str!("../../../models/yolox_nano/coco_cla
 
 /// Prompts that name a class in other words, as `(prompt, classes)`; both sides are
 /// compared [`normalised`]. A class a model does not have is skipped, so the table
-/// serves any class list. Documented in the README ("The local detector").
+/// serves any class list. Documented in docs/backends.md ("The local detector").
 pub const SYNONYMS: &[(&str, &[&str])] = &[
     // VisDrone-10 and other words for people.
     ("pedestrian", &["person"]),
