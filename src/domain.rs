@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 use uuid::Uuid;
 
-/// The stages of a run, in order (API.md, "Progress over WebSocket").
+/// The stages of a run, in order (docs/api.md, "Progress over WebSocket").
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Stage {
@@ -142,7 +142,7 @@ impl RunFailure {
     }
 }
 
-/// One progress message of a run (API.md, "Progress over WebSocket").
+/// One progress message of a run (docs/api.md, "Progress over WebSocket").
 #[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
 #[serde(tag = "type", rename_all = "snake_case")]
 pub enum RunEvent {

@@ -2,7 +2,7 @@
 //!
 //! The layers, each depending only on the ones above it in this list:
 //! - [`domain`]: the run's vocabulary (status, failure, progress, events).
-//! - [`pipeline`]: pure maths on image buffers (METHOD.md, steps 1-7 without models).
+//! - [`pipeline`]: pure maths on image buffers (docs/method.md, steps 1-7 without models).
 //! - [`backends`]: the models behind small traits (ONNX depth, detectors, VLM).
 //! - [`session`]: a drone's approach over many batches: the one decision, its evidence and alerts.
 //! - [`runner`]: one run from start to end, its events, and the worker pool; sessions' batches.

@@ -1,5 +1,5 @@
 //! The DINO-X v2 client against a fake API: the create and poll requests of
-//! UPSTREAMS.md, decoding of boxes and COCO RLE masks, and every fault path.
+//! DINO-X's v2 protocol, decoding of boxes and COCO RLE masks, and every fault path.
 
 mod support;
 

@@ -1,5 +1,5 @@
 //! The OpenAI-compatible VLM client against a fake chat-completions server:
-//! what it sends (UPSTREAMS.md), what it decodes, and every fault path.
+//! what it sends, what it decodes, and every fault path.
 
 mod support;
 

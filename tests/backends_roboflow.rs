@@ -1,5 +1,5 @@
 //! The Roboflow Inference clients (SAM3 masks, Grounding DINO boxes) against
-//! a fake server: requests as UPSTREAMS.md says, decoding, faults.
+//! a fake server: requests as Roboflow Inference takes them, decoding, faults.
 
 mod support;
 

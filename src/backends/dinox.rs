@@ -1,4 +1,4 @@
-//! The DINO-X cloud API, v2 (UPSTREAMS.md): create a detection task, poll
+//! The DINO-X cloud API, v2 (docs/backends.md): create a detection task, poll
 //! its status, decode boxes and COCO RLE masks.
 //!
 //! One pass is one task with every prompt joined by `.`. The whole pass
@@ -269,7 +269,7 @@ fn message_of(text: &str) -> String {
         .unwrap_or_else(|| retry::excerpt(text.trim(), 300))
 }
 
-/// The create body of UPSTREAMS.md.
+/// The create body DINO-X's v2 API takes.
 pub fn create_body(
     model: DinoxModel,
     image_data_url: &str,

@@ -107,7 +107,7 @@ impl DetectionReport {
     }
 }
 
-/// What VLM agent 1 sees (METHOD.md, step 5).
+/// What VLM agent 1 sees (docs/method.md, step 5).
 #[derive(Debug, Clone)]
 pub struct PadAssessmentRequest {
     /// RGB frames, oldest first (only the decision frame in single-frame mode).
@@ -161,7 +161,7 @@ pub struct CandidateForRanking {
     pub ground: Option<crate::pipeline::ground_candidates::GroundFigures>,
 }
 
-/// What VLM agent 2 sees (METHOD.md, step 7).
+/// What VLM agent 2 sees (docs/method.md, step 7).
 #[derive(Debug, Clone)]
 pub struct RankingRequest {
     pub frames: Vec<Arc<RgbImage>>,

@@ -1,5 +1,5 @@
 //! Depth-Anything-V2-style depth estimation through ONNX Runtime
-//! ([`super::onnx_runtime`]): METHOD.md step 1.
+//! ([`super::onnx_runtime`]): docs/method.md step 1.
 
 use std::path::PathBuf;
 use std::sync::Mutex;

@@ -1,5 +1,5 @@
 //! The two See&Say agents and the plain-VLM baseline on an OpenAI-compatible
-//! chat-completions server (OpenAI, vLLM, Ollama, llama.cpp): UPSTREAMS.md.
+//! chat-completions server (OpenAI, vLLM, Ollama, llama.cpp): docs/backends.md.
 //!
 //! Every answer is asked for as strict JSON schema and validated here, since
 //! several servers answer 200 with unconstrained text.
@@ -366,7 +366,7 @@ pub fn unsafe_boxes_schema() -> Value {
     })
 }
 
-/// Agent 1's instructions (METHOD.md, step 5) for `frames` RGB frames.
+/// Agent 1's instructions (docs/method.md, step 5) for `frames` RGB frames.
 pub fn pad_assessment_instructions(frames: usize, pad_prompt: &str) -> String {
     let rules = format!(
         "Rules for updated_prompt_list:\n\
@@ -427,7 +427,7 @@ pub fn pad_assessment_instructions(frames: usize, pad_prompt: &str) -> String {
     }
 }
 
-/// Agent 2's instructions (METHOD.md, step 7).
+/// Agent 2's instructions (docs/method.md, step 7).
 pub fn ranking_instructions(frames: usize) -> String {
     format!(
         "You choose where a delivery drone drops its parcel. A safety analysis has already found candidate \

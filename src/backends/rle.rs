@@ -1,4 +1,4 @@
-//! COCO run-length encoding of binary masks (UPSTREAMS.md, "COCO RLE").
+//! COCO run-length encoding of binary masks, as DINO-X and Roboflow send them.
 //!
 //! COCO RLE is column-major: pixel (row y, column x) is run position
 //! `x * h + y`. The counts alternate runs of 0 and 1, starting with a run of

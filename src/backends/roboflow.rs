@@ -1,4 +1,4 @@
-//! A self-hosted Roboflow Inference server (UPSTREAMS.md): SAM3
+//! A self-hosted Roboflow Inference server (docs/backends.md): SAM3
 //! text-prompted masks (`roboflow-sam3`) or Grounding DINO boxes
 //! (`roboflow-gdino`).
 

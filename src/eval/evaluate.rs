@@ -1,14 +1,14 @@
 //! `seesay eval`: every batch of a labelled set through the runner, for each
 //! method, scored with the paper's metrics.
 //!
-//! Conventions beyond METHOD.md:
+//! Conventions beyond docs/method.md:
 //! - Stochastic methods (those calling a detector or a VLM: every method but
 //!   `gradient` and `geometry`) run `--runs` times per batch; the model-free
 //!   ones are deterministic and run once whatever `--runs` says (so does a
 //!   method the backends degraded to one of them). Per-frame figures are averaged
 //!   over runs first, then over frames.
 //! - The drop-zone circles are the lattice of the decision frame at the
-//!   options' `radius_px` (default 100 px, as METHOD.md), the same for every
+//!   options' `radius_px` (default 100 px, as docs/method.md), the same for every
 //!   method, whatever radius a run chose for its own candidates.
 //! - `scene.json`'s `pad_bbox`, `camera` and `depth_convention` are given to
 //!   each run as its options of those names (they override `--options`). The pad success rate counts a

@@ -1,7 +1,7 @@
-//! The paper's metrics (METHOD.md, "Evaluation" and "Exact conventions"), as
+//! The paper's metrics (docs/method.md, "Metrics" and "Exact conventions"), as
 //! pure functions over masks and score lists.
 //!
-//! Safety map: "positive" = unsafe. The 0/0 rule of METHOD.md is applied per
+//! Safety map: "positive" = unsafe. The 0/0 rule of docs/method.md is applied per
 //! metric to the class that metric counts:
 //! - IoU and Dice count positives: 0/0 (no unsafe pixel in either mask) is 1.0.
 //! - precision `TP/(TP+FP)` is 0/0 when nothing is predicted unsafe: 1.0 if the

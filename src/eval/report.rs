@@ -214,7 +214,7 @@ pub struct SkippedMethod {
     pub reason: String,
 }
 
-/// A published row of the paper (METHOD.md, "Headline numbers").
+/// A published row of the paper (docs/method.md, "Headline numbers").
 struct PaperRow {
     label: &'static str,
     /// IoU, Dice, recall, accuracy, balanced accuracy.
@@ -392,8 +392,8 @@ pub fn report_markdown(outcomes: &[MethodOutcome], ctx: &ReportContext<'_>) -> S
     }
     let _ = writeln!(
         md,
-        "\nPaper rows: METHOD.md's headline numbers (24 batches, 3 suburban scenes); \
-         \"–\" where METHOD.md gives no published figure. Pooled curves: `roc.png`, `pr.png`."
+        "\nPaper rows: the paper's headline numbers (24 batches, 3 suburban scenes; docs/method.md); \
+         \"–\" where the paper gives no figure. Pooled curves: `roc.png`, `pr.png`."
     );
     let warned: Vec<&MethodOutcome> = outcomes.iter().filter(|o| !o.summary.warnings.is_empty()).collect();
     if !warned.is_empty() {

@@ -1,4 +1,4 @@
-//! The REST and WebSocket API of API.md: a thin layer over the runner and the store.
+//! The REST and WebSocket API of docs/api.md: a thin layer over the runner and the store.
 
 mod app;
 mod auth;

@@ -7,7 +7,7 @@ use super::{error, events, listing, run_view, runs, service, session_stream, ses
 use crate::pipeline;
 use crate::{domain, runner, session};
 
-/// The API of `seesay serve` (API.md in machine-readable form).
+/// The API of `seesay serve` (docs/api.md in machine-readable form).
 #[derive(OpenApi)]
 #[openapi(
     info(

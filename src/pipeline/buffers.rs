@@ -118,7 +118,7 @@ impl Mask {
         }
     }
 
-    /// Pixel-wise OR (the pessimistic fusion of METHOD.md).
+    /// Pixel-wise OR (the pessimistic fusion of docs/method.md).
     pub fn or(&self, other: &Mask) -> Mask {
         assert_eq!(
             (self.width, self.height),

@@ -1,4 +1,4 @@
-//! Candidate drop zones (METHOD.md, step 6): circles on a hexagonal lattice,
+//! Candidate drop zones (docs/method.md, step 6): circles on a hexagonal lattice,
 //! their safe ratio, the feasibility filter and the heuristic order.
 
 use std::cmp::Ordering;

@@ -1,4 +1,4 @@
-//! Depth normalisation (METHOD.md, step 1) and its 8-bit view.
+//! Depth normalisation (docs/method.md, step 1) and its 8-bit view.
 
 use image::GrayImage;
 

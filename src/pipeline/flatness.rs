@@ -1,4 +1,4 @@
-//! Geometric hazards by gradient flatness (METHOD.md, step 2).
+//! Geometric hazards by gradient flatness (docs/method.md, step 2).
 //!
 //! The steps, each public so tests can pin them down: [`gaussian_smooth`],
 //! [`gradient_magnitude`] (or the fused [`sub_threshold_mask`]),
@@ -47,7 +47,7 @@ pub fn reflect101(i: isize, n: usize) -> usize {
     }
 }
 
-/// Gaussian smoothing with the reflect-101 border (METHOD.md, exact conventions),
+/// Gaussian smoothing with the reflect-101 border (docs/method.md, exact conventions),
 /// separable: rows, then columns, each tap sum in kernel order.
 pub fn gaussian_smooth(plane: &Plane, sigma: f32) -> Plane {
     let (w, h) = (plane.width, plane.height);

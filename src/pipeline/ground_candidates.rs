@@ -20,7 +20,7 @@ const MIN_PROJECTED_RADIUS_PX: f64 = 2.0;
 /// The lattice covers at most this much ground ahead and to the sides, metres.
 const MAX_RANGE_M: f64 = 1000.0;
 
-/// Where a candidate, zone or pad lies on the ground (GEOMETRY.md's ground frame).
+/// Where a candidate, zone or pad lies on the ground (docs/geometry.md's ground frame).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct GroundFigures {
     /// Centre in the ground frame: metres to the right of and ahead of the point below the camera.

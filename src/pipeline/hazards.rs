@@ -1,4 +1,4 @@
-//! Semantic hazards (METHOD.md, step 3): detections merged into `B_det`.
+//! Semantic hazards (docs/method.md, step 3): detections merged into `B_det`.
 
 use super::Mask;
 

@@ -1,4 +1,4 @@
-//! The deterministic heart of See&Say: every step of METHOD.md that needs no
+//! The deterministic heart of See&Say: every step of docs/method.md that needs no
 //! model, as pure functions over image buffers. No I/O, no async, no HTTP.
 
 pub(crate) mod bits;

@@ -1,4 +1,4 @@
-//! The options of a run (API.md, "Options"), their defaults and validation.
+//! The options of a run (docs/api.md, "Create a run"; openapi/openapi.json), their defaults and validation.
 
 use std::collections::BTreeMap;
 
@@ -10,7 +10,7 @@ use super::candidates::{MAX_RADIUS_PX, MIN_RADIUS_PX};
 use super::motion::MotionParams;
 use super::PipelineError;
 
-/// The initial hazard vocabulary of METHOD.md: the VisDrone-10 classes.
+/// The initial hazard vocabulary of docs/method.md: the VisDrone-10 classes.
 pub const VISDRONE_PROMPTS: [&str; 10] = [
     "person",
     "pedestrian",
@@ -33,7 +33,7 @@ pub const MAX_PREFERENCE_LEN: usize = 2000;
 pub const MAX_PROMPTS: usize = 64;
 pub const MAX_PROMPT_LEN: usize = 200;
 
-/// Which method (METHOD.md presets) a run uses.
+/// Which method (docs/method.md, "Methods") a run uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, ToSchema)]
 pub enum Method {
     /// The full See&Say method: detector, gradient, both VLM agents.
@@ -167,7 +167,7 @@ impl ElevationParams {
     }
 }
 
-/// Parameters of the geometric-hazard step (METHOD.md, step 2).
+/// Parameters of the geometric-hazard step (docs/method.md, step 2).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct GradientParams {

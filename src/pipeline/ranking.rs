@@ -1,4 +1,4 @@
-//! Ranked drop zones (METHOD.md, step 7): the heuristic ranking, and the
+//! Ranked drop zones (docs/method.md, step 7): the heuristic ranking, and the
 //! merge of a VLM's choice with it.
 
 use serde::{Deserialize, Serialize};

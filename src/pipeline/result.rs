@@ -1,4 +1,4 @@
-//! The `result` object of a run (API.md), shared by CLI, server and evaluator.
+//! The `result` object of a run (docs/api.md), shared by CLI, server and evaluator.
 
 use std::collections::BTreeMap;
 

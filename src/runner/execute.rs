@@ -21,7 +21,7 @@ use crate::pipeline::options::{Method, RunOptions};
 use crate::pipeline::result::{ArtifactRef, Prompts, RunResult, WarningCode};
 use crate::pipeline::{Mask, PipelineError};
 
-/// The pictures a run may make (API.md, plus the numbered candidates the
+/// The pictures a run may make (docs/api.md, "Fetch a picture", plus the numbered candidates the
 /// ranking agent sees); the only names that reach the file system.
 pub const ARTIFACT_NAMES: [&str; 12] = [
     "safety_map",
@@ -41,7 +41,7 @@ pub const ARTIFACT_NAMES: [&str; 12] = [
 /// A picture a run made, PNG-encoded.
 #[derive(Debug, Clone)]
 pub struct Artifact {
-    /// One of API.md's artifact names (`safety_map`, `overlay`, ...).
+    /// One of the artifact names (docs/api.md, "Fetch a picture") (`safety_map`, `overlay`, ...).
     pub name: &'static str,
     pub png: Vec<u8>,
 }

@@ -1,5 +1,5 @@
 //! Fake upstream servers on 127.0.0.1 that speak the real protocols of
-//! UPSTREAMS.md (DINO-X, Roboflow Inference, OpenAI chat completions), and
+//! the upstreams (DINO-X, Roboflow Inference, OpenAI chat completions), and
 //! tiny ONNX models written byte by byte. Use from an integration test with
 //! `mod support;`.
 //!

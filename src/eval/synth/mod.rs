@@ -19,7 +19,7 @@
 //! # Objects, how they look and how they are labelled
 //!
 //! The ground truth (`gt_unsafe.png`, decision frame only) follows the rules
-//! of METHOD.md; "unsafe" below means 255 in it.
+//! of docs/method.md; "unsafe" below means 255 in it.
 //!
 //! | object | looks like | depth | label |
 //! |---|---|---|---|
@@ -41,7 +41,7 @@
 //! decision frame ("will be on it"); sometimes the ball lies on the pad. The
 //! pad is unsafe (`pad_safe: false` in `scene.json`, and its box is unsafe in
 //! the ground truth) in all three cases; the "will be on it" case is only
-//! visible through motion, as METHOD.md's agent 1 is asked to judge.
+//! visible through motion, as docs/method.md's agent 1 is asked to judge.
 //!
 //! Everything comes from a splitmix64 generator seeded by `(seed, scene)`,
 //! and pixel textures from a hash of `(x, y, scene seed)`: the same seed

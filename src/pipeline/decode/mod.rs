@@ -15,13 +15,13 @@ use super::motion::MOTION_BYTES_PER_PIXEL;
 use super::parallel::parallel_map;
 use super::{Mask, PipelineError, Plane};
 
-/// The most frames in one batch (API.md).
+/// The most frames in one batch (docs/api.md).
 pub const MAX_FRAMES: usize = 16;
 
 /// Limits on what a decoder may allocate.
 #[derive(Debug, Clone, Copy)]
 pub struct DecodeLimits {
-    /// The most pixels one image may have (API.md default 40 M).
+    /// The most pixels one image may have (40 M by default, `--max-frame-pixels`).
     pub max_pixels: u64,
     /// The most pixels the frames of one batch may have together.
     pub max_batch_pixels: u64,
