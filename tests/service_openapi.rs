@@ -62,15 +62,46 @@ async fn readiness_lists_the_backends_and_metrics_are_prometheus_text() {
 /// enforces: the bound itself is taken, a step beyond it is refused.
 #[test]
 fn the_documented_option_bounds_are_the_enforced_ones() {
+    let checked = each_bound(
+        &[
+            ("RunOptions", None),
+            ("GradientParams", Some("gradient")),
+            ("ElevationParams", Some("elevation")),
+        ],
+        |options| seesay::pipeline::options::RunOptions::from_json(&options.to_string()).map(|_| ()),
+    );
+    assert!(checked >= 30, "only {checked} bounds were checked");
+}
+
+#[test]
+fn the_documented_session_setting_bounds_are_the_enforced_ones() {
+    let checked = each_bound(
+        &[
+            ("CreateSession", None),
+            ("Hysteresis", Some("hysteresis")),
+            ("EvidenceParams", Some("evidence")),
+        ],
+        |settings| {
+            serde_json::from_value::<seesay::session::SessionSettings>(settings)
+                .map_err(|e| e.to_string())
+                .and_then(|settings| settings.check())
+        },
+    );
+    assert!(checked >= 10, "only {checked} bounds were checked");
+}
+
+/// Tries each bound the document gives the properties of `schemas` (each set alone,
+/// inside its nest), at the bound and one step past it, with `parse`: taken at the
+/// bound, refused past it. Answers how many values were tried.
+fn each_bound<E: std::fmt::Debug>(
+    schemas: &[(&str, Option<&str>)],
+    parse: impl Fn(serde_json::Value) -> Result<(), E>,
+) -> usize {
     let document: serde_json::Value = serde_json::from_str(&seesay::http::openapi_json()).unwrap();
-    let schemas = &document["components"]["schemas"];
+    let components = &document["components"]["schemas"];
     let mut checked = 0;
-    for (schema, nest) in [
-        ("RunOptions", None),
-        ("GradientParams", Some("gradient")),
-        ("ElevationParams", Some("elevation")),
-    ] {
-        let properties = schemas[schema]["properties"].as_object().unwrap();
+    for &(schema, nest) in schemas {
+        let properties = components[schema]["properties"].as_object().unwrap();
         for (field, property) in properties {
             let bound = |key: &str| property[key].as_f64();
             let integer = property["type"] == "integer"
@@ -101,15 +132,15 @@ fn the_documented_option_bounds_are_the_enforced_ones() {
                 } else {
                     serde_json::json!(value)
                 };
-                let options = match nest {
+                let input = match nest {
                     Some(nest) => serde_json::json!({ nest: { field.as_str(): value } }),
                     None => serde_json::json!({ field.as_str(): value }),
                 };
-                let parsed = seesay::pipeline::options::RunOptions::from_json(&options.to_string());
+                let parsed = parse(input);
                 assert_eq!(parsed.is_ok(), taken, "{schema}.{field} = {value}: {parsed:?}");
                 checked += 1;
             }
         }
     }
-    assert!(checked >= 30, "only {checked} bounds were checked");
+    checked
 }

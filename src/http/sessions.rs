@@ -37,6 +37,7 @@ pub struct CreateSession {
     pub labels: BTreeMap<String, String>,
     /// Seconds between two rounds of the VLM agents (default 15).
     #[serde(default)]
+    #[schema(minimum = 0.0, maximum = 3600.0)]
     pub vlm_interval_s: Option<f64>,
     #[serde(default)]
     pub hysteresis: Option<Hysteresis>,

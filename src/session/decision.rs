@@ -34,8 +34,10 @@ use crate::pipeline::result::{PadSource, PadVerdict};
 #[serde(default, deny_unknown_fields)]
 pub struct Hysteresis {
     /// How much safer (safe ratio, 0-1) another zone must be.
+    #[schema(minimum = 0.0, maximum = 1.0)]
     pub switch_margin: f64,
     /// In how many batches in a row.
+    #[schema(minimum = 1, maximum = 1000)]
     pub switch_batches: u32,
 }
 

@@ -22,8 +22,10 @@ use crate::pipeline::buffers::Mask;
 #[serde(default, deny_unknown_fields)]
 pub struct EvidenceParams {
     /// Seconds after which a sighting weighs half.
+    #[schema(exclusive_minimum = 0.0, maximum = 600.0)]
     pub half_life_s: f64,
     /// Evidence from which a point is unsafe, in (0, 1].
+    #[schema(exclusive_minimum = 0.0, maximum = 1.0)]
     pub threshold: f64,
 }
 

@@ -65,6 +65,7 @@ pub const DEFAULT_VLM_INTERVAL_S: f64 = 15.0;
 pub struct SessionSettings {
     /// Seconds between two rounds of the VLM agents (methods that use them); between
     /// rounds the batches run without them, with the last round's refined prompts.
+    #[schema(minimum = 0.0, maximum = 3600.0)]
     pub vlm_interval_s: f64,
     pub hysteresis: Hysteresis,
     pub evidence: EvidenceParams,
