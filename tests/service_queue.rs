@@ -27,10 +27,31 @@ async fn a_full_queue_answers_429_with_retry_after() {
     assert_eq!(status, 200, "{second}");
 }
 
+/// A DINO-X that answers slowly (its task is polled every 0.5 s): the runs of
+/// [`post_many`] wait on it, so they are still under way when a test stops the server,
+/// however fast the machine. The same fake serves the server after its restart.
+async fn slow_detector() -> support::FakeServer {
+    support::dinox::server(
+        vec![support::dinox::task_created()],
+        vec![support::dinox::success(vec![])],
+    )
+    .await
+}
+
+/// `args` with the runs' detector the slow one.
+fn with_detector<'a>(args: &[&'a str], detector: &'a support::FakeServer) -> Vec<&'a str> {
+    let mut all = args.to_vec();
+    all.extend(["--detector", "dinox", "--detector-url", &detector.base_url]);
+    all
+}
+
+const TOKEN: [(&str, &str); 1] = [("DINOX_API_TOKEN", "queue-test-token")];
+
 async fn post_many(server: &Server, count: usize) -> Vec<String> {
+    let options = serde_json::json!({"method": "detector+gradient", "radius_px": 6});
     let mut ids = Vec::new();
     for _ in 0..count {
-        let (status, _, run) = post_batch(server, "", &batch_parts(3, 320, 240, &gradient_options()), None).await;
+        let (status, _, run) = post_batch(server, "", &batch_parts(3, 320, 240, &options), None).await;
         assert_eq!(status, 202, "{run}");
         ids.push(run["id"].as_str().unwrap().to_string());
     }
@@ -61,15 +82,16 @@ async fn assert_all_succeed(server: &Server, ids: &[String]) {
 #[tokio::test]
 async fn runs_accepted_before_a_sigkill_finish_after_the_restart() {
     let data = tempfile::tempdir().unwrap();
-    let args = ["--workers", "1"];
-    let mut server = Server::start_in(data.path(), &args, &[]);
+    let detector = slow_detector().await;
+    let args = with_detector(&["--workers", "1"], &detector);
+    let mut server = Server::start_in(data.path(), &args, &TOKEN);
     let ids = post_many(&server, 6).await;
     assert!(
         unfinished(&server).await > 0,
         "some runs are still under way at the kill"
     );
     server.kill();
-    let server = Server::start_in(data.path(), &args, &[]);
+    let server = Server::start_in(data.path(), &args, &TOKEN);
     assert_all_succeed(&server, &ids).await;
     // A replayed run's history is that of the attempt that finished.
     let (_, run) = get_json(&server, &format!("/v1/runs/{}", ids[5])).await;
@@ -79,15 +101,16 @@ async fn runs_accepted_before_a_sigkill_finish_after_the_restart() {
 #[tokio::test]
 async fn sigterm_lets_the_service_stop_cleanly_and_queued_runs_resume() {
     let data = tempfile::tempdir().unwrap();
-    let args = ["--workers", "1", "--shutdown-grace", "200ms"];
-    let mut server = Server::start_in(data.path(), &args, &[]);
+    let detector = slow_detector().await;
+    let args = with_detector(&["--workers", "1", "--shutdown-grace", "200ms"], &detector);
+    let mut server = Server::start_in(data.path(), &args, &TOKEN);
     let ids = post_many(&server, 5).await;
     assert!(
         unfinished(&server).await > 0,
         "some runs are still under way at the signal"
     );
     assert!(server.terminate(), "exit status 0 after SIGTERM");
-    let server = Server::start_in(data.path(), &args, &[]);
+    let server = Server::start_in(data.path(), &args, &TOKEN);
     assert_all_succeed(&server, &ids).await;
     let (_, run) = get_json(&server, &format!("/v1/runs/{}", ids[4])).await;
     assert_eq!(
