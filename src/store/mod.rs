@@ -1,6 +1,6 @@
 //! The store: runs, their events and their stored pictures, and the drop sessions
 //! whose batches are runs (their decision is written in each batch's commit). The rows are in
-//! SQLite or Postgres (`database.rs`), the bytes behind a small blob interface (`blobs.rs`:
+//! SQLite or Postgres (`database/`), the bytes behind a small blob interface (`blobs.rs`:
 //! the data folder; `objects.rs`: an object store), and the types both speak are plain
 //! data (`model.rs`); [`Store`] puts them together for the rest of the service.
 //!
