@@ -204,6 +204,17 @@ pub struct QueuedRun {
     pub created_at_ms: i64,
 }
 
+impl From<RunRecord> for QueuedRun {
+    fn from(run: RunRecord) -> Self {
+        QueuedRun {
+            id: run.id,
+            options: run.options,
+            session: run.session,
+            created_at_ms: run.created_at_ms,
+        }
+    }
+}
+
 /// A session as stored. How the API shows it is `http`'s business.
 #[derive(Debug, Clone)]
 pub struct SessionRecord {

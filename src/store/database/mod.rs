@@ -19,8 +19,8 @@ use sqlx::{Encode, PgPool, QueryBuilder, SqlitePool, Type};
 use uuid::Uuid;
 
 use super::model::{
-    DecidedBatch, FrameInfo, NewRun, NewSession, QueuedRun, Recovery, RunFilter, RunPage, RunRecord, SessionFilter,
-    SessionPage, SessionRecord, StoreError,
+    DecidedBatch, FrameInfo, NewRun, NewSession, Recovery, RunFilter, RunPage, RunRecord, SessionFilter, SessionPage,
+    SessionRecord, StoreError,
 };
 use crate::domain::{RunFailure, RunStatus, SentEvent, MAX_ATTEMPTS};
 use crate::pipeline::options::RunOptions;
@@ -526,12 +526,7 @@ impl Database {
                     .bind(&id)
                     .execute(&mut *tx)
                     .await?;
-                recovery.queued.push(QueuedRun {
-                    id: run.id,
-                    options: run.options,
-                    session: run.session,
-                    created_at_ms: run.created_at_ms,
-                });
+                recovery.queued.push(run.into());
             }
             tx.commit().await?;
         });

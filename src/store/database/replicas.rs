@@ -35,15 +35,7 @@ impl Database {
         .bind(&here)
         .fetch_optional(pool)
         .await?;
-        let Some(run) = row.map(RunRow::into_record).transpose()? else {
-            return Ok(None);
-        };
-        Ok(Some(QueuedRun {
-            id: run.id,
-            options: run.options,
-            session: run.session,
-            created_at_ms: run.created_at_ms,
-        }))
+        Ok(row.map(RunRow::into_record).transpose()?.map(QueuedRun::from))
     }
 
     /// Renews the leases of every run this service runs; answers how many.
@@ -66,7 +58,7 @@ impl Database {
             "the run was interrupted {MAX_ATTEMPTS} times (the replica running it stopped or lost the \
              database); it is not retried again"
         );
-        let (failed, queued): (Vec<String>, Vec<String>) = with_pool!(self, pool => {
+        let (failed, queued): (Vec<String>, Vec<RunRow>) = with_pool!(self, pool => {
             let mut tx = pool.begin().await?;
             let failed = sqlx::query_scalar(
                 "UPDATE runs SET status = 'failed', error_code = 'interrupted', error_message = $1, \
@@ -78,10 +70,11 @@ impl Database {
             .bind(i64::from(MAX_ATTEMPTS))
             .fetch_all(&mut *tx)
             .await?;
-            let queued = sqlx::query_scalar(
+            let queued = sqlx::query_as(concat!(
                 "UPDATE runs SET status = 'queued', started_at_ms = NULL, lease_owner = NULL \
-                 WHERE status = 'running' AND lease_expires_at_ms < $1 RETURNING id",
-            )
+                 WHERE status = 'running' AND lease_expires_at_ms < $1 RETURNING ",
+                run_columns!()
+            ))
             .bind(now)
             .fetch_all(&mut *tx)
             .await?;
@@ -92,15 +85,8 @@ impl Database {
         for id in failed {
             recovery.failed.push(parse_id(&id)?);
         }
-        for id in queued {
-            if let Some(run) = self.get_run(parse_id(&id)?).await? {
-                recovery.queued.push(QueuedRun {
-                    id: run.id,
-                    options: run.options,
-                    session: run.session,
-                    created_at_ms: run.created_at_ms,
-                });
-            }
+        for row in queued {
+            recovery.queued.push(row.into_record()?.into());
         }
         Ok(recovery)
     }
