@@ -13,6 +13,7 @@ mod runs;
 mod service;
 mod session_stream;
 mod sessions;
+mod ui;
 
 use std::sync::{Arc, OnceLock};
 use std::time::{Duration, Instant};
@@ -134,6 +135,7 @@ fn router(state: AppState, max_body: usize, cors_origins: Option<&str>) -> anyho
         .route("/readyz", get(service::readyz))
         .route("/metrics", get(service::metrics))
         .merge(swagger)
+        .merge(ui::routes())
         .fallback(service::not_found)
         .method_not_allowed_fallback(service::method_not_allowed)
         .layer(DefaultBodyLimit::max(max_body))
