@@ -143,6 +143,24 @@ async fn a_session_keeps_its_zone_and_alerts_the_batch_a_hazard_enters_it() {
     assert_eq!(session["alerts"][1]["batch"], hit["id"]);
     assert_eq!(session["decision"], hit["decision"]);
 
+    // Its history: the runs of its batches, newest first, each with the decision after it.
+    let (status, history) = get_json(&server, &format!("/v1/runs?session={id}&limit=2")).await;
+    assert_eq!(status, 200, "{history}");
+    let numbers: Vec<_> = history["runs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["session"]["number"].clone())
+        .collect();
+    assert_eq!(numbers, [json!(4), json!(3)]);
+    assert_eq!(history["runs"][0]["decision"], hit["decision"]);
+    let cursor = history["next_cursor"].as_str().unwrap();
+    let (_, rest) = get_json(&server, &format!("/v1/runs?session={id}&cursor={cursor}")).await;
+    assert_eq!(rest["runs"].as_array().unwrap().len(), 2, "{rest}");
+    let (status, refused) = get_json(&server, "/v1/runs?session=yesterday").await;
+    assert_eq!(status, 400);
+    assert!(refused["detail"].as_str().unwrap().contains("session"), "{refused}");
+
     let (status, page) = get_json(&server, "/v1/sessions?status=active&label=drone:d1").await;
     assert_eq!(status, 200);
     assert_eq!(page["sessions"].as_array().unwrap().len(), 1);

@@ -287,11 +287,23 @@ async fn a_session_shows_its_decision_and_alerts_as_batches_come() {
     browser
         .until(
             "the decision after both batches",
-            &format!("const aim = document.getElementById('aim'); return aim !== null && aim.textContent === '{aim}' && document.querySelectorAll('#history li').length === 2"),
+            &format!("const aim = document.getElementById('aim'); return aim !== null && aim.textContent === '{aim}' && document.querySelectorAll('#history tr[data-number]').length === 2"),
         )
         .await;
     let history = browser.text("#history").await;
-    assert!(history.contains("batch 2") && history.contains("batch 1"), "{history}");
+    assert!(
+        history.starts_with("#2") && history.contains("#1"),
+        "newest first: {history}"
+    );
+
+    // Opened again, the page reads the history from the batches' runs.
+    browser.client.refresh().await.unwrap();
+    browser
+        .until(
+            "the history read back",
+            "const rows = document.querySelectorAll('#history tr[data-number]'); return rows.length === 2 && rows[0].dataset.number === '2'",
+        )
+        .await;
     let batch = session["decision"]["batch"].as_str().unwrap();
     browser
         .until(

@@ -594,9 +594,41 @@ function alertItem(alert) {
     h("a", { href: `#/runs/${alert.batch}` }, short(alert.batch)));
 }
 
+/// One batch in a session's history: from its run, or from its decision event.
+function historyRow(batch) {
+  const d = batch.decision;
+  const target = !d ? "–" : d.aim === "zone" && d.zone
+    ? `zone (${d.zone.at.map((x) => num(x, 1)).join(", ")})`
+    : d.aim;
+  return h("tr", { "data-number": batch.number },
+    h("td", {}, h("a", { href: `#/runs/${batch.run}` }, `#${batch.number}`)),
+    h("td", {}, batch.status ? badge(batch.status) : null),
+    h("td", {}, target),
+    h("td", {}, d ? padBadge(d.pad) : "–"),
+    h("td", {}, d ? `${d.reason}${batch.changed ? " (changed)" : ""}${batch.amended ? " (VLM)" : ""}` : ""),
+    h("td", {}, batch.latency_ms ? `${num(batch.latency_ms, 0)} ms` : ""));
+}
+
+/// Puts a batch's row in its place, newest first.
+function placeHistory(body, batch) {
+  const row = historyRow(batch);
+  const old = body.querySelector(`tr[data-number="${batch.number}"]`);
+  if (old) {
+    old.replaceWith(row);
+    return;
+  }
+  const later = [...body.children].find((r) => Number(r.dataset.number) < batch.number);
+  body.insertBefore(row, later || null);
+}
+
 async function sessionView(id) {
   let session = await getJson(`/v1/sessions/${id}`);
-  const history = h("ol", { class: "events", id: "history" });
+  const runs = await getJson(`/v1/runs?session=${id}&limit=50`);
+  const history = table(["Batch", "Run", "Aim", "Pad", "Why", "Decided in"], [], "No batch yet.");
+  history.body.id = "history";
+  const fromRun = (run) => ({ number: run.session.number, run: run.id, status: run.status, decision: run.decision });
+  runs.runs.forEach((run) => placeHistory(history.body, fromRun(run)));
+  history.el.querySelector(".empty").hidden = runs.runs.length > 0;
   const body = h("div", {});
   let shownBatch = null;
   const picture = h("div", {});
@@ -640,12 +672,20 @@ async function sessionView(id) {
     render();
   }).catch(() => {}));
   render();
-  show(h("h1", {}, `Session ${session.id}`), body, h("h2", {}, "Decisions since this page opened"), history);
+  show(h("h1", {}, `Session ${session.id}`), body, h("h2", {}, "History"), history.el);
   leave = listen((event) => {
     if (event.session !== id) return;
     if (event.type === "decision") {
-      history.prepend(h("li", {}, `batch ${event.number}: ${event.decision.aim}${event.changed ? " (changed)" : ""}${event.amended ? " (VLM)" : ""}, ${event.decision.reason}`,
-        event.latency_ms ? ` in ${num(event.latency_ms, 0)} ms` : ""));
+      placeHistory(history.body, {
+        number: event.number,
+        run: event.batch,
+        status: "succeeded",
+        decision: event.decision,
+        changed: event.changed,
+        amended: event.amended,
+        latency_ms: event.latency_ms,
+      });
+      history.el.querySelector(".empty").hidden = true;
     }
     applySessionEvent(session, event);
     render();

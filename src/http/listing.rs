@@ -25,20 +25,25 @@ pub struct ListQuery<S> {
     /// Only items older than this position (from a cursor).
     pub before: Option<i64>,
     pub limit: u32,
+    /// The parameters of this listing's own (`extra` of [`parse`]), for its caller to read.
+    pub extra: Vec<(String, String)>,
 }
 
 /// Parses `status`, `label` (repeated), `limit` and `cursor`; `parse_status` reads a
-/// status and `statuses` names them for the message when it does not.
+/// status and `statuses` names them for the message when it does not; the parameters
+/// named in `extra` are left for the caller, any other is refused.
 pub fn parse<S>(
     pairs: &[(String, String)],
     parse_status: impl Fn(&str) -> Option<S>,
     statuses: &str,
+    extra: &[&str],
 ) -> Result<ListQuery<S>, ApiError> {
     let mut query = ListQuery {
         status: None,
         labels: Vec::new(),
         before: None,
         limit: DEFAULT_LIMIT,
+        extra: Vec::new(),
     };
     for (key, value) in pairs {
         match key.as_str() {
@@ -64,10 +69,16 @@ pub fn parse<S>(
                     })?;
             }
             "cursor" => query.before = Some(decode_cursor(value)?),
+            other if extra.contains(&other) => query.extra.push((key.clone(), value.clone())),
             other => {
+                let names: Vec<&str> = ["status", "label", "limit", "cursor"]
+                    .into_iter()
+                    .chain(extra.iter().copied())
+                    .collect();
                 return Err(ApiError::BadRequest(format!(
-                    "unknown query parameter {other:?}; use status, label, limit or cursor"
-                )))
+                    "unknown query parameter {other:?}; use {}",
+                    names.join(", ")
+                )));
             }
         }
     }
@@ -120,14 +131,21 @@ mod tests {
                 ("label", "drone_id:d7"),
                 ("label", "mission:m:1"),
                 ("limit", "10"),
+                ("colour", "red"),
             ]),
             yes_no,
             "yes or no",
+            &["colour"],
         )
         .unwrap();
         assert_eq!(query.status, Some(true));
         assert_eq!(query.labels[1], ("mission".to_string(), "m:1".to_string()));
         assert_eq!(query.limit, 10);
+        assert_eq!(
+            query.extra,
+            pairs(&[("colour", "red")]),
+            "a listing's own parameter is left to it"
+        );
     }
 
     #[test]
@@ -139,8 +157,15 @@ mod tests {
             (("label", "nocolon"), "label"),
             (("colour", "red"), "colour"),
         ] {
-            let error = parse(&pairs(&[bad]), yes_no, "yes or no").unwrap_err().to_string();
+            let error = parse(&pairs(&[bad]), yes_no, "yes or no", &["shade"])
+                .unwrap_err()
+                .to_string();
             assert!(error.contains(word), "{error}");
         }
+        let error = parse(&pairs(&[("colour", "red")]), yes_no, "yes or no", &["shade"]).unwrap_err();
+        assert!(
+            error.to_string().contains("use status, label, limit, cursor, shade"),
+            "{error}"
+        );
     }
 }

@@ -93,6 +93,8 @@ pub struct ListParams {
     limit: Option<u32>,
     /// `next_cursor` of the previous page.
     cursor: Option<String>,
+    /// Only the batches of this session: its history, each run with the decision after it.
+    session: Option<Uuid>,
 }
 
 /// A page of runs, newest first.
@@ -633,10 +635,20 @@ fn parse_list_query(pairs: &[(String, String)]) -> Result<RunFilter, ApiError> {
         pairs,
         RunStatus::parse,
         "queued, running, succeeded, failed or canceled",
+        &["session"],
     )?;
+    let session = match query.extra.as_slice() {
+        [] => None,
+        [(_, id)] => Some(
+            Uuid::parse_str(id)
+                .map_err(|_| ApiError::BadRequest(format!("session {id:?} is not a session id (a UUID)")))?,
+        ),
+        _ => return Err(ApiError::BadRequest("session may be given once".into())),
+    };
     Ok(RunFilter {
         status: query.status,
         labels: query.labels,
+        session,
         before: query.before,
         limit: query.limit,
     })

@@ -259,7 +259,7 @@ pub async fn list_sessions(
 }
 
 fn parse_list_query(pairs: &[(String, String)]) -> Result<SessionFilter, ApiError> {
-    let query = listing::parse(pairs, SessionStatus::parse, "active or closed")?;
+    let query = listing::parse(pairs, SessionStatus::parse, "active or closed", &[])?;
     Ok(SessionFilter {
         status: query.status,
         labels: query.labels,

@@ -171,6 +171,8 @@ pub struct RunFilter {
     pub status: Option<RunStatus>,
     /// Every pair must match.
     pub labels: Vec<(String, String)>,
+    /// Only the batches of this session.
+    pub session: Option<Uuid>,
     /// Only runs older than this position (from a cursor).
     pub before: Option<i64>,
     pub limit: u32,

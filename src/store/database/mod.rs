@@ -437,6 +437,7 @@ impl Database {
             select: concat!("SELECT ", run_columns!(), " FROM runs WHERE 1 = 1"),
             labels: "SELECT 1 FROM run_labels l WHERE l.run_id = runs.id",
             status: filter.status.map(RunStatus::as_str),
+            session: filter.session.map(|id| id.to_string()),
             pairs: &filter.labels,
             before: filter.before,
             limit: filter.limit,
@@ -739,6 +740,7 @@ impl Database {
             select: concat!("SELECT ", session_columns!(), " FROM sessions WHERE 1 = 1"),
             labels: "SELECT 1 FROM session_labels l WHERE l.session_id = sessions.id",
             status: filter.status.map(SessionStatus::as_str),
+            session: None,
             pairs: &filter.labels,
             before: filter.before,
             limit: filter.limit,
@@ -896,6 +898,8 @@ struct Listing<'a> {
     select: &'static str,
     labels: &'static str,
     status: Option<&'static str>,
+    /// Runs only: the batches of this session.
+    session: Option<String>,
     pairs: &'a [(String, String)],
     before: Option<i64>,
     limit: u32,
@@ -913,6 +917,9 @@ impl Listing<'_> {
         let mut query: QueryBuilder<DB> = QueryBuilder::new(self.select);
         if let Some(status) = self.status {
             query.push(" AND status = ").push_bind(status);
+        }
+        if let Some(session) = &self.session {
+            query.push(" AND session_id = ").push_bind(session.clone());
         }
         for (key, value) in self.pairs {
             query

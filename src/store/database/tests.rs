@@ -187,6 +187,7 @@ async fn listing_filters_by_status_and_label_and_pages_newest_first() {
                     before,
                     status,
                     labels: labels.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect(),
+                    session: None,
                 };
                 database.list_runs(&filter).await.unwrap()
             }
@@ -332,6 +333,29 @@ async fn a_session_numbers_its_batches_keeps_its_latest_decision_and_takes_none_
         assert_eq!(decided.iter().map(|b| b.number).collect::<Vec<_>>(), [3], "{engine}");
         let decided = database.decided_batches(id, 12).await.unwrap();
         assert_eq!(decided.iter().map(|b| b.number).collect::<Vec<_>>(), [2, 3], "{engine}");
+        // Its history: its batches only, newest first, each with the decision after it.
+        insert(&database, &RunOptions::default()).await;
+        let history = database
+            .list_runs(&RunFilter {
+                limit: 10,
+                session: Some(id),
+                status: None,
+                labels: Vec::new(),
+                before: None,
+            })
+            .await
+            .unwrap();
+        assert_eq!(
+            history.runs.iter().map(|r| r.id).collect::<Vec<_>>(),
+            [batches[2].id, batches[1].id, batches[0].id],
+            "{engine}"
+        );
+        let reasons: Vec<_> = history
+            .runs
+            .iter()
+            .map(|r| r.decision.as_ref().map(|d| d.reason.clone()))
+            .collect();
+        assert_eq!(reasons, [Some("third".into()), Some("second".into()), None], "{engine}");
         let listed = database
             .list_sessions(&SessionFilter {
                 limit: 10,
