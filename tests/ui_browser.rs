@@ -186,6 +186,46 @@ async fn the_list_fills_live_and_a_run_opens_with_its_picture_and_zones() {
     assert!(row.contains("drone_id:d7") && row.contains("geometry"), "{row}");
     browser.screenshot("list").await;
 
+    // Filtered by label, the list shows, also live, only the runs that match.
+    browser
+        .client
+        .goto(&server.url("/ui#/?label=drone_id:d7"))
+        .await
+        .unwrap();
+    browser
+        .until(
+            "the filter in the form",
+            "return document.getElementById('filter-label').value === 'drone_id:d7'",
+        )
+        .await;
+    let (_, _, other) = post_batch(
+        &server,
+        "?wait=60",
+        &yard_parts(21, 5, &json!({"drone_id": "d8"})),
+        None,
+    )
+    .await;
+    let (_, _, again) = post_batch(
+        &server,
+        "?wait=60",
+        &yard_parts(21, 6, &json!({"drone_id": "d7"})),
+        None,
+    )
+    .await;
+    browser
+        .until(
+            "the second run of d7",
+            &format!(
+                "return document.querySelector('tr[data-run=\"{}\"]') !== null",
+                again["id"].as_str().unwrap()
+            ),
+        )
+        .await;
+    let listed = browser
+        .eval("return [...document.querySelectorAll('#runs tr')].map((r) => r.dataset.run)")
+        .await;
+    assert_eq!(listed, json!([again["id"], id]), "not d8's {}", other["id"]);
+
     // The run's page: its ranked overlay, its zones with their metres, the pad, the events.
     browser
         .client
@@ -240,6 +280,16 @@ async fn the_list_fills_live_and_a_run_opens_with_its_picture_and_zones() {
             &format!("const img = document.getElementById('picture'); return img.alt === 'safety_map' && img.naturalWidth === 640 && document.querySelectorAll('#zones circle').length === {zones}"),
         )
         .await;
+
+    // On a tablet held upright the run's page is one column, nothing wider than the screen.
+    browser.client.set_window_size(820, 1180).await.unwrap();
+    browser
+        .until(
+            "the page within the tablet's width",
+            "return document.documentElement.scrollWidth <= window.innerWidth",
+        )
+        .await;
+    browser.screenshot("run-tablet").await;
     browser.close().await;
 }
 
