@@ -144,6 +144,13 @@ fn yard_parts(seed: u64, index: usize, labels: &Value) -> Vec<Part> {
     synthetic_parts(&batch, &options)
 }
 
+/// Posts yard `index` as a run and waits for its answer.
+async fn post_yard(server: &Server, index: usize, labels: &Value, key: Option<&str>) -> Value {
+    let (status, _, run) = post_batch(server, "?wait=60", &yard_parts(21, index, labels), key).await;
+    assert_eq!(status, 200, "{run}");
+    run
+}
+
 #[tokio::test]
 async fn the_list_fills_live_and_a_run_opens_with_its_picture_and_zones() {
     let Some(browser) = Browser::start().await else { return };
@@ -163,14 +170,7 @@ async fn the_list_fills_live_and_a_run_opens_with_its_picture_and_zones() {
         .await;
 
     // Posted while the page is open: the list learns of it over the events WebSocket.
-    let (status, _, run) = post_batch(
-        &server,
-        "?wait=60",
-        &yard_parts(21, 4, &json!({"drone_id": "d7"})),
-        None,
-    )
-    .await;
-    assert_eq!(status, 200, "{run}");
+    let run = post_yard(&server, 4, &json!({"drone_id": "d7"}), None).await;
     let id = run["id"].as_str().unwrap();
     let shown = browser
         .until(
@@ -198,20 +198,8 @@ async fn the_list_fills_live_and_a_run_opens_with_its_picture_and_zones() {
             "return document.getElementById('filter-label').value === 'drone_id:d7'",
         )
         .await;
-    let (_, _, other) = post_batch(
-        &server,
-        "?wait=60",
-        &yard_parts(21, 5, &json!({"drone_id": "d8"})),
-        None,
-    )
-    .await;
-    let (_, _, again) = post_batch(
-        &server,
-        "?wait=60",
-        &yard_parts(21, 6, &json!({"drone_id": "d7"})),
-        None,
-    )
-    .await;
+    let other = post_yard(&server, 5, &json!({"drone_id": "d8"}), None).await;
+    let again = post_yard(&server, 6, &json!({"drone_id": "d7"}), None).await;
     browser
         .until(
             "the second run of d7",
@@ -427,8 +415,7 @@ async fn a_key_is_asked_for_when_keys_are_on_and_kept_in_the_tab() {
         json!("ui-test-key")
     );
 
-    let (status, _, run) = post_batch(&server, "?wait=60", &yard_parts(5, 1, &json!({})), Some("ui-test-key")).await;
-    assert_eq!(status, 200, "{run}");
+    let run = post_yard(&server, 1, &json!({}), Some("ui-test-key")).await;
     browser
         .until(
             "the run posted with the key, live",
