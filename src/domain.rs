@@ -142,8 +142,9 @@ impl RunFailure {
     }
 }
 
-/// One progress message of a run (docs/api.md, "Progress over WebSocket").
-#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+/// One progress message of a run (docs/api.md, "Progress over WebSocket"); the API
+/// document states the messages in `http::messages`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
 #[serde(tag = "type", rename_all = "snake_case")]
 pub enum RunEvent {
     /// The run changed status (`queued`, `running`).
@@ -158,10 +159,7 @@ pub enum RunEvent {
         progress: f64,
     },
     /// Last message of a run that succeeded: the run as `GET /v1/runs/{id}` answers it.
-    Result {
-        #[schema(value_type = Object)]
-        run: serde_json::Value,
-    },
+    Result { run: serde_json::Value },
     /// Last message of a run that failed or was canceled.
     Error { code: String, message: String },
 }
@@ -182,7 +180,7 @@ impl RunEvent {
 }
 
 /// A message as it goes over the wire: the event with its run and its place in the run's history.
-#[derive(Debug, Clone, Serialize, ToSchema)]
+#[derive(Debug, Clone, Serialize)]
 pub struct EventMessage {
     pub run_id: Uuid,
     /// 1 for a run's first event, then counting up without gaps.

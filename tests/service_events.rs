@@ -109,12 +109,14 @@ async fn the_global_stream_carries_the_events_of_every_run() {
 }
 
 #[tokio::test]
-async fn events_of_an_unknown_run_are_404_and_a_plain_get_is_400() {
+async fn events_of_an_unknown_run_are_404_and_a_plain_get_is_426() {
     let server = Server::start(&[], &[]);
     let (status, body) = get_json(&server, "/v1/runs/0190b7a0-0000-7000-8000-000000000000/events").await;
     assert_eq!(status, 404, "{body}");
-    let (status, body) = get_json(&server, "/v1/events").await;
-    assert_eq!(status, 400, "{body}");
+    let plain = client().get(server.url("/v1/events")).send().await.unwrap();
+    assert_eq!(plain.status(), 426);
+    assert_eq!(plain.headers()["upgrade"], "websocket");
+    let body: serde_json::Value = plain.json().await.unwrap();
     assert!(
         body["detail"].as_str().unwrap().to_lowercase().contains("websocket"),
         "{body}"

@@ -144,3 +144,54 @@ fn each_bound<E: std::fmt::Debug>(
     }
     checked
 }
+
+/// A run's events as sent match the document's messages: each names its schema by
+/// `type` through the discriminator, has every required field and none undocumented.
+#[tokio::test]
+async fn the_event_messages_sent_are_the_documented_ones() {
+    use futures_util::StreamExt as _;
+    let server = Server::start(&[], &[]);
+    let (_, _, run) = post_batch(&server, "?wait=60", &batch_parts(1, 64, 48, &gradient_options()), None).await;
+    assert_eq!(run["status"], "succeeded", "{run}");
+    let id = run["id"].as_str().unwrap();
+    let (mut socket, _) = tokio_tungstenite::connect_async(server.ws_url(&format!("/v1/runs/{id}/events")))
+        .await
+        .unwrap();
+    let document: serde_json::Value = serde_json::from_str(&seesay::http::openapi_json()).unwrap();
+    let schemas = &document["components"]["schemas"];
+    let mut types = Vec::new();
+    while let Some(Ok(message)) = socket.next().await {
+        let tokio_tungstenite::tungstenite::Message::Text(text) = message else {
+            continue;
+        };
+        let message: serde_json::Value = serde_json::from_str(&text).unwrap();
+        let kind = message["type"].as_str().unwrap().to_string();
+        let reference = schemas["EventMessage"]["discriminator"]["mapping"][&kind]
+            .as_str()
+            .unwrap_or_else(|| panic!("{kind} is not an EventMessage"));
+        let schema = &schemas[reference.rsplit('/').next().unwrap()];
+        assert_documented(&message, schema);
+        if kind == "result" {
+            assert_documented(&message["run"], &schemas["Run"]);
+        }
+        types.push(kind);
+    }
+    assert_eq!(types.first().map(String::as_str), Some("status"), "{types:?}");
+    assert!(types.contains(&"stage".to_string()), "{types:?}");
+    assert_eq!(types.last().map(String::as_str), Some("result"), "{types:?}");
+}
+
+/// `value` has every field `schema` requires and none it does not name.
+fn assert_documented(value: &serde_json::Value, schema: &serde_json::Value) {
+    let fields = value.as_object().unwrap();
+    let properties = schema["properties"].as_object().unwrap();
+    for field in fields.keys() {
+        assert!(properties.contains_key(field), "{field} is not documented in {schema}");
+    }
+    for required in schema["required"].as_array().unwrap() {
+        assert!(
+            fields.contains_key(required.as_str().unwrap()),
+            "{required} missing in {value}"
+        );
+    }
+}

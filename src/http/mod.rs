@@ -6,6 +6,7 @@ mod error;
 mod events;
 mod listen;
 mod listing;
+mod messages;
 mod openapi;
 mod relay;
 mod run_view;

@@ -3,7 +3,7 @@
 use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::{Modify, OpenApi};
 
-use super::{error, events, listing, run_view, runs, service, session_stream, sessions};
+use super::{error, events, listing, messages, run_view, runs, service, session_stream, sessions};
 use crate::pipeline;
 use crate::{domain, runner, session};
 
@@ -44,8 +44,10 @@ use crate::{domain, runner, session};
         domain::RunStatus,
         domain::RunFailure,
         domain::Progress,
-        domain::RunEvent,
-        domain::EventMessage,
+        messages::EventMessage,
+        messages::LiveMessage,
+        messages::SessionMessage,
+        messages::StreamBatchHeader,
         runner::Stage,
         runner::StageState,
         pipeline::options::RunOptions,

@@ -134,8 +134,10 @@ impl Framing {
     tag = "sessions",
     params(("id" = Uuid, Path, description = "The session's id"), ("access_token" = Option<String>, Query, description = "An API key, for WebSocket clients that cannot set the Authorization header")),
     responses(
-        (status = 101, description = "WebSocket: text headers and binary images in; session, accepted, refused, decision, alert and closed messages out (JSON text)"),
-        (status = 400, description = "Not a WebSocket upgrade", body = Problem, content_type = "application/problem+json"),
+        (status = 101, description = "WebSocket only: in, a `StreamBatchHeader` (in `components`) as text and its images as binary messages; out, one JSON `SessionMessage` per text message"),
+        (status = 400, description = "The id is not a UUID", body = Problem, content_type = "application/problem+json"),
+        (status = 426, description = "Not a WebSocket handshake: this route speaks WebSocket only", body = Problem, content_type = "application/problem+json",
+            headers(("Upgrade" = String, description = "websocket"))),
         (status = 401, description = "Missing or wrong key", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such session", body = Problem, content_type = "application/problem+json"),
         (status = 503, description = "--max-subscribers WebSocket subscribers are open", body = Problem, content_type = "application/problem+json"),
