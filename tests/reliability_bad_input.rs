@@ -385,7 +385,7 @@ fn cases() -> Vec<Case> {
             name: "preference of a megabyte",
             send: with_options(json!({"preference": "x".repeat(1 << 20)})),
             status: 422,
-            detail: "preference is 1048576 bytes long",
+            detail: "preference is 1048576 characters long",
         },
         Case {
             name: "300 labels",
@@ -804,13 +804,13 @@ fn cases() -> Vec<Case> {
         Case {
             name: "run events without an upgrade",
             send: get("/v1/runs/{run}/events"),
-            status: 400,
+            status: 426,
             detail: "WebSocket",
         },
         Case {
             name: "all events without an upgrade",
             send: get("/v1/events"),
-            status: 400,
+            status: 426,
             detail: "WebSocket",
         },
         // --- routes and methods ---

@@ -67,6 +67,7 @@ fn the_documented_option_bounds_are_the_enforced_ones() {
             ("RunOptions", None),
             ("GradientParams", Some("gradient")),
             ("ElevationParams", Some("elevation")),
+            ("MotionParams", Some("motion")),
         ],
         |options| seesay::pipeline::options::RunOptions::from_json(&options.to_string()).map(|_| ()),
     );
@@ -193,5 +194,36 @@ fn assert_documented(value: &serde_json::Value, schema: &serde_json::Value) {
             fields.contains_key(required.as_str().unwrap()),
             "{required} missing in {value}"
         );
+    }
+}
+
+/// The documented text lengths are JSON Schema's, in characters: text of as many
+/// two-byte characters as the bound is taken, one more is refused.
+#[test]
+fn the_documented_text_lengths_count_characters() {
+    let document: serde_json::Value = serde_json::from_str(&seesay::http::openapi_json()).unwrap();
+    let options = &document["components"]["schemas"]["RunOptions"]["properties"];
+    let bound = |value: &serde_json::Value| value.as_u64().unwrap() as usize;
+    let text = |n: usize| "é".repeat(n);
+    let cases = [
+        (bound(&options["preference"]["maxLength"]), "preference"),
+        (bound(&options["prompts"]["items"]["maxLength"]), "prompt"),
+        (bound(&options["labels"]["propertyNames"]["maxLength"]), "label key"),
+        (
+            bound(&options["labels"]["additionalProperties"]["maxLength"]),
+            "label value",
+        ),
+    ];
+    for (max, what) in cases {
+        for (n, taken) in [(max, true), (max + 1, false)] {
+            let input = match what {
+                "preference" => serde_json::json!({ "preference": text(n) }),
+                "prompt" => serde_json::json!({ "prompts": [text(n)] }),
+                "label key" => serde_json::json!({ "labels": { text(n): "v" } }),
+                _ => serde_json::json!({ "labels": { "k": text(n) } }),
+            };
+            let parsed = seesay::pipeline::options::RunOptions::from_json(&input.to_string());
+            assert_eq!(parsed.is_ok(), taken, "{what} of {n} characters: {parsed:?}");
+        }
     }
 }

@@ -34,12 +34,11 @@ const SEND_TIMEOUT: Duration = Duration::from_secs(30);
     params(("id" = Uuid, Path, description = "The run's id"), ("access_token" = Option<String>, Query, description = "An API key, for WebSocket clients that cannot set the Authorization header")),
     responses(
         (status = 101, description = "WebSocket only: the run's events, one JSON `EventMessage` (in `components`) per text message, closing after `result` or `error`"),
-        (status = 400, description = "The id is not a UUID", body = Problem, content_type = "application/problem+json"),
         (status = 426, description = "Not a WebSocket handshake: this route speaks WebSocket only", body = Problem, content_type = "application/problem+json",
             headers(("Upgrade" = String, description = "websocket"))),
         (status = 401, description = "Missing or wrong key", body = Problem, content_type = "application/problem+json"),
         (status = 503, description = "--max-subscribers WebSocket subscribers are open", body = Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such run", body = Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such run (or the id is not a UUID)", body = Problem, content_type = "application/problem+json"),
     ),
     security((), ("bearer" = []))
 )]

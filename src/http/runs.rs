@@ -544,8 +544,15 @@ fn options_json(text: &str) -> Result<serde_json::Value, ApiError> {
     })
 }
 
+/// A JSON object read as `T`. Only an object: serde would take a struct from an array
+/// of its fields' values too, which the API document does not allow.
+pub(super) fn from_json_object<T: serde::de::DeserializeOwned>(body: &[u8]) -> serde_json::Result<T> {
+    let object: serde_json::Map<String, serde_json::Value> = serde_json::from_slice(body)?;
+    serde_json::from_value(serde_json::Value::Object(object))
+}
+
 fn read_json(body: &[u8]) -> Result<(EncodedBatch, Option<serde_json::Value>), ApiError> {
-    let request: CreateRunJson = serde_json::from_slice(body)
+    let request: CreateRunJson = from_json_object(body)
         .map_err(|e| ApiError::BadRequest(format!("the JSON body is not a batch ({{\"frames\": [...]}}): {e}")))?;
     let decode = |list: &[String], what: &str| -> Result<Vec<Bytes>, ApiError> {
         list.iter()

@@ -34,6 +34,7 @@ pub struct CreateSession {
     pub options: Option<serde_json::Value>,
     /// Labels of the session, given to each of its batches too.
     #[serde(default)]
+    #[schema(schema_with = crate::pipeline::options::labels_schema)]
     pub labels: BTreeMap<String, String>,
     /// Seconds between two rounds of the VLM agents (default 15).
     #[serde(default)]
@@ -144,10 +145,10 @@ fn check_labels(labels: &BTreeMap<String, String>) -> Result<(), ApiError> {
     }
     if let Some((key, _)) = labels
         .iter()
-        .find(|(k, v)| k.is_empty() || k.len() > MAX_LABEL_LEN || v.len() > MAX_LABEL_LEN)
+        .find(|(k, v)| k.is_empty() || k.chars().count() > MAX_LABEL_LEN || v.chars().count() > MAX_LABEL_LEN)
     {
         return Err(ApiError::InvalidOptions(format!(
-            "label {key:?}: keys must be 1-{MAX_LABEL_LEN} bytes and values at most {MAX_LABEL_LEN}"
+            "label {key:?}: keys must be 1-{MAX_LABEL_LEN} characters and values at most {MAX_LABEL_LEN}"
         )));
     }
     Ok(())
@@ -174,7 +175,7 @@ pub async fn create_session(State(state): State<AppState>, body: Bytes) -> Resul
             "the service is shutting down; retry on another instance".into(),
         ));
     }
-    let request: CreateSession = serde_json::from_slice(&body).map_err(|e| {
+    let request: CreateSession = super::runs::from_json_object(&body).map_err(|e| {
         ApiError::BadRequest(format!(
             "the body is not a session ({{\"options\": {{...}}, \"labels\": {{...}}, \"vlm_interval_s\": 15, \
              \"hysteresis\": {{...}}, \"evidence\": {{...}}}}): {e}"

@@ -253,11 +253,14 @@ impl GradientParams {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct RunOptions {
-    /// The user's drop-zone preference, free text (e.g. "close to the garage door").
+    /// The user's drop-zone preference, free text (e.g. "close to the garage door"),
+    /// at most 2000 characters.
+    #[schema(max_length = 2000)]
     pub preference: Option<String>,
     /// The method; when absent, the best the configured backends allow.
     pub method: Option<Method>,
     /// Initial hazard vocabulary; default VisDrone-10.
+    #[schema(schema_with = prompts_schema)]
     pub prompts: Option<Vec<String>>,
     /// Minimum safe ratio of a feasible candidate.
     #[schema(exclusive_minimum = 0.0, maximum = 1.0)]
@@ -275,10 +278,12 @@ pub struct RunOptions {
     #[schema(minimum = 0, maximum = 5)]
     pub refine_rounds: u32,
     /// Where the pad is, `[x, y, w, h]` in pixels of the decision frame, when the client knows.
+    #[schema(schema_with = pad_bbox_schema)]
     pub pad_bbox: Option<[f64; 4]>,
     /// Parameters of the geometric-hazard step.
     pub gradient: GradientParams,
-    /// Free labels, e.g. `drone_id`, `mission_id` (at most 16).
+    /// Free labels, e.g. `drone_id`, `mission_id`.
+    #[schema(schema_with = labels_schema)]
     pub labels: BTreeMap<String, String>,
     /// How depth values are read: the pictures, the VLM's depth images and the ground fit depend on it.
     pub depth_convention: DepthConvention,
@@ -356,10 +361,11 @@ impl RunOptions {
 
     fn check(&self) -> Result<(), String> {
         if let Some(p) = &self.preference {
-            if p.len() > MAX_PREFERENCE_LEN {
+            // Characters, as the API document's maxLength counts them.
+            let length = p.chars().count();
+            if length > MAX_PREFERENCE_LEN {
                 return Err(format!(
-                    "preference is {} bytes long; at most {MAX_PREFERENCE_LEN} are allowed",
-                    p.len()
+                    "preference is {length} characters long; at most {MAX_PREFERENCE_LEN} are allowed"
                 ));
             }
         }
@@ -371,9 +377,9 @@ impl RunOptions {
                 ));
             }
             for p in prompts {
-                if p.trim().is_empty() || p.len() > MAX_PROMPT_LEN {
+                if p.trim().is_empty() || p.chars().count() > MAX_PROMPT_LEN {
                     return Err(format!(
-                        "each prompt must be 1 to {MAX_PROMPT_LEN} bytes of text, got {p:?}"
+                        "each prompt must be 1 to {MAX_PROMPT_LEN} characters of text, got {p:?}"
                     ));
                 }
             }
@@ -414,9 +420,10 @@ impl RunOptions {
             ));
         }
         for (k, v) in &self.labels {
-            if k.is_empty() || k.len() > MAX_LABEL_LEN || v.len() > MAX_LABEL_LEN || k.contains(':') {
+            if k.is_empty() || k.chars().count() > MAX_LABEL_LEN || v.chars().count() > MAX_LABEL_LEN || k.contains(':')
+            {
                 return Err(format!(
-                    "label keys must be 1 to {MAX_LABEL_LEN} bytes without ':', values at most {MAX_LABEL_LEN} bytes; got {k:?}"
+                    "label keys must be 1 to {MAX_LABEL_LEN} characters without ':', values at most {MAX_LABEL_LEN}; got {k:?}"
                 ));
             }
         }
@@ -496,6 +503,71 @@ fn describe_error(value: Option<&serde_json::Value>, error: &serde_json::Error) 
         Some(key) => format!("options are not valid: {key}: {error}"),
         None => format!("options are not valid: {error}"),
     }
+}
+
+/// `prompts` in the API document: the bounds `check` enforces (`\S`: not all white space).
+fn prompts_schema() -> utoipa::openapi::schema::Array {
+    use utoipa::openapi::schema::{ArrayBuilder, ObjectBuilder, SchemaType, Type};
+    let prompt = ObjectBuilder::new()
+        .schema_type(Type::String)
+        .min_length(Some(1))
+        .max_length(Some(MAX_PROMPT_LEN))
+        .pattern(Some("\\S"));
+    ArrayBuilder::new()
+        .schema_type(SchemaType::from_iter([Type::Array, Type::Null]))
+        .items(prompt)
+        .min_items(Some(1))
+        .max_items(Some(MAX_PROMPTS))
+        .description(Some(
+            "Initial hazard vocabulary; default VisDrone-10. 1 to 64 prompts, each 1 to 200 characters, \
+             not all white space.",
+        ))
+        .build()
+}
+
+/// `labels` in the API document: the bounds `check` enforces.
+pub(crate) fn labels_schema() -> utoipa::openapi::schema::Object {
+    use utoipa::openapi::schema::{ObjectBuilder, Type};
+    let text = |min: usize| {
+        ObjectBuilder::new()
+            .schema_type(Type::String)
+            .min_length((min > 0).then_some(min))
+            .max_length(Some(MAX_LABEL_LEN))
+    };
+    ObjectBuilder::new()
+        .schema_type(Type::Object)
+        .additional_properties(Some(text(0)))
+        .property_names(Some(text(1).pattern(Some("^[^:]*$"))))
+        .max_properties(Some(MAX_LABELS))
+        .default(Some(serde_json::json!({})))
+        .description(Some(
+            "Free labels, e.g. `drone_id`, `mission_id` (at most 16; keys 1 to 128 characters without `:`, \
+             values at most 128).",
+        ))
+        .build()
+}
+
+/// `pad_bbox` in the API document: four numbers, `x, y >= 0` and `w, h >= 1`, as `check`
+/// enforces.
+fn pad_bbox_schema() -> utoipa::openapi::schema::Array {
+    use utoipa::openapi::schema::{ArrayBuilder, ObjectBuilder, SchemaType, Type};
+    let at_least = |min: f64| {
+        ObjectBuilder::new()
+            .schema_type(Type::Number)
+            .minimum(Some(min))
+            .build()
+    };
+    ArrayBuilder::new()
+        .schema_type(SchemaType::from_iter([Type::Array, Type::Null]))
+        .prefix_items([at_least(0.0), at_least(0.0), at_least(1.0), at_least(1.0)])
+        // Not `items: false`, which generators refuse: `maxItems` already stops a fifth.
+        .items(ObjectBuilder::new().schema_type(Type::Number))
+        .min_items(Some(4))
+        .max_items(Some(4))
+        .description(Some(
+            "Where the pad is, `[x, y, w, h]` in pixels of the decision frame, when the client knows.",
+        ))
+        .build()
 }
 
 #[cfg(test)]

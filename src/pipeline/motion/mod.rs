@@ -52,10 +52,13 @@ pub struct MotionParams {
     /// How many of the batch's last frames are compared (2 to 16; the decision frame is
     /// the last). Each costs a decode; with fewer than 5, a walker slower than its own
     /// width a frame leaves ghosts where it stood in two of three frames.
+    #[schema(minimum = 2, maximum = 16)]
     pub frames: usize,
     /// Seconds between two frames of a batch.
+    #[schema(exclusive_minimum = 0.0, maximum = 60.0)]
     pub frame_interval_s: f64,
     /// How far ahead a moving object's footprint is unsafe, seconds.
+    #[schema(minimum = 0.0, maximum = 30.0)]
     pub horizon_s: f64,
 }
 
