@@ -67,6 +67,7 @@ fn the_documented_option_bounds_are_the_enforced_ones() {
             ("RunOptions", None),
             ("GradientParams", Some("gradient")),
             ("ElevationParams", Some("elevation")),
+            ("MotionParams", Some("motion")),
         ],
         |options| seesay::pipeline::options::RunOptions::from_json(&options.to_string()).map(|_| ()),
     );
@@ -143,4 +144,86 @@ fn each_bound<E: std::fmt::Debug>(
         }
     }
     checked
+}
+
+/// A run's events as sent match the document's messages: each names its schema by
+/// `type` through the discriminator, has every required field and none undocumented.
+#[tokio::test]
+async fn the_event_messages_sent_are_the_documented_ones() {
+    use futures_util::StreamExt as _;
+    let server = Server::start(&[], &[]);
+    let (_, _, run) = post_batch(&server, "?wait=60", &batch_parts(1, 64, 48, &gradient_options()), None).await;
+    assert_eq!(run["status"], "succeeded", "{run}");
+    let id = run["id"].as_str().unwrap();
+    let (mut socket, _) = tokio_tungstenite::connect_async(server.ws_url(&format!("/v1/runs/{id}/events")))
+        .await
+        .unwrap();
+    let document: serde_json::Value = serde_json::from_str(&seesay::http::openapi_json()).unwrap();
+    let schemas = &document["components"]["schemas"];
+    let mut types = Vec::new();
+    while let Some(Ok(message)) = socket.next().await {
+        let tokio_tungstenite::tungstenite::Message::Text(text) = message else {
+            continue;
+        };
+        let message: serde_json::Value = serde_json::from_str(&text).unwrap();
+        let kind = message["type"].as_str().unwrap().to_string();
+        let reference = schemas["EventMessage"]["discriminator"]["mapping"][&kind]
+            .as_str()
+            .unwrap_or_else(|| panic!("{kind} is not an EventMessage"));
+        let schema = &schemas[reference.rsplit('/').next().unwrap()];
+        assert_documented(&message, schema);
+        if kind == "result" {
+            assert_documented(&message["run"], &schemas["Run"]);
+        }
+        types.push(kind);
+    }
+    assert_eq!(types.first().map(String::as_str), Some("status"), "{types:?}");
+    assert!(types.contains(&"stage".to_string()), "{types:?}");
+    assert_eq!(types.last().map(String::as_str), Some("result"), "{types:?}");
+}
+
+/// `value` has every field `schema` requires and none it does not name.
+fn assert_documented(value: &serde_json::Value, schema: &serde_json::Value) {
+    let fields = value.as_object().unwrap();
+    let properties = schema["properties"].as_object().unwrap();
+    for field in fields.keys() {
+        assert!(properties.contains_key(field), "{field} is not documented in {schema}");
+    }
+    for required in schema["required"].as_array().unwrap() {
+        assert!(
+            fields.contains_key(required.as_str().unwrap()),
+            "{required} missing in {value}"
+        );
+    }
+}
+
+/// The documented text lengths are JSON Schema's, in characters: text of as many
+/// two-byte characters as the bound is taken, one more is refused.
+#[test]
+fn the_documented_text_lengths_count_characters() {
+    let document: serde_json::Value = serde_json::from_str(&seesay::http::openapi_json()).unwrap();
+    let options = &document["components"]["schemas"]["RunOptions"]["properties"];
+    let bound = |value: &serde_json::Value| value.as_u64().unwrap() as usize;
+    let text = |n: usize| "é".repeat(n);
+    let cases = [
+        (bound(&options["preference"]["maxLength"]), "preference"),
+        (bound(&options["prompts"]["items"]["maxLength"]), "prompt"),
+        (bound(&options["labels"]["propertyNames"]["maxLength"]), "label key"),
+        (
+            bound(&options["labels"]["additionalProperties"]["maxLength"]),
+            "label value",
+        ),
+    ];
+    for (max, what) in cases {
+        for (n, taken) in [(max, true), (max + 1, false)] {
+            let input = match what {
+                "preference" => serde_json::json!({ "preference": text(n) }),
+                "prompt" => serde_json::json!({ "prompts": [text(n)] }),
+                "label key" => serde_json::json!({ "labels": { text(n): "v" } }),
+                _ => serde_json::json!({ "labels": { "k": text(n) } }),
+            };
+            let parsed = seesay::pipeline::options::RunOptions::from_json(&input.to_string());
+            assert_eq!(parsed.is_ok(), taken, "{what} of {n} characters: {parsed:?}");
+        }
+    }
 }
