@@ -91,6 +91,36 @@ fn the_documented_session_setting_bounds_are_the_enforced_ones() {
     assert!(checked >= 10, "only {checked} bounds were checked");
 }
 
+#[test]
+fn the_documented_camera_bounds_are_the_enforced_ones() {
+    use serde_json::{json, Value};
+    let camera = |fields: Value, position: Option<Value>| {
+        let mut camera = json!({"altitude_m": 4, "pitch_deg": 60, "hfov_deg": 80});
+        if fields.get("focal_px").is_some() {
+            camera.as_object_mut().unwrap().remove("hfov_deg"); // one of the two
+        }
+        for (key, value) in fields.as_object().unwrap() {
+            camera[key] = value.clone();
+        }
+        if let Some(position) = position {
+            camera["position"] = position;
+        }
+        seesay::pipeline::options::RunOptions::from_json(&json!({ "camera": camera }).to_string()).map(|_| ())
+    };
+    let checked = each_bound(&[("Camera", None)], |fields| camera(fields, None));
+    let checked_position = each_bound(&[("GeoPosition", None)], |fields| {
+        let mut position = json!({"lat_deg": 0, "lon_deg": 0});
+        for (key, value) in fields.as_object().unwrap() {
+            position[key] = value.clone();
+        }
+        camera(json!({}), Some(position))
+    });
+    assert!(
+        checked >= 10 && checked_position == 8,
+        "only {checked} and {checked_position} bounds were checked"
+    );
+}
+
 /// Tries each bound the document gives the properties of `schemas` (each set alone,
 /// inside its nest), at the bound and one step past it, with `parse`: taken at the
 /// bound, refused past it. Answers how many values were tried.
@@ -123,6 +153,10 @@ fn each_bound<E: std::fmt::Debug>(
             if let Some(max) = bound("maximum") {
                 cases.push((max, true));
                 cases.push((max + step(max), false));
+            }
+            if let Some(max) = bound("exclusiveMaximum") {
+                cases.push((max - step(max), true));
+                cases.push((max, false));
             }
             for (value, taken) in cases {
                 if integer && value < 0.0 {

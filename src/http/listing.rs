@@ -1,7 +1,6 @@
 //! The query of a listing (`GET /v1/runs`, `GET /v1/sessions`): a status, labels,
 //! a page size and a cursor, each checked with a message naming it.
 
-use base64::Engine as _;
 use utoipa::ToSchema;
 
 use super::ApiError;
@@ -11,6 +10,15 @@ use super::ApiError;
 #[schema(value_type = String, pattern = "^[^:]*:", example = "drone_id:d7")]
 #[allow(dead_code)] // only the API document reads it: the query is parsed by `parse`
 pub struct LabelFilter(String);
+
+/// A cursor in the API document: what `encode_cursor` writes.
+#[derive(Debug, ToSchema)]
+#[schema(value_type = String, pattern = "^[0-9]{1,18}$", example = "1042")]
+#[allow(dead_code)] // only the API document reads it: the query is parsed by `parse`
+pub struct Cursor(String);
+
+/// The most digits of a cursor: every number of 18 digits is a position (an `i64`).
+const CURSOR_DIGITS: usize = 18;
 
 /// Items per page unless `limit` says otherwise, and the most a page may hold.
 pub const DEFAULT_LIMIT: u32 = 50;
@@ -85,16 +93,16 @@ pub fn parse<S>(
     Ok(query)
 }
 
+/// A page's cursor: the position its next page starts below. Plain digits, so that the
+/// API document can say exactly which cursors there are (any of them is a valid page).
 pub fn encode_cursor(seq: i64) -> String {
-    base64::engine::general_purpose::URL_SAFE_NO_PAD.encode(format!("before:{seq}"))
+    seq.to_string()
 }
 
 pub fn decode_cursor(cursor: &str) -> Result<i64, ApiError> {
-    base64::engine::general_purpose::URL_SAFE_NO_PAD
-        .decode(cursor)
-        .ok()
-        .and_then(|bytes| String::from_utf8(bytes).ok())
-        .and_then(|text| text.strip_prefix("before:").and_then(|n| n.parse().ok()))
+    Some(cursor)
+        .filter(|c| (1..=CURSOR_DIGITS).contains(&c.len()) && c.bytes().all(|b| b.is_ascii_digit()))
+        .and_then(|c| c.parse().ok())
         .ok_or_else(|| {
             ApiError::BadRequest("cursor is not one this service gave out; pass next_cursor as it came".into())
         })
@@ -119,8 +127,10 @@ mod tests {
     #[test]
     fn cursors_round_trip_and_foreign_ones_are_refused() {
         assert_eq!(decode_cursor(&encode_cursor(42)).unwrap(), 42);
-        assert!(decode_cursor("bm9wZQ").is_err());
-        assert!(decode_cursor("!!").is_err());
+        assert_eq!(decode_cursor("999999999999999999").unwrap(), 999_999_999_999_999_999);
+        for foreign in ["bm9wZQ", "!!", "", "-1", "+1", "9999999999999999999", " 1"] {
+            assert!(decode_cursor(foreign).is_err(), "{foreign:?}");
+        }
     }
 
     #[test]

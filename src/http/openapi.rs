@@ -39,6 +39,7 @@ use crate::{domain, runner, session};
         run_view::FrameInfo,
         runs::RunList,
         listing::LabelFilter,
+        listing::Cursor,
         runs::CreateRunJson,
         runs::CreateRunMultipart,
         domain::RunStatus,

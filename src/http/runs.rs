@@ -92,7 +92,7 @@ pub struct ListParams {
     #[param(minimum = 1, maximum = 500)]
     limit: Option<u32>,
     /// `next_cursor` of the previous page.
-    cursor: Option<String>,
+    cursor: Option<super::listing::Cursor>,
     /// Only the batches of this session: its history, each run with the decision after it.
     session: Option<Uuid>,
 }
@@ -550,7 +550,9 @@ fn options_json(text: &str) -> Result<serde_json::Value, ApiError> {
 /// of its fields' values too, which the API document does not allow.
 pub(super) fn from_json_object<T: serde::de::DeserializeOwned>(body: &[u8]) -> serde_json::Result<T> {
     let object: serde_json::Map<String, serde_json::Value> = serde_json::from_slice(body)?;
-    serde_json::from_value(serde_json::Value::Object(object))
+    let mut value = serde_json::Value::Object(object);
+    crate::pipeline::options::whole_numbers_as_integers(&mut value);
+    serde_json::from_value(value)
 }
 
 fn read_json(body: &[u8]) -> Result<(EncodedBatch, Option<serde_json::Value>), ApiError> {

@@ -119,7 +119,7 @@ pub struct SessionListParams {
     #[param(minimum = 1, maximum = 500)]
     limit: Option<u32>,
     /// `next_cursor` of the previous page.
-    cursor: Option<String>,
+    cursor: Option<super::listing::Cursor>,
 }
 
 fn session_id(text: &str) -> Result<Uuid, ApiError> {

@@ -16,21 +16,27 @@ const WGS84_E2: f64 = 6.694_379_990_14e-3;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Camera {
-    /// Height of the camera above the ground directly below it, metres, > 0.
+    /// Height of the camera above the ground directly below it, metres, in (0, 10000].
+    #[schema(exclusive_minimum = 0.0, maximum = 10000.0)]
     pub altitude_m: f64,
     /// Angle of the optical axis below the horizontal: 90 = straight down, in (0, 90].
+    #[schema(exclusive_minimum = 0.0, maximum = 90.0)]
     pub pitch_deg: f64,
-    /// Horizontal field of view across the full image width, degrees (or `focal_px`).
+    /// Horizontal field of view across the full image width, degrees (give this or `focal_px`).
     #[serde(default)]
+    #[schema(exclusive_minimum = 0.0, exclusive_maximum = 180.0)]
     pub hfov_deg: Option<f64>,
-    /// Focal length in pixels (or `hfov_deg`).
+    /// Focal length in pixels (give this or `hfov_deg`).
     #[serde(default)]
+    #[schema(exclusive_minimum = 0.0)]
     pub focal_px: Option<f64>,
     /// `[cx, cy]`, default the image centre `((W-1)/2, (H-1)/2)`.
     #[serde(default)]
+    #[schema(min_items = 2, max_items = 2)]
     pub principal_px: Option<[f64; 2]>,
-    /// Rotation about the optical axis, degrees; positive turns the image's x axis towards its y axis.
+    /// Rotation about the optical axis, degrees in [-45, 45]; positive turns the image's x axis towards its y axis.
     #[serde(default)]
+    #[schema(minimum = -45.0, maximum = 45.0)]
     pub roll_deg: f64,
     /// Heading of the optical axis projected on the ground, degrees clockwise from north.
     #[serde(default)]
@@ -44,7 +50,9 @@ pub struct Camera {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct GeoPosition {
+    #[schema(exclusive_minimum = -90.0, exclusive_maximum = 90.0)]
     pub lat_deg: f64,
+    #[schema(minimum = -180.0, maximum = 180.0)]
     pub lon_deg: f64,
 }
 

@@ -178,16 +178,16 @@ pub struct GradientParams {
     #[schema(exclusive_minimum = 0.0, maximum = 65535.0)]
     pub depth_levels: f32,
     /// Gradient magnitude strictly below this is "flat enough".
-    #[schema(minimum = 0.0)]
+    #[schema(minimum = 0.0, maximum = 1000000.0)]
     pub tau_g: f32,
     /// Side of the square window of the flat fraction (odd).
-    #[schema(minimum = 1, maximum = 101)]
+    #[schema(schema_with = odd_side_schema)]
     pub window: usize,
     /// A pixel is flat when at least this fraction of its window is sub-threshold.
     #[schema(minimum = 0.0, maximum = 1.0)]
     pub gamma: f32,
     /// Side of the square kernel of the opening and closing (odd).
-    #[schema(minimum = 1, maximum = 101)]
+    #[schema(schema_with = odd_side_schema)]
     pub morph_kernel: usize,
     /// Flat components smaller than this become unsafe; default `round(0.001·W·H)`.
     pub min_flat_area_px: Option<usize>,
@@ -224,13 +224,10 @@ impl GradientParams {
                 self.depth_levels
             ));
         }
-        if !(self.tau_g.is_finite() && self.tau_g >= 0.0) {
-            return Err(format!(
-                "gradient.tau_g must be a finite number >= 0, got {}",
-                self.tau_g
-            ));
+        if !(self.tau_g.is_finite() && (0.0..=1e6).contains(&self.tau_g)) {
+            return Err(format!("gradient.tau_g must be in [0, 1000000], got {}", self.tau_g));
         }
-        if self.window == 0 || self.window.is_multiple_of(2) || self.window > 101 {
+        if self.window == 0 || self.window.is_multiple_of(2) || self.window > MAX_SIDE {
             return Err(format!(
                 "gradient.window must be an odd number from 1 to 101, got {}",
                 self.window
@@ -239,7 +236,7 @@ impl GradientParams {
         if !(self.gamma.is_finite() && (0.0..=1.0).contains(&self.gamma)) {
             return Err(format!("gradient.gamma must be in [0, 1], got {}", self.gamma));
         }
-        if self.morph_kernel == 0 || self.morph_kernel.is_multiple_of(2) || self.morph_kernel > 101 {
+        if self.morph_kernel == 0 || self.morph_kernel.is_multiple_of(2) || self.morph_kernel > MAX_SIDE {
             return Err(format!(
                 "gradient.morph_kernel must be an odd number from 1 to 101, got {}",
                 self.morph_kernel
@@ -330,16 +327,16 @@ impl Default for RunOptions {
 impl RunOptions {
     /// Parses and validates the JSON of run options.
     pub fn from_json(text: &str) -> Result<Self, PipelineError> {
-        let options: RunOptions = serde_json::from_str(text).map_err(|e| {
-            let value: Option<serde_json::Value> = serde_json::from_str(text).ok();
-            PipelineError::InvalidOptions(describe_error(value.as_ref(), &e))
-        })?;
-        options.validate()?;
-        Ok(options)
+        match serde_json::from_str::<serde_json::Value>(text) {
+            Ok(value) => Self::from_value(value),
+            // Not JSON at all: serde's message says where.
+            Err(e) => Err(PipelineError::InvalidOptions(describe_error(None, &e))),
+        }
     }
 
     /// Options from a parsed JSON value (the `options` of a JSON batch), validated.
-    pub fn from_value(value: serde_json::Value) -> Result<Self, PipelineError> {
+    pub fn from_value(mut value: serde_json::Value) -> Result<Self, PipelineError> {
+        whole_numbers_as_integers(&mut value);
         let options: RunOptions = serde_json::from_value(value.clone())
             .map_err(|e| PipelineError::InvalidOptions(describe_error(Some(&value), &e)))?;
         options.validate()?;
@@ -570,9 +567,53 @@ fn pad_bbox_schema() -> utoipa::openapi::schema::Array {
         .build()
 }
 
+/// Writes every whole number of `value` as an integer: JSON Schema counts `3.0` as the
+/// integer 3, serde's integer fields refuse it (and its float fields take integers).
+pub fn whole_numbers_as_integers(value: &mut serde_json::Value) {
+    use serde_json::Value;
+    match value {
+        Value::Number(n) if n.is_f64() => {
+            // Within ±2^53 a float is exactly the integer it reads as.
+            let x = n.as_f64().unwrap_or(f64::NAN);
+            if x.fract() == 0.0 && x.abs() <= 9_007_199_254_740_992.0 {
+                *value = Value::from(x as i64);
+            }
+        }
+        Value::Array(items) => items.iter_mut().for_each(whole_numbers_as_integers),
+        Value::Object(map) => map.values_mut().for_each(whole_numbers_as_integers),
+        _ => {}
+    }
+}
+
+/// An odd side from 1 to 101 pixels in the API document: JSON Schema cannot say "odd"
+/// (`multipleOf` only says even), so the sides are listed.
+fn odd_side_schema() -> utoipa::openapi::schema::Object {
+    use utoipa::openapi::schema::{ObjectBuilder, Type};
+    ObjectBuilder::new()
+        .schema_type(Type::Integer)
+        .enum_values(Some((1..=MAX_SIDE).step_by(2)))
+        .description(Some("An odd number of pixels from 1 to 101."))
+        .build()
+}
+
+/// The largest window or kernel side.
+const MAX_SIDE: usize = 101;
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn whole_numbers_written_as_floats_are_integers() {
+        let options = RunOptions::from_json(r#"{"top_n": 3.0, "gradient": {"window": 5.0, "sigma": 2}}"#).unwrap();
+        assert_eq!(
+            (options.top_n, options.gradient.window, options.gradient.sigma),
+            (3, 5, 2.0)
+        );
+        for fractional in [r#"{"top_n": 3.5}"#, r#"{"top_n": 1e300}"#] {
+            assert!(RunOptions::from_json(fractional).is_err(), "{fractional}");
+        }
+    }
 
     #[test]
     fn empty_object_gives_the_defaults_of_method_md() {
