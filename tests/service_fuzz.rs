@@ -4,8 +4,8 @@
 //! schema-valid one refused. `schemathesis.toml` (read from the repository's root) tells
 //! it what the document cannot: the WebSocket routes answer a plain request 426.
 //! `tests/fuzz-baseline.json` lists the failures still known (frames that are not
-//! images, 400; a camera with both or neither of `hfov_deg` and `focal_px`, 422); any
-//! other fails the test. Skipped without `SEESAY_SCHEMATHESIS` unless
+//! images, 400; a batch's camera that is not whole once merged over its session's, 422);
+//! any other fails the test. Skipped without `SEESAY_SCHEMATHESIS` unless
 //! `SEESAY_REQUIRE_SCHEMATHESIS=1`.
 
 mod service_support;

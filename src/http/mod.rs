@@ -33,7 +33,6 @@ use tower_http::trace::TraceLayer;
 
 pub use app::App;
 pub use error::{ApiError, Problem};
-pub use openapi::ApiDoc;
 
 use crate::config::ServeArgs;
 use crate::pipeline::decode::DecodeLimits;
@@ -101,10 +100,7 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
 
 /// The OpenAPI document, as pretty JSON.
 pub fn openapi_json() -> String {
-    use utoipa::OpenApi;
-    ApiDoc::openapi()
-        .to_pretty_json()
-        .unwrap_or_else(|e| format!("{{\"error\": \"{e}\"}}"))
+    serde_json::to_string_pretty(&openapi::document()).unwrap_or_else(|e| format!("{{\"error\": \"{e}\"}}"))
 }
 
 /// The whole API: `/v1` behind the keys, service routes open, problem+json for everything else.
@@ -128,7 +124,7 @@ fn router(state: AppState, max_body: usize, cors_origins: Option<&str>) -> anyho
         .route("/v1/sessions/{id}/stream", get(session_stream::session_stream))
         .route_layer(middleware::from_fn_with_state(state.clone(), auth::require_key));
     let swagger: Router<AppState> = utoipa_swagger_ui::SwaggerUi::new("/docs")
-        .url("/openapi.json", <ApiDoc as utoipa::OpenApi>::openapi())
+        .external_url_unchecked("/openapi.json", openapi::document())
         .into();
     let mut app = Router::new()
         .merge(v1)

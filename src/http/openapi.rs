@@ -107,3 +107,75 @@ impl Modify for BearerKeys {
         );
     }
 }
+
+/// The document as served at `/openapi.json` and printed by `seesay openapi`: utoipa's,
+/// with what its schema types cannot state (a `oneOf` beside an object's properties).
+pub fn document() -> serde_json::Value {
+    let mut document = serde_json::to_value(ApiDoc::openapi()).unwrap_or_default();
+    state_the_cameras(&mut document["components"]["schemas"]);
+    let batch = &mut document["paths"]["/v1/sessions/{id}/batches"]["post"]["requestBody"]["content"];
+    batch["application/json"]["schema"] = reference("CreateBatchJson");
+    batch["multipart/form-data"]["schema"] = reference("CreateBatchMultipart");
+    document
+}
+
+/// A run's camera has `hfov_deg` or `focal_px`, one of the two, and its pose
+/// (`Camera::check`). A session's camera may leave the pose to its batches (`SharedCamera`),
+/// and a batch's camera goes over its session's key by key (`BatchCamera`: any part, not
+/// both lenses); the merged camera is checked when the batch comes.
+fn state_the_cameras(schemas: &mut serde_json::Value) {
+    use serde_json::json;
+    let lens = json!([
+        {"required": ["hfov_deg"], "properties": {"hfov_deg": {"type": "number"}, "focal_px": {"type": "null"}}},
+        {"required": ["focal_px"], "properties": {"focal_px": {"type": "number"}, "hfov_deg": {"type": "null"}}},
+    ]);
+    let mut any_part = schemas["Camera"].clone();
+    if let Some(object) = any_part.as_object_mut() {
+        object.remove("required");
+    }
+    schemas["Camera"]["oneOf"] = lens.clone();
+    let mut shared = any_part.clone();
+    shared["oneOf"] = lens;
+    shared["description"] =
+        json!("The camera a session's batches share: a `Camera` whose pose may come with each batch.");
+    let mut batch = any_part;
+    batch["not"] = json!({
+        "required": ["hfov_deg", "focal_px"],
+        "properties": {"hfov_deg": {"type": "number"}, "focal_px": {"type": "number"}},
+    });
+    batch["description"] = json!("A batch's camera: any part of a `Camera`, over its session's key by key.");
+    for (camera, schema, options, description) in [
+        (
+            "SharedCamera",
+            shared,
+            "SharedOptions",
+            "The run options a session's batches share.",
+        ),
+        (
+            "BatchCamera",
+            batch,
+            "BatchOptions",
+            "A batch's own run options, over its session's key by key.",
+        ),
+    ] {
+        schemas[camera] = schema;
+        let mut partial = schemas["RunOptions"].clone();
+        partial["properties"]["camera"] = json!({"oneOf": [reference(camera), {"type": "null"}]});
+        partial["description"] = json!(description);
+        schemas[options] = partial;
+    }
+    schemas["CreateSession"]["properties"]["options"] =
+        json!({"oneOf": [reference("SharedOptions"), {"type": "null"}]});
+    for (run, batch) in [
+        ("CreateRunJson", "CreateBatchJson"),
+        ("CreateRunMultipart", "CreateBatchMultipart"),
+    ] {
+        let mut body = schemas[run].clone();
+        body["properties"]["options"] = json!({"oneOf": [reference("BatchOptions"), {"type": "null"}]});
+        schemas[batch] = body;
+    }
+}
+
+fn reference(schema: &str) -> serde_json::Value {
+    serde_json::json!({ "$ref": format!("#/components/schemas/{schema}") })
+}
