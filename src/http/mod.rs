@@ -2,12 +2,14 @@
 
 mod app;
 mod auth;
+mod batch_body;
 mod error;
 mod events;
 mod listen;
 mod listing;
 mod messages;
 mod openapi;
+mod pictures;
 mod relay;
 mod run_view;
 mod runs;
@@ -108,7 +110,7 @@ fn router(state: AppState, max_body: usize, cors_origins: Option<&str>) -> anyho
     let v1 = Router::new()
         .route("/v1/runs", get(runs::list_runs).post(runs::create_run))
         .route("/v1/runs/{id}", get(runs::get_run).delete(runs::delete_run))
-        .route("/v1/runs/{id}/artifacts/{name}", get(runs::get_artifact))
+        .route("/v1/runs/{id}/artifacts/{name}", get(pictures::get_artifact))
         .route("/v1/runs/{id}/events", get(events::run_events))
         .route("/v1/events", get(events::all_events))
         .route(

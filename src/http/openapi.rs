@@ -3,7 +3,9 @@
 use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::{Modify, OpenApi};
 
-use super::{error, events, listing, messages, run_view, runs, service, session_stream, sessions};
+use super::{
+    batch_body, error, events, listing, messages, pictures, run_view, runs, service, session_stream, sessions,
+};
 use crate::pipeline;
 use crate::{domain, runner, session};
 
@@ -20,7 +22,7 @@ use crate::{domain, runner, session};
         runs::list_runs,
         runs::get_run,
         runs::delete_run,
-        runs::get_artifact,
+        pictures::get_artifact,
         events::run_events,
         events::all_events,
         sessions::create_session,
@@ -40,8 +42,8 @@ use crate::{domain, runner, session};
         runs::RunList,
         listing::LabelFilter,
         listing::Cursor,
-        runs::CreateRunJson,
-        runs::CreateRunMultipart,
+        batch_body::CreateRunJson,
+        batch_body::CreateRunMultipart,
         domain::RunStatus,
         domain::RunFailure,
         domain::Progress,

@@ -1,20 +1,18 @@
-//! `/v1/runs`: create, read, list, delete, and the stored pictures.
+//! `/v1/runs`: create (admit, store, queue), read, list, delete.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use axum::body::Bytes;
-use axum::extract::multipart::{Field, MultipartError};
 use axum::extract::rejection::{PathRejection, QueryRejection};
-use axum::extract::{FromRequest, Multipart, Path, Query, Request, State};
+use axum::extract::{Path, Query, Request, State};
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
-use base64::Engine as _;
 use serde::{Deserialize, Serialize};
 use utoipa::{IntoParams, ToSchema};
 use uuid::Uuid;
 
+use super::batch_body::{read_batch, refused_unread, CreateRunJson, CreateRunMultipart};
 use super::listing;
 use super::run_view::Run;
 use super::{ApiError, AppState, Problem};
@@ -26,18 +24,12 @@ use crate::runner::admission::{Permit, QueueFull};
 use crate::runner::budget::{Lease, OverBudget};
 use crate::runner::pool::{Job, SessionJob};
 use crate::runner::stages::decode::{decode, Decoded};
-use crate::runner::stages::pictures::{PictureError, StoredImages};
-use crate::store::{artifact_name, FrameInfo, Ingredients, NewRun, RunFilter, SessionRecord, ARTIFACT_NAMES};
+use crate::store::{FrameInfo, NewRun, RunFilter, SessionRecord};
 
 /// The longest `?wait=`, in seconds.
 pub const MAX_WAIT_S: u64 = 120;
 /// What a full queue tells a client to wait before retrying.
 const RETRY_AFTER_S: u64 = 1;
-
-/// What drawing a picture holds a pixel at most: the decision frame and its depth as
-/// decoded, the masks, the picture and its PNG (no more than a run's share of a pixel,
-/// so a picture of a run that fitted fits).
-const PICTURE_BYTES_PER_PIXEL: u64 = 32;
 
 /// `?wait=` of `POST /v1/runs` and `GET /v1/runs/{id}`.
 #[derive(Debug, Default, Deserialize, IntoParams)]
@@ -47,36 +39,6 @@ pub struct WaitParams {
     /// Hold the answer until the run ends or this many seconds (0-120) have passed.
     #[param(minimum = 0, maximum = 120)]
     pub wait: Option<u64>,
-}
-
-/// A batch as JSON, for clients that cannot send multipart.
-#[derive(Debug, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct CreateRunJson {
-    /// Base64 images (PNG, JPEG, WebP), oldest first; 1 to 16.
-    #[schema(min_items = 1, max_items = 16)]
-    pub frames: Vec<String>,
-    /// Base64 8- or 16-bit grayscale PNG depth maps, none or one per frame.
-    #[serde(default)]
-    pub depth: Vec<String>,
-    #[serde(default)]
-    #[schema(value_type = Option<RunOptions>)]
-    pub options: Option<serde_json::Value>,
-}
-
-/// A batch as `multipart/form-data` (for the OpenAPI document).
-#[derive(Debug, ToSchema)]
-#[allow(dead_code)]
-pub struct CreateRunMultipart {
-    /// Repeated: 1 to 16 images, oldest first; the last is the decision frame.
-    #[schema(value_type = Vec<String>, format = Binary)]
-    pub frame: Vec<Vec<u8>>,
-    /// Repeated, optional: one 8- or 16-bit grayscale PNG per frame.
-    #[schema(value_type = Option<Vec<String>>, format = Binary)]
-    pub depth: Vec<Vec<u8>>,
-    /// The run options as JSON text.
-    #[schema(value_type = Option<RunOptions>)]
-    pub options: Option<String>,
 }
 
 /// The query of `GET /v1/runs` (`label` may repeat).
@@ -456,127 +418,6 @@ fn queue_full(full: QueueFull) -> ApiError {
     }
 }
 
-/// How long a refused post's body is read (and dropped) before the answer goes out.
-const DRAIN_TIMEOUT: Duration = Duration::from_secs(5);
-
-/// `error`, for a post refused before its body was read: the body is read and dropped
-/// first (within [`DRAIN_TIMEOUT`] and `--max-body`), since a connection closed with a
-/// body still arriving is reset, and the client would see a broken connection instead
-/// of the answer. Nothing of it is kept.
-async fn refused_unread(request: Request, error: ApiError) -> ApiError {
-    use futures_util::StreamExt;
-    let mut body = request.into_body().into_data_stream();
-    let _ = tokio::time::timeout(DRAIN_TIMEOUT, async { while let Some(Ok(_)) = body.next().await {} }).await;
-    error
-}
-
-/// Reads a multipart or JSON body into an encoded batch and its parsed options.
-async fn read_batch(state: &AppState, request: Request) -> Result<(EncodedBatch, Option<serde_json::Value>), ApiError> {
-    let content_type = request
-        .headers()
-        .get(header::CONTENT_TYPE)
-        .and_then(|v| v.to_str().ok())
-        .unwrap_or("")
-        .to_ascii_lowercase();
-    let essence = content_type.split(';').next().unwrap_or("").trim().to_string();
-    match essence.as_str() {
-        "multipart/form-data" => read_multipart(Multipart::from_request(request, state).await?).await,
-        "application/json" => read_json(&Bytes::from_request(request, state).await?),
-        "" => Err(ApiError::UnsupportedMediaType(
-            "no Content-Type: send multipart/form-data (parts frame, depth, options) or application/json".into(),
-        )),
-        other => Err(ApiError::UnsupportedMediaType(format!(
-            "Content-Type {other} is not supported: send multipart/form-data (parts frame, depth, options) \
-             or application/json"
-        ))),
-    }
-}
-
-async fn read_multipart(mut multipart: Multipart) -> Result<(EncodedBatch, Option<serde_json::Value>), ApiError> {
-    let mut batch = EncodedBatch::default();
-    let mut options = None;
-    while let Some(field) = multipart.next_field().await? {
-        let name = field.name().unwrap_or("").to_string();
-        match name.as_str() {
-            "frame" => batch.frames.push(read_part(field).await?),
-            "depth" => batch.depth.push(read_part(field).await?),
-            "options" => {
-                if options.is_some() {
-                    return Err(ApiError::BadRequest("the options part may appear only once".into()));
-                }
-                let text = field.text().await?;
-                options = Some(options_json(&text)?);
-            }
-            other => {
-                return Err(ApiError::BadRequest(format!(
-                    "unknown part {other:?}: the parts are frame (repeated), depth (repeated, optional) \
-                     and options (JSON, optional)"
-                )))
-            }
-        }
-    }
-    // `null` options are no options, as in a JSON batch.
-    Ok((batch, options.filter(|o| !o.is_null())))
-}
-
-/// A part's bytes, joined once at their final size (`Field::bytes` grows its buffer
-/// chunk by chunk, copying a 2 MB image about twice; `seesay-load` profile, docs/performance.md).
-async fn read_part(mut field: Field<'_>) -> Result<Bytes, MultipartError> {
-    let mut chunks = Vec::new();
-    while let Some(chunk) = field.chunk().await? {
-        chunks.push(chunk);
-    }
-    Ok(match chunks.len() {
-        1 => chunks.swap_remove(0),
-        _ => {
-            let mut joined = Vec::with_capacity(chunks.iter().map(Bytes::len).sum());
-            for chunk in &chunks {
-                joined.extend_from_slice(chunk);
-            }
-            Bytes::from(joined)
-        }
-    })
-}
-
-/// The options part as JSON; text that is not JSON is refused as the options parser words it.
-fn options_json(text: &str) -> Result<serde_json::Value, ApiError> {
-    serde_json::from_str(text).map_err(|_| match RunOptions::from_json(text) {
-        Err(error) => error.into(),
-        Ok(_) => ApiError::InvalidOptions("the options are not JSON".into()),
-    })
-}
-
-/// A JSON object read as `T`. Only an object: serde would take a struct from an array
-/// of its fields' values too, which the API document does not allow.
-pub(super) fn from_json_object<T: serde::de::DeserializeOwned>(body: &[u8]) -> serde_json::Result<T> {
-    let object: serde_json::Map<String, serde_json::Value> = serde_json::from_slice(body)?;
-    let mut value = serde_json::Value::Object(object);
-    crate::pipeline::options::whole_numbers_as_integers(&mut value);
-    serde_json::from_value(value)
-}
-
-fn read_json(body: &[u8]) -> Result<(EncodedBatch, Option<serde_json::Value>), ApiError> {
-    let request: CreateRunJson = from_json_object(body)
-        .map_err(|e| ApiError::BadRequest(format!("the JSON body is not a batch ({{\"frames\": [...]}}): {e}")))?;
-    let decode = |list: &[String], what: &str| -> Result<Vec<Bytes>, ApiError> {
-        list.iter()
-            .enumerate()
-            .map(|(i, text)| {
-                base64::engine::general_purpose::STANDARD
-                    .decode(text.trim())
-                    .map(Bytes::from)
-                    .map_err(|e| ApiError::BadRequest(format!("{what}[{i}] is not base64: {e}")))
-            })
-            .collect()
-    };
-    let batch = EncodedBatch {
-        frames: decode(&request.frames, "frames")?,
-        depth: decode(&request.depth, "depth")?,
-        hazard_mask: None,
-    };
-    Ok((batch, request.options))
-}
-
 /// Read a run.
 #[utoipa::path(
     get,
@@ -698,158 +539,6 @@ pub async fn delete_run(
     Ok(StatusCode::NO_CONTENT)
 }
 
-/// A stored picture of a run, as PNG.
-#[utoipa::path(
-    get,
-    path = "/v1/runs/{id}/artifacts/{name}",
-    tag = "runs",
-    params(
-        ("id" = Uuid, Path, description = "The run's id"),
-        ("name" = String, Path, description = "safety_map, depth, gradient_mask, detector_mask, \
-            detector_mask_refined, height_map, overlay_initial, overlay, motion, candidates_overlay, ranked_overlay or \
-            no_candidate_overlay"),
-    ),
-    responses(
-        (status = 200, description = "The picture (drawn when first fetched, then kept); `ETag` and \
-            `Cache-Control: immutable`", content_type = "image/png"),
-        (status = 304, description = "The picture has not changed (`If-None-Match` names its `ETag`)"),
-        (status = 400, description = "The id is not a UUID", body = Problem, content_type = "application/problem+json"),
-        (status = 401, description = "Missing or wrong key", body = Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such run, name, or picture of this run", body = Problem,
-            content_type = "application/problem+json"),
-        (status = 422, description = "The decision frame or depth map the run was posted with does not decode \
-            (a run that did not look at it checked only its header)", body = Problem,
-            content_type = "application/problem+json"),
-        (status = 429, description = "Drawing the picture does not fit in the memory budget now", body = Problem,
-            content_type = "application/problem+json",
-            headers(("Retry-After" = u64, description = "Seconds to wait before retrying"))),
-        (status = 503, description = "Drawing the picture needs more than the whole memory budget", body = Problem,
-            content_type = "application/problem+json"),
-    ),
-    security((), ("bearer" = []))
-)]
-pub async fn get_artifact(
-    State(state): State<AppState>,
-    path: Result<Path<(String, String)>, PathRejection>,
-    request_headers: HeaderMap,
-) -> Result<Response, ApiError> {
-    let (id, name) = path?.0;
-    let id = run_id(&id)?;
-    let name = artifact_name(&name).ok_or_else(|| {
-        ApiError::NotFound(format!(
-            "there is no artifact called {name:?}; the names are {}",
-            ARTIFACT_NAMES.join(", ")
-        ))
-    })?;
-    // A run's picture never changes once it exists: its tag is the run and the name.
-    let etag = format!("\"{}-{name}\"", id.simple());
-    if let Some(png) = state.store.artifact(id, name).await? {
-        return Ok(picture(png, &etag, &request_headers));
-    }
-    let run = state.store.get_run(id).await?.ok_or_else(|| no_run(id))?;
-    let made: Vec<String> = run
-        .result
-        .map(|r| r.artifacts.into_iter().map(|a| a.name).collect())
-        .unwrap_or_default();
-    if run.status == RunStatus::Succeeded && made.iter().any(|m| m == name) {
-        if let Some(png) = draw_picture(&state, id, &run.frames, name).await? {
-            return Ok(picture(png, &etag, &request_headers));
-        }
-    }
-    Err(ApiError::NotFound(if run.status == RunStatus::Succeeded {
-        format!("run {id} has no {name}; it has {}", made.join(", "))
-    } else {
-        format!("run {id} is {}; pictures exist once it succeeded", run.status.as_str())
-    }))
-}
-
-/// Draws picture `name` of the finished run `id` from what it stored, and keeps it;
-/// None when the run stored nothing to draw it from. Drawing holds its share of the
-/// memory budget, like a run.
-async fn draw_picture(
-    state: &AppState,
-    id: Uuid,
-    frames: &FrameInfo,
-    name: &'static str,
-) -> Result<Option<Bytes>, ApiError> {
-    let need = frames.width as u64 * frames.height as u64 * PICTURE_BYTES_PER_PIXEL;
-    let _lease = state.budget.try_lease(need).map_err(|over| match over {
-        OverBudget::NeverFits { need, total } => ApiError::AtLimit(format!(
-            "drawing {name} needs {} of memory, more than the whole memory budget of {} (--memory-budget)",
-            byte_size(need as usize),
-            byte_size(total as usize)
-        )),
-        not_now => over_budget(not_now, &format!("drawing {name}")),
-    })?;
-    let Some(ingredients) = state.store.picture_ingredients(id, frames.count as usize, name).await? else {
-        return Ok(None);
-    };
-    let limits = state.limits;
-    let drawn = state
-        .runner
-        .cpu
-        .run(move || {
-            let Ingredients {
-                recipe,
-                frame,
-                depth,
-                masks,
-            } = ingredients;
-            let images = StoredImages {
-                decision_frame: &frame,
-                decision_depth: depth.as_deref(),
-                masks: &masks,
-            };
-            recipe.load(images, limits, name).map(|pictures| pictures.draw(name))
-        })
-        .await
-        .map_err(|e| ApiError::Internal(format!("drawing {name} of run {id} stopped: {e}")))?
-        .map_err(|e| match e {
-            PictureError::Posted(e) => ApiError::Undecodable(format!("{name} of run {id} cannot be drawn: {e}")),
-            PictureError::Stored(e) => {
-                ApiError::Internal(format!("the stored pictures of run {id} cannot be read: {e}"))
-            }
-        })?;
-    let Some(png) = drawn.map(Bytes::from) else {
-        return Ok(None);
-    };
-    // Kept for the next fetch, after this answer (the write is synced); a failure to
-    // keep it costs only a redraw then.
-    let (store, kept) = (state.store.clone(), png.clone());
-    tokio::spawn(async move {
-        if let Err(error) = store.put_artifact(id, name, kept).await {
-            tracing::warn!(run_id = %id, name, %error, "could not keep a drawn picture");
-        }
-    });
-    Ok(Some(png))
-}
-
-/// A picture's answer: 304 when the client holds this `etag`, else the PNG, both
-/// cacheable for good (a deleted run's URL answers 404).
-fn picture(png: Bytes, etag: &str, request_headers: &HeaderMap) -> Response {
-    let held = request_headers
-        .get_all(header::IF_NONE_MATCH)
-        .iter()
-        .filter_map(|v| v.to_str().ok())
-        .flat_map(|v| v.split(','))
-        .any(|tag| {
-            let tag = tag.trim();
-            tag == "*" || tag.trim_start_matches("W/") == etag
-        });
-    let headers = [
-        (header::ETAG, etag.to_string()),
-        (
-            header::CACHE_CONTROL,
-            "private, max-age=31536000, immutable".to_string(),
-        ),
-    ];
-    if held {
-        return (StatusCode::NOT_MODIFIED, headers).into_response();
-    }
-    (headers, [(header::CONTENT_TYPE, "image/png")], png).into_response()
-}
-
-/// `64 MiB`, `1.5 MiB`, `900 bytes`.
 /// A request the memory budget cannot take: 413 when it never could, 429 while the runs
 /// under way hold the budget. `what` names what needed the bytes.
 pub(super) fn over_budget(over: OverBudget, what: &str) -> ApiError {
@@ -874,7 +563,8 @@ pub(super) fn over_budget(over: OverBudget, what: &str) -> ApiError {
     }
 }
 
-fn byte_size(bytes: usize) -> String {
+/// `64 MiB`, `1.5 MiB`, `900 bytes`.
+pub(super) fn byte_size(bytes: usize) -> String {
     match bytes {
         b if b >= 1 << 20 => format!("{} MiB", trim_float(b as f64 / (1 << 20) as f64)),
         b if b >= 1 << 10 => format!("{} KiB", trim_float(b as f64 / (1 << 10) as f64)),
@@ -898,6 +588,7 @@ pub(super) fn no_run(id: Uuid) -> ApiError {
 
 #[cfg(test)]
 mod tests {
+    use super::super::batch_body::read_json;
     use super::*;
 
     fn pairs(list: &[(&str, &str)]) -> Vec<(String, String)> {

@@ -175,7 +175,7 @@ pub async fn create_session(State(state): State<AppState>, body: Bytes) -> Resul
             "the service is shutting down; retry on another instance".into(),
         ));
     }
-    let request: CreateSession = super::runs::from_json_object(&body).map_err(|e| {
+    let request: CreateSession = super::batch_body::from_json_object(&body).map_err(|e| {
         ApiError::BadRequest(format!(
             "the body is not a session ({{\"options\": {{...}}, \"labels\": {{...}}, \"vlm_interval_s\": 15, \
              \"hysteresis\": {{...}}, \"evidence\": {{...}}}}): {e}"
@@ -349,8 +349,8 @@ pub async fn delete_session(
     tag = "sessions",
     params(("id" = Uuid, Path, description = "The session's id"), WaitParams),
     request_body(content(
-        (super::runs::CreateRunMultipart = "multipart/form-data"),
-        (super::runs::CreateRunJson = "application/json"),
+        (super::batch_body::CreateRunMultipart = "multipart/form-data"),
+        (super::batch_body::CreateRunJson = "application/json"),
     )),
     responses(
         (status = 202, description = "Accepted and stored as a run of the session; `Location` names the run", body = super::run_view::Run,
