@@ -1,7 +1,8 @@
 //! The store's tests, once per engine (see [`test_databases`]).
 
 use super::*;
-use crate::session::{Decision, SessionSettings};
+use crate::session::{Decision, SessionSettings, SessionStatus};
+use crate::store::model::{NewSession, SessionFilter};
 use std::collections::BTreeMap;
 
 async fn insert(database: &Database, options: &RunOptions) -> Uuid {
