@@ -12,7 +12,7 @@ use criterion::measurement::{Measurement, ValueFormatter, WallTime};
 use criterion::{BenchmarkId, Criterion, Throughput};
 use image::{Rgb, RgbImage};
 use seesay::eval::synth::generate_batch;
-use seesay::pipeline::camera::CameraModel;
+use seesay::pipeline::camera::{CameraModel, DEFAULT_ALTITUDE_PRIOR, DEFAULT_ATTITUDE_PRIOR_DEG};
 use seesay::pipeline::candidates::{feasible_candidates, feasible_in_order, score_lattice, DEFAULT_RADIUS_PX};
 use seesay::pipeline::depth::normalize;
 use seesay::pipeline::elevation::{elevation_hazards, fit_ground, height_map};
@@ -22,6 +22,7 @@ use seesay::pipeline::flatness::{
 use seesay::pipeline::ground_candidates::{feasible_ground_candidates, pad_ground};
 use seesay::pipeline::motion::{find_motion, MotionParams};
 use seesay::pipeline::options::{DepthConvention, ElevationParams, GradientParams};
+use seesay::pipeline::pose::PosePriors;
 use seesay::pipeline::ranking::heuristic_zones;
 use seesay::pipeline::render::{
     candidates_overlay, encode_png, hazard_overlay, hazard_wash, mask_image, no_candidate_overlay, ranked_overlay,
@@ -115,6 +116,11 @@ impl Measurement for ThreadCpuTime {
 }
 
 const SIZES: [(usize, usize); 2] = [(1280, 720), (1920, 1080)];
+/// The camera's default priors: the ground fit searches pitch and roll within them.
+const PRIORS: PosePriors = PosePriors {
+    attitude_deg: DEFAULT_ATTITUDE_PRIOR_DEG,
+    altitude: DEFAULT_ALTITUDE_PRIOR,
+};
 
 /// A plausible raw depth map (larger = nearer, 16-bit-like values): ground
 /// rising gently towards the bottom of the frame, a few raised boxes (a car,
@@ -281,7 +287,7 @@ fn core_with_camera(raw: &Plane, camera: &CameraModel, pad_bbox: [f64; 4], param
     let (w, h) = (raw.width, raw.height);
     let depth = normalize(raw);
     let gradient = geometric_hazards(&depth, params);
-    let ground = fit_ground(raw, DepthConvention::LargerIsFarther, camera);
+    let ground = fit_ground(raw, DepthConvention::LargerIsFarther, camera, PRIORS);
     let elevation = elevation_hazards(raw, camera, &ground, &ElevationParams::default());
     let fused = gradient.or(&elevation);
     let pad = pad_ground(camera, pad_bbox);
@@ -295,19 +301,19 @@ fn bench_ground<M: Measurement>(c: &mut Criterion<M>) {
     for (w, h) in SIZES {
         let size = format!("{w}x{h}");
         let (raw, camera, pad_bbox) = yard(w, h);
-        let ground = fit_ground(&raw, DepthConvention::LargerIsFarther, &camera);
+        let ground = fit_ground(&raw, DepthConvention::LargerIsFarther, &camera, PRIORS);
         assert!(ground.fitted(), "{:?}", ground.fit);
         let elevation = elevation_hazards(&raw, &camera, &ground, &ElevationParams::default());
         let fused = geometric_hazards(&normalize(&raw), &params).or(&elevation);
         group.bench_function(BenchmarkId::new("fit_ground", &size), |b| {
-            b.iter(|| fit_ground(&raw, DepthConvention::LargerIsFarther, &camera))
+            b.iter(|| fit_ground(&raw, DepthConvention::LargerIsFarther, &camera, PRIORS))
         });
         group.bench_function(BenchmarkId::new("height_map", &size), |b| {
             b.iter(|| height_map(&raw, &camera, &ground))
         });
         group.bench_function(BenchmarkId::new("elevation_step", &size), |b| {
             b.iter(|| {
-                let ground = fit_ground(&raw, DepthConvention::LargerIsFarther, &camera);
+                let ground = fit_ground(&raw, DepthConvention::LargerIsFarther, &camera, PRIORS);
                 elevation_hazards(&raw, &camera, &ground, &ElevationParams::default())
             })
         });

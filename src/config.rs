@@ -305,6 +305,12 @@ pub struct EvalArgs {
     /// batch by batch, against independent runs.
     #[arg(long, env = "SEESAY_SESSIONS")]
     pub sessions: bool,
+    /// Tell every run a wrong pose: the batch's true camera with this added, e.g.
+    /// `altitude=1.15,pitch=4,roll=-2` (the altitude a factor, pitch and roll in degrees);
+    /// the zones are scored where they truly are and the report says how the runs found
+    /// the pose.
+    #[arg(long, env = "SEESAY_POSE_ERROR")]
+    pub pose_error: Option<crate::eval::pose_error::PoseError>,
     #[command(flatten)]
     pub backends: BackendArgs,
 }
@@ -333,6 +339,11 @@ pub struct SynthArgs {
     /// How the frames are written: png (lossless) or jpeg (quality 90, as drone cameras send them).
     #[arg(long, env = "SEESAY_FRAME_FORMAT", value_enum, default_value_t = FrameFormat::Png)]
     pub frame_format: FrameFormat,
+    /// Bend the depth smoothly, as a monocular depth model does: `AMPLITUDE[:SIGMA_PX]`,
+    /// the z-depth times `1 + AMPLITUDE·f`, `f` blurred noise with `|f| ≤ 1` (blur
+    /// default 200 px at 1280 wide). Single batches only.
+    #[arg(long, env = "SEESAY_DEPTH_DISTORTION")]
+    pub depth_distortion: Option<crate::eval::synth::distortion::DepthDistortion>,
     /// Write sequences instead: `--scenes` hovers of this many batches each (a batch a
     /// second, each the last `--frames` frames), for `seesay eval --sessions`.
     #[arg(long, env = "SEESAY_SEQUENCE")]

@@ -33,8 +33,8 @@ use futures_util::stream::{self, StreamExt};
 use super::dataset::{self, BatchFiles, Dataset};
 use super::metrics::{safe_labels, SafetyMapMetrics, ZoneMetrics, ETAS};
 use super::plot::{self, Curve, CurveKind, Panel};
+use super::pose_error::{true_disk, CorrectionSummary as PoseCorrectionSummary, PoseError, PoseFigures, PoseSummary};
 use super::report::{self, FrameEval, MethodOutcome, ReportContext, SkippedMethod};
-use crate::pipeline::camera::GroundPoint;
 use crate::pipeline::candidates::{circle_safe_ratio, score_lattice};
 use crate::pipeline::decode::DecodeLimits;
 use crate::pipeline::ground_candidates::ground_disk_safe_ratio;
@@ -79,6 +79,8 @@ pub struct EvalPlan {
     pub jobs: usize,
     pub options: RunOptions,
     pub out: PathBuf,
+    /// Added to every batch's true pose before a run is told it.
+    pub pose_error: Option<PoseError>,
 }
 
 impl EvalPlan {
@@ -108,7 +110,11 @@ async fn evaluate_batch(
     let mut options = plan.options.clone();
     options.method = Some(method);
     options.pad_bbox = files.scene.pad_bbox.or(options.pad_bbox);
-    options.camera = files.scene.camera.clone().or(options.camera);
+    let true_camera = files.scene.camera.clone().or(options.camera.clone());
+    options.camera = match (&true_camera, plan.pose_error) {
+        (Some(truth), Some(error)) => Some(error.stated(truth)),
+        (truth, _) => truth.clone(),
+    };
     options.depth_convention = files.scene.depth_convention.unwrap_or(options.depth_convention);
     let reads = runner.reads(&options, files.frames.len(), !files.depth.is_empty());
     let loaded = {
@@ -122,7 +128,8 @@ async fn evaluate_batch(
         .await??
     };
     let (Decoded { batch, decode_ms }, truth) = loaded;
-    let camera = options.camera.as_ref().map(|c| c.model(files.width, files.height));
+    let camera = true_camera.as_ref().map(|c| c.model(files.width, files.height));
+    let mut pose = None;
     options
         .validate_for_frame(files.width, files.height)
         .with_context(|| format!("batch {batch_name}"))?;
@@ -182,15 +189,31 @@ async fn evaluate_batch(
             })
             .await??;
         }
+        if let (Some(stated), Some(truth), 0) = (&options.camera, &true_camera, run) {
+            pose = Some(PoseFigures::of_run(
+                &output.result,
+                stated,
+                truth,
+                (files.width, files.height),
+            ));
+        }
+        // A zone's footprint is the ground disk where its pixel truly is, measured in the
+        // run's metres (see `PoseFigures`).
+        let run_altitude = options.camera.as_ref().map(|c| {
+            let fit = output
+                .result
+                .ground_fit
+                .as_ref()
+                .and_then(|f| f.pose_correction.as_ref());
+            c.altitude_m * fit.map_or(1.0, |p| p.altitude_scale)
+        });
         for zone in &output.result.zones {
-            let ratio = match (&zone.ground, &camera) {
-                (Some(g), Some(camera)) => {
-                    let centre = GroundPoint {
-                        right_m: g.right_m,
-                        forward_m: g.forward_m,
-                    };
-                    ground_disk_safe_ratio(&truth, camera, centre, g.radius_m)
-                }
+            let disk = match (&zone.ground, &camera, run_altitude) {
+                (Some(g), Some(camera), Some(altitude)) => true_disk(camera, zone.cx, zone.cy, g.radius_m, altitude),
+                _ => None,
+            };
+            let ratio = match (disk, &camera) {
+                (Some((centre, radius)), Some(camera)) => ground_disk_safe_ratio(&truth, camera, centre, radius),
                 _ => circle_safe_ratio(&truth, zone.cx, zone.cy, zone.r),
             };
             zones_returned += 1;
@@ -254,6 +277,7 @@ async fn evaluate_batch(
         zones_truly_safe,
         runs,
         warnings,
+        pose,
     })
 }
 
@@ -308,7 +332,12 @@ pub async fn evaluate(runner: &Runner, dataset: &Dataset, plan: &EvalPlan) -> an
         .map(|(mut frames, method)| {
             frames.sort_by_key(|(b, _)| *b);
             let frames: Vec<FrameEval> = frames.into_iter().map(|(_, f)| f).collect();
-            report::summarise(method.name(), &frames)
+            let mut outcome = report::summarise(method.name(), &frames);
+            outcome.summary.pose = plan.pose_error.map(|error| {
+                let figures: Vec<&PoseFigures> = frames.iter().filter_map(|f| f.pose.as_ref()).collect();
+                PoseSummary::of(error, &figures)
+            });
+            outcome
         })
         .collect())
 }
@@ -438,6 +467,7 @@ pub async fn run(args: crate::config::EvalArgs) -> anyhow::Result<()> {
         jobs,
         options,
         out: args.out.clone(),
+        pose_error: args.pose_error,
     };
     let outcomes = evaluate(&runner, &dataset, &plan).await?;
     let dataset_text = args.dataset.display().to_string();
@@ -460,6 +490,31 @@ pub async fn run(args: crate::config::EvalArgs) -> anyhow::Result<()> {
             s.zones["0.95"].ap.map_or("–".to_string(), |m| format!("{:.3}", m.mean)),
             s.pad.success_rate.map_or("–".to_string(), |v| format!("{v:.3}"))
         );
+        if let Some(p) = &s.pose {
+            let found = |c: &Option<PoseCorrectionSummary>, unit: &str| match c {
+                Some(c) => format!(
+                    "found in {} (error mean {:.2}{unit}, max {:.2}{unit}, within 2 sd {})",
+                    c.found,
+                    c.error_mean,
+                    c.error_max,
+                    c.within_two_sd
+                        .map_or("–".to_string(), |v| format!("{:.0}%", v * 100.0))
+                ),
+                None => "not found".to_string(),
+            };
+            println!(
+                "  pose: {} weak fits, {} pose_uncertain of {} batches; {} zones {} from where they truly are (max {}); pitch {}; roll {}; altitude {}",
+                p.weak_fits,
+                p.pose_uncertain,
+                p.batches,
+                p.zones,
+                p.zone_error_mean_m.map_or("–".to_string(), |v| format!("{v:.2} m")),
+                p.zone_error_max_m.map_or("–".to_string(), |v| format!("{v:.2} m")),
+                found(&p.pitch, "°"),
+                found(&p.roll, "°"),
+                found(&p.altitude_scale, ""),
+            );
+        }
         for w in &s.warnings {
             eprintln!("warning: {}: {w}", s.method);
         }

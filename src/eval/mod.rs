@@ -4,6 +4,7 @@
 //! - [`dataset`]: the labelled layout on disk, checked before any work.
 //! - [`evaluate`]: every batch through the runner per method, scored.
 //! - [`report`]: `metrics.json` and `report.md`; [`plot`]: the curve pictures.
+//! - [`pose_error`]: a wrong pose told on purpose, and how well the runs found the true one.
 //! - [`sessions`]: sequences of batches decided by a session, against independent runs.
 //! - [`synth`]: a seeded generator of labelled yards in that layout, and of sequences.
 //! - [`demo`]: one synthetic batch run and explained.
@@ -13,6 +14,7 @@ pub mod demo;
 pub mod evaluate;
 pub mod metrics;
 pub mod plot;
+pub mod pose_error;
 pub mod report;
 pub mod sessions;
 pub mod synth;
@@ -27,6 +29,9 @@ pub async fn eval_command(args: EvalArgs) -> anyhow::Result<()> {
 /// `seesay synth`: writes `--scenes` labelled batches into `--out`.
 pub fn synth_command(args: SynthArgs) -> anyhow::Result<()> {
     if let Some(batches) = args.sequence {
+        if args.depth_distortion.is_some() {
+            anyhow::bail!("--depth-distortion writes single batches: leave out --sequence");
+        }
         let dirs = synth::sequence::write_sequences(
             &args.out,
             args.scenes,
@@ -49,12 +54,15 @@ pub fn synth_command(args: SynthArgs) -> anyhow::Result<()> {
     }
     let dirs = synth::write_dataset(
         &args.out,
-        args.scenes,
-        args.seed,
-        args.size,
-        args.frames,
-        args.depth_convention,
-        args.frame_format,
+        &synth::DatasetSpec {
+            scenes: args.scenes,
+            seed: args.seed,
+            size: args.size,
+            frames: args.frames,
+            convention: args.depth_convention,
+            format: args.frame_format,
+            distortion: args.depth_distortion,
+        },
     )?;
     println!(
         "wrote {} of {} at {}x{} to {}",

@@ -6,6 +6,8 @@ use std::fmt::Write as _;
 
 use serde::Serialize;
 
+use super::pose_error::{PoseFigures, PoseSummary};
+
 use super::metrics::{average_precision, roc_auc, MeanStd, SafetyMapMetrics, ETAS};
 
 /// The figures of one batch for one method, already averaged over its runs.
@@ -27,6 +29,8 @@ pub struct FrameEval {
     pub runs: u32,
     /// Problems seen in the runs (degraded method, backend warnings), deduplicated.
     pub warnings: Vec<String>,
+    /// How the first run found the pose, when the batch has a camera.
+    pub pose: Option<PoseFigures>,
 }
 
 /// `{"iou": {"mean", "std"}, ...}` of Table 2.
@@ -88,6 +92,9 @@ pub struct MethodSummary {
     pub pad: PadSummary,
     /// The returned zones against the ground truth.
     pub zone_safety: ZoneSafety,
+    /// How the runs found the pose they were told wrong (`--pose-error`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub pose: Option<PoseSummary>,
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub warnings: Vec<String>,
 }
@@ -175,6 +182,7 @@ pub fn summarise(method: &str, frames: &[FrameEval]) -> MethodOutcome {
                 success_rate: MeanStd::of(&pad).map(|m| m.mean),
                 frames: pad.len(),
             },
+            pose: None,
             zone_safety: {
                 let returned: usize = frames.iter().map(|e| e.zones_returned).sum();
                 let truly_safe: usize = frames.iter().map(|e| e.zones_truly_safe).sum();
@@ -425,6 +433,7 @@ mod tests {
             zones_truly_safe: 2,
             runs: 1,
             warnings: vec![],
+            pose: None,
         }
     }
 

@@ -8,6 +8,8 @@
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
+use super::pose::{PoseCorrection, PosePriors};
+
 /// WGS-84 semi-major axis and first eccentricity squared.
 const WGS84_A: f64 = 6_378_137.0;
 const WGS84_E2: f64 = 6.694_379_990_14e-3;
@@ -44,7 +46,23 @@ pub struct Camera {
     /// The ground point below the camera (WGS-84).
     #[serde(default)]
     pub position: Option<GeoPosition>,
+    /// How far the stated pitch and roll may be off, degrees in [0, 15] (default 6): the
+    /// ground fit corrects them within it (`result.ground_fit.pose_correction`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(minimum = 0.0, maximum = 15.0)]
+    pub attitude_prior_deg: Option<f64>,
+    /// How far the stated altitude may be off, a fraction in [0, 0.5] (default 0.25):
+    /// metric depth corrects it within it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(minimum = 0.0, maximum = 0.5)]
+    pub altitude_prior: Option<f64>,
 }
+
+/// The default of `camera.attitude_prior_deg`: a real autopilot's gimbal and IMU
+/// attitude are off by 2-5°.
+pub const DEFAULT_ATTITUDE_PRIOR_DEG: f64 = 6.0;
+/// The default of `camera.altitude_prior`: a barometric altitude at 3-5 m is off by 10-25%.
+pub const DEFAULT_ALTITUDE_PRIOR: f64 = 0.25;
 
 /// A point on the earth, WGS-84 degrees.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
@@ -110,6 +128,18 @@ impl Camera {
                 return Err(format!("camera.yaw_deg must be a finite number, got {yaw}"));
             }
         }
+        if let Some(prior) = self.attitude_prior_deg {
+            if !(finite(prior) && (0.0..=15.0).contains(&prior)) {
+                return Err(format!(
+                    "camera.attitude_prior_deg must be in [0, 15] degrees, got {prior}"
+                ));
+            }
+        }
+        if let Some(prior) = self.altitude_prior {
+            if !(finite(prior) && (0.0..=0.5).contains(&prior)) {
+                return Err(format!("camera.altitude_prior must be in [0, 0.5], got {prior}"));
+            }
+        }
         if let Some(p) = self.position {
             if !(finite(p.lat_deg) && p.lat_deg.abs() < 90.0 && finite(p.lon_deg) && p.lon_deg.abs() <= 180.0) {
                 return Err(format!(
@@ -118,6 +148,25 @@ impl Camera {
             }
         }
         Ok(())
+    }
+
+    /// How far the fit may move the stated pose.
+    pub fn priors(&self) -> PosePriors {
+        PosePriors {
+            attitude_deg: self.attitude_prior_deg.unwrap_or(DEFAULT_ATTITUDE_PRIOR_DEG),
+            altitude: self.altitude_prior.unwrap_or(DEFAULT_ALTITUDE_PRIOR),
+        }
+    }
+
+    /// This camera with the pose found added: a corrected pitch may pass 90° (a nadir
+    /// camera tilted back), so it is not checked again.
+    pub fn corrected(&self, correction: &PoseCorrection) -> Camera {
+        Camera {
+            altitude_m: self.altitude_m * correction.altitude_scale,
+            pitch_deg: self.pitch_deg + correction.pitch_deg,
+            roll_deg: self.roll_deg + correction.roll_deg,
+            ..self.clone()
+        }
     }
 
     /// The camera of a `width × height` frame, ready to compute with. Call [`Camera::check`] first.
@@ -171,6 +220,21 @@ impl CameraModel {
             a * self.cos_roll - b * self.sin_roll,
             a * self.sin_roll + b * self.cos_roll,
         )
+    }
+
+    /// The pixel's ray `(a, b)` in the camera frame, as the lens gives it (roll not taken out).
+    pub fn ray_unrolled(&self, u: f64, v: f64) -> (f64, f64) {
+        ((u - self.cx) / self.focal, (v - self.cy) / self.focal)
+    }
+
+    /// The pitch, radians below the horizontal.
+    pub fn pitch_rad(&self) -> f64 {
+        self.sin_pitch.atan2(self.cos_pitch)
+    }
+
+    /// The roll, radians.
+    pub fn roll_rad(&self) -> f64 {
+        self.sin_roll.atan2(self.cos_roll)
     }
 
     /// The downward component of the pixel's ray: the ground's z-depth is
@@ -292,6 +356,8 @@ mod tests {
             roll_deg: 0.0,
             yaw_deg: None,
             position: None,
+            attitude_prior_deg: None,
+            altitude_prior: None,
         }
     }
 

@@ -16,8 +16,10 @@
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use super::camera::CameraModel;
+use super::camera::{Camera, CameraModel};
+use super::linear::solve;
 use super::options::{DepthConvention, ElevationParams};
+use super::pose::{self, DepthScale, Pose, PoseCorrection, PosePriors, Sample, INLIER_M};
 use super::{Mask, Plane};
 
 /// About this many pixels, on a regular grid, take part in the fit.
@@ -30,12 +32,15 @@ const MIN_SAMPLES: usize = 200;
 /// Ground farther than this many altitudes takes no part in the fit: depth
 /// at such grazing angles says little about height.
 const MAX_FIT_RANGE: f64 = 25.0;
-/// A pixel within this of the fitted ground is on it (an inlier), metres.
-const INLIER_M: f64 = 0.05;
 /// Below this share of inliers, the frame shows no ground surface to trust.
 const MIN_INLIER_FRACTION: f64 = 0.10;
 /// The fitted ground may depart from the pose's by at most this share of the altitude.
 const MAX_DEPARTURE: f64 = 0.25;
+/// How much more of the frame the stated pose must put on the ground for the pose
+/// found to be set aside.
+const PREFER_POSE: f64 = 0.03;
+/// A ground surface that bends less than this away from a plane is a tilt, metres.
+const BEND_M: f64 = 0.1;
 /// The cubic's terms: 1, x, y, x², xy, y², x³, x²y, xy², y³.
 const TERMS: usize = 10;
 /// Penalty on the mean square of the surface's non-constant part over the
@@ -64,8 +69,12 @@ pub struct GroundFit {
     pub inlier_fraction: Option<f64>,
     /// Root mean square height of those pixels above the ground found, metres.
     pub rmse_m: Option<f64>,
-    /// The largest height of the ground found above or below the flat ground the pose predicts, metres.
+    /// The largest height of the ground found above or below the flat ground of the pose found, metres.
     pub departure_m: Option<f64>,
+    /// The pose found: what was added to the stated pitch and roll, and the altitude's
+    /// scale, with their standard deviations where the depth determines them.
+    #[serde(default)]
+    pub pose_correction: Option<PoseCorrection>,
     /// Why the fit is not trusted, when it is not.
     pub reason: Option<String>,
 }
@@ -84,45 +93,15 @@ impl Ground {
     pub fn fitted(&self) -> bool {
         self.fit.fitted
     }
-}
 
-/// Depth values to z-depth in metres.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-struct DepthScale {
-    convention: DepthConvention,
-    scale: f64,
-    offset: f64,
-}
-
-impl DepthScale {
-    /// The z-depth of value `v`; NaN for no reading, infinity beyond any distance.
-    #[inline]
-    fn z(&self, v: f64) -> f64 {
-        match self.convention {
-            DepthConvention::LargerIsFarther => self.scale * v + self.offset,
-            DepthConvention::LargerIsNearer => {
-                let inverse = self.scale * v + self.offset;
-                if inverse > 0.0 {
-                    1.0 / inverse
-                } else {
-                    f64::INFINITY
-                }
-            }
-            DepthConvention::Millimetres if v > 0.0 => v * 0.001,
-            DepthConvention::Millimetres => f64::NAN,
+    /// The pose found, as a camera: `stated` with the fit's corrections added. Heights,
+    /// the ground's lattice and every metre of a run are measured with it.
+    pub fn corrected(&self, stated: &Camera) -> Camera {
+        match &self.fit.pose_correction {
+            Some(correction) => stated.corrected(correction),
+            None => stated.clone(),
         }
     }
-}
-
-/// One pixel taking part in the fit.
-#[derive(Debug, Clone, Copy)]
-struct Sample {
-    /// Image coordinates scaled to about [-1, 1] (the surface's variables).
-    x: f64,
-    y: f64,
-    value: f64,
-    /// The downward component of the pixel's ray (the ground's z-depth is altitude / down).
-    down: f64,
 }
 
 /// The surface's coordinates of pixel `(u, v)`: centred, divided by half the width (so both axes share a unit).
@@ -153,8 +132,10 @@ fn surface_at(c: &[f64; TERMS], x: f64, y: f64) -> f64 {
     terms(x, y).iter().zip(c).map(|(t, k)| t * k).sum()
 }
 
-/// Ties `raw` (the decision frame's depth as posted) to the ground `camera` predicts.
-pub fn fit_ground(raw: &Plane, convention: DepthConvention, camera: &CameraModel) -> Ground {
+/// Ties `raw` (the decision frame's depth as posted) to the ground seen by
+/// `camera`, correcting its pose within `priors`. Heights are then measured with
+/// the camera [`Ground::corrected`] gives.
+pub fn fit_ground(raw: &Plane, convention: DepthConvention, camera: &CameraModel, priors: PosePriors) -> Ground {
     let altitude = camera.altitude_m;
     let weak = |reason: String, depth: Option<DepthScale>| Ground {
         fit: GroundFit {
@@ -165,6 +146,7 @@ pub fn fit_ground(raw: &Plane, convention: DepthConvention, camera: &CameraModel
             inlier_fraction: None,
             rmse_m: None,
             departure_m: None,
+            pose_correction: None,
             reason: Some(reason),
         },
         depth: depth.unwrap_or(DepthScale {
@@ -186,7 +168,7 @@ pub fn fit_ground(raw: &Plane, convention: DepthConvention, camera: &CameraModel
         );
     }
     // Metric depth needs no scale, but the same search finds which pixels lie on the lowest
-    // large surface, and the smooth surface starts from them.
+    // large surface, and the pose fit starts from them.
     let relative = match convention {
         DepthConvention::Millimetres => DepthConvention::LargerIsFarther,
         other => other,
@@ -205,17 +187,117 @@ pub fn fit_ground(raw: &Plane, convention: DepthConvention, camera: &CameraModel
             None,
         );
     };
-    let depth = match convention {
-        DepthConvention::Millimetres => DepthScale {
-            convention,
-            scale: 0.001,
-            offset: 0.0,
-        },
-        _ => found.depth,
+    let seed = found.depth_in(convention);
+    let stated = Pose {
+        pitch: camera.pitch_rad(),
+        roll: camera.roll_rad(),
+        altitude_m: altitude,
     };
-    let heights: Vec<f64> = samples.iter().map(|s| altitude - depth.z(s.value) * s.down).collect();
-    let surface = fit_surface(&samples, &heights, altitude, &found.on_ground);
+    let posed = pose::fit_pose(&samples, seed, &found.on_ground, stated, priors, found.offset_free);
+    // Two readings of the frame: the pose found with the ground flat under it, or the
+    // stated pose with a ground the depth bends (a depth model's distortion can pass for a
+    // tilt). The pose found is kept unless the stated one puts clearly more of the frame
+    // on a trusted ground.
+    let with_pose = surfaced(
+        &samples,
+        posed.depth,
+        posed.pose,
+        &posed.on_ground,
+        posed.outside_priors.clone(),
+    );
+    let with_stated = surfaced(&samples, found.depth_in(convention), stated, &found.on_ground, None);
+    // A pose beyond the priors is a weak fit, unless what the stated pose leaves is a bend
+    // of the ground rather than a tilt.
+    let tilt_beyond_priors = posed.outside_priors.is_some() && bending(&samples, &with_stated.surface) < BEND_M;
+    let stated_better = with_stated.reason.is_none()
+        && !tilt_beyond_priors
+        && (with_pose.reason.is_some() || with_stated.inlier_fraction > with_pose.inlier_fraction + PREFER_POSE);
+    let (chosen, correction) = if stated_better {
+        let why = format!(
+            "the depth bends the ground beyond a tilt: {:.0}% of the frame lies on the ground with the stated pose, \
+             {:.0}% with the pose found, so the stated pose was kept",
+            with_stated.inlier_fraction * 100.0,
+            with_pose.inlier_fraction * 100.0
+        );
+        (with_stated, PoseCorrection::kept(&why))
+    } else {
+        (with_pose, posed.correction)
+    };
+    let fit = GroundFit {
+        convention,
+        fitted: chosen.reason.is_none(),
+        scale: Some(chosen.depth.scale),
+        offset: Some(chosen.depth.offset),
+        inlier_fraction: Some(chosen.inlier_fraction),
+        rmse_m: chosen.rmse_m,
+        departure_m: Some(chosen.departure_m),
+        // A weak fit measures nothing with the pose it found: the stated one stands.
+        pose_correction: chosen.reason.is_none().then_some(correction),
+        reason: chosen.reason,
+    };
+    Ground {
+        fit,
+        depth: chosen.depth,
+        surface: chosen.surface,
+    }
+}
 
+/// How far `surface` bends away from its best plane over `samples`, metres: a tilt of
+/// the ground bends it little, a depth model's distortion a lot.
+fn bending(samples: &[Sample], surface: &[f64; TERMS]) -> f64 {
+    let curved = |s: &Sample| surface_at(surface, s.x, s.y) - surface[0] - surface[1] * s.x - surface[2] * s.y;
+    // The best plane through the curved part, by least squares.
+    let mut system = [[0.0; 3]; 3];
+    let mut rhs = [0.0; 3];
+    for s in samples {
+        let phi = [1.0, s.x, s.y];
+        let c = curved(s);
+        for i in 0..3 {
+            rhs[i] += phi[i] * c;
+            for k in 0..3 {
+                system[i][k] += phi[i] * phi[k];
+            }
+        }
+    }
+    let Some(plane) = solve(system, rhs) else {
+        return 0.0;
+    };
+    samples
+        .iter()
+        .map(|s| (curved(s) - plane[0] - plane[1] * s.x - plane[2] * s.y).abs())
+        .fold(0.0, f64::max)
+}
+
+/// The ground surface under one reading of the frame, and how well it fits.
+struct Surfaced {
+    depth: DepthScale,
+    surface: [f64; TERMS],
+    inlier_fraction: f64,
+    rmse_m: Option<f64>,
+    departure_m: f64,
+    /// Why this reading is not to be trusted, when it is not.
+    reason: Option<String>,
+}
+
+/// The smooth ground under `samples` seen with `pose` and `depth`, seeded by the
+/// samples on `seeds`; `outside_priors` says the pose went past the priors.
+fn surfaced(
+    samples: &[Sample],
+    depth: DepthScale,
+    pose: Pose,
+    seeds: &[bool],
+    outside_priors: Option<String>,
+) -> Surfaced {
+    let samples: Vec<Sample> = samples
+        .iter()
+        .map(|s| Sample {
+            down: pose.down(s.a, s.b),
+            ..*s
+        })
+        .collect();
+    let altitude = pose.altitude_m;
+    let heights: Vec<f64> = samples.iter().map(|s| altitude - depth.z(s.value) * s.down).collect();
+    let surface = fit_surface(&samples, &heights, altitude, seeds);
     let mut inliers = 0usize;
     let mut square_sum = 0.0;
     let mut departure: f64 = 0.0;
@@ -229,16 +311,6 @@ pub fn fit_ground(raw: &Plane, convention: DepthConvention, camera: &CameraModel
         }
     }
     let inlier_fraction = inliers as f64 / samples.len() as f64;
-    let mut fit = GroundFit {
-        convention,
-        fitted: true,
-        scale: Some(depth.scale),
-        offset: Some(depth.offset),
-        inlier_fraction: Some(inlier_fraction),
-        rmse_m: (inliers > 0).then(|| (square_sum / inliers as f64).sqrt()),
-        departure_m: Some(departure),
-        reason: None,
-    };
     let reason = if inlier_fraction < MIN_INLIER_FRACTION {
         Some(format!(
             "only {:.0}% of the pixels below the horizon lie on one smooth ground surface (at least {:.0}% are \
@@ -247,21 +319,26 @@ pub fn fit_ground(raw: &Plane, convention: DepthConvention, camera: &CameraModel
             inlier_fraction * 100.0,
             MIN_INLIER_FRACTION * 100.0
         ))
+    } else if outside_priors.is_some() {
+        outside_priors
     } else if departure > MAX_DEPARTURE * altitude {
         Some(format!(
-            "the lowest large surface lies up to {departure:.2} m off the ground the camera's pose predicts (more \
-             than {:.0}% of the {altitude} m altitude): the depth does not match the pose or depth_convention, or the \
+            "the lowest large surface lies up to {departure:.2} m off the flat ground of the pose (more than \
+             {:.0}% of the {altitude:.2} m altitude): the depth does not match the pose or depth_convention, or the \
              frame shows no ground (all roof)",
             MAX_DEPARTURE * 100.0
         ))
     } else {
         None
     };
-    if reason.is_some() {
-        fit.fitted = false;
-        fit.reason = reason;
+    Surfaced {
+        depth,
+        surface,
+        inlier_fraction,
+        rmse_m: (inliers > 0).then(|| (square_sum / inliers as f64).sqrt()),
+        departure_m: departure,
+        reason,
     }
-    Ground { fit, depth, surface }
 }
 
 /// The pixels of the fit: a regular grid, below the horizon within range, with a depth reading.
@@ -280,7 +357,17 @@ fn samples(raw: &Plane, convention: DepthConvention, camera: &CameraModel) -> Ve
                 continue;
             }
             let (x, y) = surface_xy(u as f64, v as f64, width, height);
-            out.push(Sample { x, y, value, down });
+            let (a, b) = camera.ray_unrolled(u as f64, v as f64);
+            let block = (u * pose::BLOCKS / width) * pose::BLOCKS + v * pose::BLOCKS / height;
+            out.push(Sample {
+                x,
+                y,
+                a,
+                b,
+                value,
+                down,
+                block: block as u8,
+            });
         }
     }
     out
@@ -302,6 +389,22 @@ impl Xorshift {
 struct GlobalScale {
     depth: DepthScale,
     on_ground: Vec<bool>,
+    /// The offset was taken as 0 (see [`global_scale`]).
+    offset_free: bool,
+}
+
+impl GlobalScale {
+    /// The depth scale in `convention`: metric depth keeps its own.
+    fn depth_in(&self, convention: DepthConvention) -> DepthScale {
+        match convention {
+            DepthConvention::Millimetres => DepthScale {
+                convention,
+                scale: 0.001,
+                offset: 0.0,
+            },
+            _ => self.depth,
+        }
+    }
 }
 
 /// The scale and offset of a relative convention: the two-pixel hypothesis
@@ -403,7 +506,11 @@ fn global_scale(samples: &[Sample], convention: DepthConvention, altitude: f64) 
         .iter()
         .map(|s| (altitude - depth.z(s.value) * s.down).abs() < tolerance)
         .collect();
-    Some(GlobalScale { depth, on_ground })
+    Some(GlobalScale {
+        depth,
+        on_ground,
+        offset_free,
+    })
 }
 
 /// The smooth ground under the heights `heights` of `samples`: least
@@ -445,17 +552,8 @@ fn fit_surface(samples: &[Sample], heights: &[f64], altitude: f64, on_ground: &[
             let r = h - ground;
             let w = if round == 0 {
                 f64::from(u8::from(seed))
-            } else if r >= 0.0 {
-                let q = r / tolerance;
-                if q < 1.0 {
-                    (1.0 - q * q).powi(2)
-                } else {
-                    0.0
-                }
-            } else if -r < tolerance {
-                1.0
             } else {
-                tolerance / -r
+                pose::ground_weight(r, tolerance)
             };
             if w == 0.0 {
                 continue;
@@ -499,32 +597,6 @@ fn fit_surface(samples: &[Sample], heights: &[f64], altitude: f64, on_ground: &[
         }
     }
     surface
-}
-
-/// Solves `a·x = b` by Gaussian elimination with partial pivoting; None when singular.
-fn solve<const N: usize>(mut a: [[f64; N]; N], mut b: [f64; N]) -> Option<[f64; N]> {
-    for col in 0..N {
-        let pivot = (col..N).max_by(|&i, &j| a[i][col].abs().total_cmp(&a[j][col].abs()))?;
-        if a[pivot][col].abs() < 1e-12 {
-            return None;
-        }
-        a.swap(col, pivot);
-        b.swap(col, pivot);
-        let (pivot_row, pivot_b) = (a[col], b[col]);
-        for (row, rhs) in a.iter_mut().zip(b.iter_mut()).skip(col + 1) {
-            let f = row[col] / pivot_row[col];
-            for (cell, p) in row.iter_mut().zip(&pivot_row).skip(col) {
-                *cell -= f * p;
-            }
-            *rhs -= f * pivot_b;
-        }
-    }
-    let mut x = [0.0; N];
-    for row in (0..N).rev() {
-        let s: f64 = (row + 1..N).map(|k| a[row][k] * x[k]).sum();
-        x[row] = (b[row] - s) / a[row][row];
-    }
-    x.iter().all(|v| v.is_finite()).then_some(x)
 }
 
 /// Height above the ground of every pixel, metres: NaN at and above the
@@ -650,6 +722,8 @@ mod tests {
             roll_deg: 0.0,
             yaw_deg: None,
             position: None,
+            attitude_prior_deg: None,
+            altitude_prior: None,
         }
     }
 
@@ -698,7 +772,8 @@ mod tests {
     fn heights_of(z: &[f64], convention: DepthConvention, told: &Camera) -> (Ground, Plane, Mask) {
         let model = told.model(W, H);
         let raw = encode(z, convention, told.pitch_deg < 85.0);
-        let ground = fit_ground(&raw, convention, &model);
+        let ground = fit_ground(&raw, convention, &model, told.priors());
+        let model = ground.corrected(told).model(W, H);
         let heights = height_map(&raw, &model, &ground);
         let params = ElevationParams::default();
         let mask = elevation_hazards(&raw, &model, &ground, &params);
@@ -804,6 +879,106 @@ mod tests {
         }
     }
 
+    /// `truth` with its pitch and roll changed by the given degrees and its altitude scaled.
+    fn off(truth: &Camera, pitch_deg: f64, roll_deg: f64, altitude: f64) -> Camera {
+        Camera {
+            pitch_deg: truth.pitch_deg + pitch_deg,
+            roll_deg: truth.roll_deg + roll_deg,
+            altitude_m: truth.altitude_m * altitude,
+            ..truth.clone()
+        }
+    }
+
+    fn correction(ground: &Ground) -> &PoseCorrection {
+        ground.fit.pose_correction.as_ref().expect("a pose correction")
+    }
+
+    #[test]
+    fn metric_depth_finds_pitch_roll_and_altitude() {
+        let truth = camera(4.0, 60.0);
+        let z = z_depth(&truth.model(W, H), &[BOX], |_, _| 1.0);
+        for (pitch, roll, altitude) in [(5.0, 0.0, 1.0), (-5.0, 0.0, 1.0), (0.0, 3.0, 1.0), (4.0, -2.0, 1.2)] {
+            let told = off(&truth, pitch, roll, altitude);
+            let (ground, _, mask) = heights_of(&z, DepthConvention::Millimetres, &told);
+            assert!(ground.fitted(), "{pitch} {roll} {altitude}: {:?}", ground.fit);
+            let c = correction(&ground);
+            assert!((c.pitch_deg + pitch).abs() < 0.2, "{pitch}: {c:?}");
+            assert!((c.roll_deg + roll).abs() < 0.2, "{roll}: {c:?}");
+            assert!((c.altitude_scale * altitude - 1.0).abs() < 0.01, "{altitude}: {c:?}");
+            assert!(c.not_observable.is_empty(), "{c:?}");
+            assert!(c.pitch_sd_deg.is_some() && c.roll_sd_deg.is_some() && c.altitude_scale_sd.is_some());
+            assert!(hazard_share(&mask, in_box, false) < 0.01 && hazard_share(&mask, in_box, true) > 0.99);
+        }
+    }
+
+    #[test]
+    fn relative_depth_finds_the_tilt_and_names_the_scale_unobservable() {
+        let truth = camera(4.0, 60.0);
+        let z = z_depth(&truth.model(W, H), &[BOX], |_, _| 1.0);
+        for (pitch, roll) in [(5.0, 0.0), (-5.0, 0.0), (0.0, 3.0), (4.0, -2.0)] {
+            let told = off(&truth, pitch, roll, 1.15);
+            let (ground, _, mask) = heights_of(&z, DepthConvention::LargerIsFarther, &told);
+            assert!(ground.fitted(), "{pitch} {roll}: {:?}", ground.fit);
+            let c = correction(&ground);
+            assert!((c.roll_deg + roll).abs() < 0.3, "{roll}: {c:?}");
+            if c.pitch_observed() {
+                assert!((c.pitch_deg + pitch).abs() < 0.5, "{pitch}: {c:?}");
+            }
+            assert!(c.not_observable.contains_key("altitude_scale"), "{c:?}");
+            assert_eq!(c.altitude_scale, 1.0);
+            let (lawn, raised) = (hazard_share(&mask, in_box, false), hazard_share(&mask, in_box, true));
+            assert!(lawn < 0.01 && raised > 0.99, "{pitch} {roll}: lawn {lawn} box {raised}");
+        }
+    }
+
+    #[test]
+    fn inverse_relative_depth_finds_the_roll_alone() {
+        let truth = camera(4.0, 60.0);
+        let z = z_depth(&truth.model(W, H), &[BOX], |_, _| 1.0);
+        for (pitch, roll) in [(0.0, 3.0), (5.0, -3.0), (-5.0, 0.0)] {
+            let told = off(&truth, pitch, roll, 1.0);
+            let (ground, _, mask) = heights_of(&z, DepthConvention::LargerIsNearer, &told);
+            assert!(ground.fitted(), "{pitch} {roll}: {:?}", ground.fit);
+            let c = correction(&ground);
+            assert!((c.roll_deg + roll).abs() < 0.3, "{roll}: {c:?}");
+            assert!(
+                !c.pitch_observed() && c.pitch_deg == 0.0 && c.pitch_sd_deg.is_none(),
+                "{c:?}"
+            );
+            assert!(c.not_observable.contains_key("altitude_scale"), "{c:?}");
+            let (lawn, raised) = (hazard_share(&mask, in_box, false), hazard_share(&mask, in_box, true));
+            assert!(lawn < 0.01 && raised > 0.9, "{pitch} {roll}: lawn {lawn} box {raised}");
+        }
+    }
+
+    #[test]
+    fn a_tilted_frame_of_only_roof_is_still_weak() {
+        let truth = camera(4.0, 60.0);
+        let z = z_depth(&truth.model(W, H), &[(0, 0, W, H, 1.2)], |_, _| 1.0);
+        let (ground, _, _) = heights_of(&z, DepthConvention::Millimetres, &off(&truth, 3.0, 2.0, 1.0));
+        assert!(!ground.fitted(), "{:?}", ground.fit);
+        assert!(
+            ground.fit.reason.as_deref().unwrap().contains("all roof"),
+            "{:?}",
+            ground.fit
+        );
+    }
+
+    #[test]
+    fn a_ground_tilted_beyond_the_prior_is_weak() {
+        let truth = camera(4.0, 60.0);
+        let z = z_depth(&truth.model(W, H), &[BOX], |_, _| 1.0);
+        let mut told = off(&truth, 0.0, 5.0, 1.0);
+        told.attitude_prior_deg = Some(2.0);
+        let (ground, _, _) = heights_of(&z, DepthConvention::Millimetres, &told);
+        assert!(!ground.fitted(), "{:?}", ground.fit);
+        assert!(
+            ground.fit.reason.as_deref().unwrap().contains("attitude_prior_deg"),
+            "{:?}",
+            ground.fit
+        );
+    }
+
     #[test]
     fn a_smooth_distortion_of_the_depth_is_followed_as_ground() {
         let cam = camera(4.0, 60.0);
@@ -853,7 +1028,7 @@ mod tests {
         let cam = camera(4.0, 60.0);
         let z = z_depth(&cam.model(W, H), &[BOX], |_, _| 1.0);
         let raw = encode(&z, DepthConvention::LargerIsFarther, true);
-        let ground = fit_ground(&raw, DepthConvention::LargerIsNearer, &cam.model(W, H));
+        let ground = fit_ground(&raw, DepthConvention::LargerIsNearer, &cam.model(W, H), cam.priors());
         assert!(!ground.fitted());
         assert!(
             ground.fit.reason.as_deref().unwrap().contains("depth_convention"),
@@ -882,7 +1057,7 @@ mod tests {
         let model = cam.model(W, H);
         let mut raw = encode(&z_depth(&model, &[], |_, _| 1.0), DepthConvention::Millimetres, false);
         raw.data[10] = 0.0;
-        let ground = fit_ground(&raw, DepthConvention::Millimetres, &model);
+        let ground = fit_ground(&raw, DepthConvention::Millimetres, &model, cam.priors());
         let heights = height_map(&raw, &model, &ground);
         assert!(heights.data[10].is_nan() && heights.data[11].abs() < 0.01);
     }

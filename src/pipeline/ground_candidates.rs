@@ -657,6 +657,8 @@ mod tests {
             roll_deg,
             yaw_deg: None,
             position: None,
+            attitude_prior_deg: None,
+            altitude_prior: None,
         }
         .model(640, 360)
     }
@@ -784,6 +786,8 @@ mod tests {
             roll_deg: 0.0,
             yaw_deg: None,
             position: None,
+            attitude_prior_deg: None,
+            altitude_prior: None,
         }
         .model(320, 180);
         let mut mask = Mask::empty(320, 180);

@@ -221,6 +221,9 @@ pub enum WarningCode {
     NoCamera,
     /// The depth could not be tied to the ground with confidence: elevation hazards were skipped.
     GroundFitWeak,
+    /// The depth could not pin the camera's pitch: the message says how far the
+    /// answer's metres may be off at the bounds of `camera.attitude_prior_deg`.
+    PoseUncertain,
     /// An option that needs `camera` (`drop_radius_m`) was given without one and not used.
     CameraOptionIgnored,
     /// The semantic hazards came from a closed-vocabulary detector (the local YOLOX): it

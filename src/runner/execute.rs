@@ -219,6 +219,8 @@ impl Runner {
             ),
             _ => None,
         };
+        // From here on, metres are measured with the pose the ground fit found.
+        let camera = elevation.as_ref().map(|e| e.camera.model(width, height)).or(camera);
         if measure_elevation && camera.is_none() && gradient_unsafe.is_some() {
             run.warn(
                 WarningCode::NoCamera,

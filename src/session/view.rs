@@ -167,6 +167,8 @@ mod tests {
             roll_deg: 0.0,
             yaw_deg,
             position,
+            attitude_prior_deg: None,
+            altitude_prior: None,
         }
         .model(640, 360)
     }

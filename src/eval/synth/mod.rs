@@ -133,6 +133,7 @@ pub struct SyntheticBatch {
     pub scene: SceneLabel,
 }
 
+pub mod distortion;
 mod draw;
 mod scene;
 pub mod sequence;
@@ -315,16 +316,30 @@ pub fn write_batch(batch: &SyntheticBatch, dir: &Path, format: FrameFormat) -> a
     Ok(())
 }
 
-/// Generates `scenes` batches as `out/scene_000`, `out/scene_001`, ...
-pub fn write_dataset(
-    out: &Path,
-    scenes: usize,
-    seed: u64,
-    size: (u32, u32),
-    frames: usize,
-    convention: DepthConvention,
-    format: FrameFormat,
-) -> anyhow::Result<Vec<PathBuf>> {
+/// What `seesay synth` writes: how many batches, of what, from which seed.
+#[derive(Debug, Clone, Copy)]
+pub struct DatasetSpec {
+    pub scenes: usize,
+    pub seed: u64,
+    pub size: (u32, u32),
+    pub frames: usize,
+    pub convention: DepthConvention,
+    pub format: FrameFormat,
+    /// A smooth distortion of every batch's depth.
+    pub distortion: Option<distortion::DepthDistortion>,
+}
+
+/// Generates `spec.scenes` batches as `out/scene_000`, `out/scene_001`, ...
+pub fn write_dataset(out: &Path, spec: &DatasetSpec) -> anyhow::Result<Vec<PathBuf>> {
+    let DatasetSpec {
+        scenes,
+        seed,
+        size,
+        frames,
+        convention,
+        format,
+        distortion,
+    } = *spec;
     if frames == 0 || frames > crate::pipeline::decode::MAX_FRAMES {
         anyhow::bail!(
             "--frames must be from 1 to {}, got {frames}",
@@ -336,7 +351,10 @@ pub fn write_dataset(
     }
     let mut dirs = Vec::with_capacity(scenes);
     for index in 0..scenes {
-        let batch = generate_batch(seed, index, size.0 as usize, size.1 as usize, frames, convention);
+        let mut batch = generate_batch(seed, index, size.0 as usize, size.1 as usize, frames, convention);
+        if let Some(d) = distortion {
+            d.apply(&mut batch, mix64(seed ^ mix64(index as u64 + 1)));
+        }
         let dir = out.join(format!("scene_{index:03}"));
         write_batch(&batch, &dir, format)?;
         dirs.push(dir);

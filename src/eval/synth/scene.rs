@@ -55,6 +55,8 @@ impl Camera {
             roll_deg: 0.0,
             yaw_deg: None,
             position: None,
+            attitude_prior_deg: None,
+            altitude_prior: None,
         }
     }
 

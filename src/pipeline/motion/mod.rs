@@ -502,6 +502,8 @@ mod tests {
             roll_deg: 0.0,
             yaw_deg: None,
             position: None,
+            attitude_prior_deg: None,
+            altitude_prior: None,
         }
         .model(320, 240);
         let refs: Vec<&RgbImage> = frames.iter().collect();
