@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
-use crate::pipeline::options::DepthConvention;
+use crate::pipeline::options::{DepthConvention, RequiredCoverage};
 use crate::runner::ARTIFACT_NAMES;
 use crate::secret::Secret;
 
@@ -267,6 +267,10 @@ pub struct RunArgs {
     /// Run options as JSON, or @file.json.
     #[arg(long, env = "SEESAY_OPTIONS")]
     pub options: Option<String>,
+    /// Ways the run must look, comma-separated (depth, elevation, semantic, vlm, motion):
+    /// one it did not gives no zone and no pad verdict. Replaces the options' `require`.
+    #[arg(long, env = "SEESAY_REQUIRE", value_delimiter = ',', value_parser = parse_required_coverage)]
+    pub require: Option<Vec<RequiredCoverage>>,
     /// Output folder for result.json and the pictures.
     #[arg(long, env = "SEESAY_OUT")]
     pub out: PathBuf,
@@ -349,6 +353,11 @@ pub enum FrameFormat {
 fn parse_depth_convention(text: &str) -> Result<DepthConvention, String> {
     serde_json::from_value(serde_json::Value::String(text.to_string()))
         .map_err(|_| format!("{text:?} is not larger-is-nearer, larger-is-farther or millimetres"))
+}
+
+fn parse_required_coverage(text: &str) -> Result<RequiredCoverage, String> {
+    let known: Vec<&str> = RequiredCoverage::ALL.iter().map(|kind| kind.name()).collect();
+    RequiredCoverage::parse(text.trim()).ok_or_else(|| format!("{text:?} is not one of {}", known.join(", ")))
 }
 
 /// `seesay demo`.
@@ -446,6 +455,24 @@ mod tests {
     fn the_command_line_is_consistent() {
         use clap::CommandFactory;
         Cli::command().debug_assert();
+    }
+
+    #[test]
+    fn run_takes_the_kinds_it_requires_comma_separated() {
+        let parse = |require: &str| {
+            Cli::try_parse_from(["seesay", "run", "--frame", "f.png", "--out", "o", "--require", require]).map(|cli| {
+                match cli.command {
+                    Command::Run(args) => args.require,
+                    _ => None,
+                }
+            })
+        };
+        assert_eq!(
+            parse("elevation,semantic").unwrap(),
+            Some(vec![RequiredCoverage::Elevation, RequiredCoverage::Semantic])
+        );
+        let refused = parse("depth,colour").unwrap_err().to_string();
+        assert!(refused.contains("colour") && refused.contains("motion"), "{refused}");
     }
 
     #[test]

@@ -132,6 +132,39 @@ fn without_depth_or_a_detector_nothing_is_checked_and_nothing_is_called_safe() {
 }
 
 #[test]
+fn require_on_the_command_line_replaces_the_options_and_gates_the_zones() {
+    let dir = tempfile::tempdir().unwrap();
+    let (frames, depth) = write_batch(dir.path(), 1);
+    let run = |require: &str| {
+        let out = dir.path().join(format!("out-{require}"));
+        let mut args = run_args(&frames, &depth, &out);
+        args.extend(["--options".into(), r#"{"radius_px": 30, "require": ["vlm"]}"#.into()]);
+        args.extend(["--require".into(), require.into()]);
+        let output = seesay(&as_strs(&args));
+        assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+        serde_json::from_slice::<serde_json::Value>(&std::fs::read(out.join("result.json")).unwrap()).unwrap()
+    };
+    // Depth but no camera and no detector: neither heights nor semantic hazards.
+    let below = run("elevation,semantic");
+    assert_eq!(below["zones"], serde_json::json!([]));
+    assert_eq!(below["pad"]["safe"], serde_json::Value::Null);
+    let warnings = below["warnings"].to_string();
+    assert!(
+        warnings.contains("coverage_below_required") && warnings.contains("elevation, semantic"),
+        "{warnings}"
+    );
+    let met = run("depth");
+    assert!(!met["zones"].as_array().unwrap().is_empty(), "{met}");
+
+    let out = dir.path().join("refused");
+    let mut args = run_args(&frames, &depth, &out);
+    args.extend(["--require".into(), "colour".into()]);
+    let refused = seesay(&as_strs(&args));
+    assert!(!refused.status.success());
+    assert!(String::from_utf8_lossy(&refused.stderr).contains("colour"));
+}
+
+#[test]
 fn nothing_feasible_gives_no_zones_and_the_no_candidate_picture() {
     let dir = tempfile::tempdir().unwrap();
     let (frames, depth) = write_batch(dir.path(), 1);

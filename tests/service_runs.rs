@@ -341,6 +341,77 @@ async fn an_answer_says_what_it_looked_with_and_never_calls_the_unchecked_safe()
 }
 
 #[tokio::test]
+async fn a_run_below_the_coverage_it_requires_answers_no_zone_and_no_pad_verdict() {
+    let server = Server::start(&[], &[]);
+    // Depth and a pad the client knows, but no detector: semantic hazards are not looked for.
+    let looked_with_depth =
+        |require: Value| json!({"method": "gradient", "radius_px": 6, "pad_bbox": [4, 4, 10, 10], "require": require});
+    let (status, _, run) = post_batch(
+        &server,
+        "?wait=60",
+        &batch_parts(1, 64, 48, &looked_with_depth(json!(["semantic"]))),
+        None,
+    )
+    .await;
+    assert_eq!((status, run["status"].as_str()), (200, Some("succeeded")), "{run}");
+    assert_eq!(run["options"]["require"], json!(["semantic"]));
+    let result = &run["result"];
+    assert_eq!(
+        (&result["zones"], &result["candidates"]),
+        (&json!([]), &json!([])),
+        "{result}"
+    );
+    assert_eq!(
+        (&result["pad"]["safe"], &result["pad"]["source"]),
+        (&Value::Null, &json!("unknown")),
+        "{result}"
+    );
+    let below: Vec<&Value> = result["warnings"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|w| w["code"] == "coverage_below_required")
+        .collect();
+    assert_eq!(below.len(), 1, "{result}");
+    assert!(below[0]["message"].as_str().unwrap().contains("semantic"), "{below:?}");
+    assert_eq!(result["coverage"]["motion"], false);
+
+    // Depth was required and given: zones, and the pad judged.
+    let (_, _, run) = post_batch(
+        &server,
+        "?wait=60",
+        &batch_parts(1, 64, 48, &looked_with_depth(json!(["depth"]))),
+        None,
+    )
+    .await;
+    let result = &run["result"];
+    assert!(!result["zones"].as_array().unwrap().is_empty(), "{result}");
+    assert_eq!(result["pad"]["source"], "geometry", "{result}");
+    assert!(
+        !result["warnings"].to_string().contains("coverage_below_required"),
+        "{result}"
+    );
+}
+
+#[tokio::test]
+async fn a_require_of_unknown_kinds_or_not_a_list_is_422_naming_it() {
+    let server = Server::start(&[], &[]);
+    for (require, words) in [
+        // The known kinds are listed.
+        (json!(["colour"]), &["require", "colour", "depth", "motion"][..]),
+        (json!("depth"), &["require", "sequence"]),
+        (json!([1]), &["require", "integer"]),
+        (json!(["vlm", "vlm"]), &["require", "twice"]),
+    ] {
+        let parts = batch_parts(1, 64, 48, &json!({ "require": require }));
+        let (status, headers, body) = post_batch(&server, "", &parts, None).await;
+        assert_problem(status, &headers, &body, 422);
+        let detail = body["detail"].as_str().unwrap();
+        assert!(words.iter().all(|w| detail.contains(w)), "{require}: {detail}");
+    }
+}
+
+#[tokio::test]
 async fn a_null_options_part_means_the_defaults_as_in_a_json_batch() {
     let server = Server::start(&[], &[]);
     let mut parts = batch_parts(1, 64, 48, &gradient_options());

@@ -192,6 +192,11 @@ async fn bad_sessions_are_refused_by_name() {
         (json!({"options": {"eta": 3}}), 422, "eta"),
         (json!({"options": {"camera": {"hfov_deg": 400}}}), 422, "camera"),
         (json!({"vlm_interval_s": 1e9}), 422, "vlm_interval_s"),
+        (
+            json!({"options": {"require": ["colour"]}}),
+            422,
+            "require: unknown variant `colour`",
+        ),
         (json!({"colour": "red"}), 400, "colour"),
     ] {
         let (got, headers, problem) = post_json(&server, "/v1/sessions", &body).await;
@@ -217,6 +222,40 @@ async fn bad_sessions_are_refused_by_name() {
     let missing = uuid::Uuid::now_v7();
     assert_eq!(get_json(&server, &format!("/v1/sessions/{missing}")).await.0, 404);
     assert_eq!(get_json(&server, "/v1/sessions/not-a-uuid").await.0, 400);
+}
+
+#[tokio::test]
+async fn a_batch_below_the_coverage_required_leaves_the_session_without_a_zone() {
+    let server = Server::start(&[], &[]);
+    // No detector: semantic hazards are never looked for.
+    let (status, _, session) = post_json(
+        &server,
+        "/v1/sessions",
+        &json!({"options": {"method": "gradient", "radius_px": 8, "require": ["semantic"]}}),
+    )
+    .await;
+    assert_eq!(status, 201, "{session}");
+    let id = session["id"].as_str().unwrap();
+    let first = decided(&server, id, None).await;
+    assert_eq!(first["options"]["require"], json!(["semantic"]));
+    assert_eq!(first["result"]["zones"], json!([]), "{first}");
+    assert_eq!(first["decision"]["zone"], Value::Null, "{}", first["decision"]);
+    let (_, session) = get_json(&server, &format!("/v1/sessions/{id}")).await;
+    assert_eq!(alert_kinds(&session), vec!["no_zone"], "{session}");
+
+    // A zone held is dropped the batch its run looks without what it must.
+    let id = open(&server).await;
+    assert!(decided(&server, &id, None).await["decision"]["zone"].is_object());
+    let (status, below) = post(
+        &server,
+        &format!("/v1/sessions/{id}/batches?wait=30"),
+        &batch(None, &json!({"require": ["semantic"]})),
+    )
+    .await;
+    assert_eq!(status, 200, "{below}");
+    assert_eq!(below["decision"]["zone"], Value::Null, "{}", below["decision"]);
+    let (_, session) = get_json(&server, &format!("/v1/sessions/{id}")).await;
+    assert_eq!(alert_kinds(&session), vec!["no_zone"], "{session}");
 }
 
 /// The next JSON text message of a stream.

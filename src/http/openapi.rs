@@ -57,6 +57,7 @@ use crate::{domain, runner, session};
         pipeline::options::GradientParams,
         pipeline::options::Method,
         pipeline::options::DepthConvention,
+        pipeline::options::RequiredCoverage,
         pipeline::result::RunResult,
         pipeline::result::PadVerdict,
         pipeline::result::PadSource,

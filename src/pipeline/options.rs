@@ -126,6 +126,58 @@ impl DepthConvention {
     }
 }
 
+/// A way of looking a client can require of a run (option `require`): a run that did not
+/// look this way answers no zone, no candidate and no pad verdict.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum RequiredCoverage {
+    /// Geometric hazards looked for on a depth map, the client's or the model's
+    /// (`coverage.geometry.checked`).
+    Depth,
+    /// Heights above the ground measured: a camera and a trusted ground fit
+    /// (`coverage.geometry.elevation`).
+    Elevation,
+    /// Semantic hazards looked for: a detector, the VLM's boxes or the client's hazard
+    /// mask (`coverage.semantic.checked`).
+    Semantic,
+    /// VLM agent 1 answered (`coverage.vlm`).
+    Vlm,
+    /// Motion looked for over the batch's last frames (`coverage.motion`).
+    Motion,
+}
+
+impl RequiredCoverage {
+    pub const ALL: [RequiredCoverage; 5] = [
+        RequiredCoverage::Depth,
+        RequiredCoverage::Elevation,
+        RequiredCoverage::Semantic,
+        RequiredCoverage::Vlm,
+        RequiredCoverage::Motion,
+    ];
+
+    /// The name used in options, warnings and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            RequiredCoverage::Depth => "depth",
+            RequiredCoverage::Elevation => "elevation",
+            RequiredCoverage::Semantic => "semantic",
+            RequiredCoverage::Vlm => "vlm",
+            RequiredCoverage::Motion => "motion",
+        }
+    }
+
+    /// Parses a kind as written in options and on the command line.
+    pub fn parse(name: &str) -> Option<RequiredCoverage> {
+        RequiredCoverage::ALL.into_iter().find(|kind| kind.name() == name)
+    }
+}
+
+impl std::fmt::Display for RequiredCoverage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 /// The smallest and largest `drop_radius_m`, and the radius with a camera but neither
 /// `drop_radius_m` nor a pad.
 pub const MIN_DROP_RADIUS_M: f64 = 0.05;
@@ -298,6 +350,10 @@ pub struct RunOptions {
     /// Motion within the batch: moving objects are hazards where they are and where they
     /// are going.
     pub motion: MotionParams,
+    /// The ways the run must look (each at most once): when one was not, the run answers
+    /// no zone, no candidate and no pad verdict, with a `coverage_below_required` warning.
+    #[schema(schema_with = require_schema)]
+    pub require: Vec<RequiredCoverage>,
 }
 
 impl Default for RunOptions {
@@ -320,6 +376,7 @@ impl Default for RunOptions {
             drop_radius_m: None,
             elevation: ElevationParams::default(),
             motion: MotionParams::default(),
+            require: Vec::new(),
         }
     }
 }
@@ -439,6 +496,17 @@ impl RunOptions {
         }
         self.elevation.validate()?;
         self.motion.check()?;
+        // The document says `uniqueItems`: a repeated kind is refused, not merged.
+        if let Some((at, kind)) = self
+            .require
+            .iter()
+            .enumerate()
+            .find(|(at, kind)| self.require[..*at].contains(kind))
+        {
+            return Err(format!(
+                "require names {kind} twice (entry {at}); each kind at most once"
+            ));
+        }
         Ok(())
     }
 
@@ -518,6 +586,22 @@ fn prompts_schema() -> utoipa::openapi::schema::Array {
         .description(Some(
             "Initial hazard vocabulary; default VisDrone-10. 1 to 64 prompts, each 1 to 200 characters, \
              not all white space.",
+        ))
+        .build()
+}
+
+/// `require` in the API document: the kinds, each at most once, as `check` enforces.
+fn require_schema() -> utoipa::openapi::schema::Array {
+    use utoipa::openapi::schema::ArrayBuilder;
+    use utoipa::openapi::Ref;
+    ArrayBuilder::new()
+        .items(Ref::from_schema_name("RequiredCoverage"))
+        .unique_items(true)
+        .default(Some(serde_json::json!([])))
+        .description(Some(
+            "The ways the run must look, each at most once: `depth`, `elevation`, `semantic`, `vlm`, `motion`. \
+             When one was not, the run answers no zone, no candidate and no pad verdict, with a \
+             `coverage_below_required` warning naming it.",
         ))
         .build()
 }
@@ -691,6 +775,41 @@ mod tests {
         ] {
             let err = RunOptions::from_json(json).unwrap_err().to_string();
             assert!(err.contains(key), "{json}: {err}");
+        }
+    }
+
+    #[test]
+    fn required_kinds_parse_by_their_names() {
+        let o = RunOptions::from_json(r#"{"require": ["elevation", "semantic"]}"#).unwrap();
+        assert_eq!(o.require, [RequiredCoverage::Elevation, RequiredCoverage::Semantic]);
+        for kind in RequiredCoverage::ALL {
+            assert_eq!(RequiredCoverage::parse(kind.name()), Some(kind));
+            let json = serde_json::json!({ "require": [kind.name()] });
+            assert_eq!(RunOptions::from_value(json).unwrap().require, [kind]);
+        }
+    }
+
+    #[test]
+    fn an_unknown_required_kind_is_named_with_the_known_ones() {
+        let err = RunOptions::from_json(r#"{"require": ["depth", "colour"]}"#)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("require: ") && err.contains("colour"), "{err}");
+        for kind in RequiredCoverage::ALL {
+            assert!(err.contains(kind.name()), "{kind} not listed: {err}");
+        }
+    }
+
+    #[test]
+    fn a_require_that_is_not_a_list_of_kinds_is_refused_by_name() {
+        for json in [
+            r#"{"require": "depth"}"#,
+            r#"{"require": [1]}"#,
+            r#"{"require": null}"#,
+            r#"{"require": ["depth", "depth"]}"#,
+        ] {
+            let err = RunOptions::from_json(json).unwrap_err().to_string();
+            assert!(err.contains("require"), "{json}: {err}");
         }
     }
 

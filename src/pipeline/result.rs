@@ -9,7 +9,7 @@ use super::candidates::Candidate;
 use super::elevation::GroundFit;
 use super::ground_candidates::PadGround;
 use super::motion::MotionReport;
-use super::options::Method;
+use super::options::{Method, RequiredCoverage};
 use super::ranking::RankedZone;
 
 /// Who decided the pad verdict.
@@ -109,6 +109,11 @@ pub struct Coverage {
     pub semantic: SemanticCoverage,
     /// Whether VLM agent 1 answered (pad verdict, refined hazard list).
     pub vlm: bool,
+    /// Whether motion was looked for over the batch's last frames (false in runs stored
+    /// before it was recorded).
+    #[serde(default)]
+    #[schema(required = true)]
+    pub motion: bool,
     /// The kinds of hazard this run could not see, in words; empty when it saw all kinds.
     pub unseen: Vec<String>,
 }
@@ -117,6 +122,31 @@ impl Coverage {
     /// True when at least one hazard source ran.
     pub fn checked_anything(&self) -> bool {
         self.geometry.checked || self.semantic.checked
+    }
+
+    /// The kinds of `required` this run did not look with, in the order asked.
+    pub fn missing(&self, required: &[RequiredCoverage]) -> Vec<RequiredCoverage> {
+        required
+            .iter()
+            .copied()
+            .filter(|kind| !self.looked_with(*kind))
+            .collect()
+    }
+
+    /// True when the run may answer zones and a pad verdict: it looked with something, and
+    /// with every kind `required`.
+    pub fn answers(&self, required: &[RequiredCoverage]) -> bool {
+        self.checked_anything() && self.missing(required).is_empty()
+    }
+
+    fn looked_with(&self, kind: RequiredCoverage) -> bool {
+        match kind {
+            RequiredCoverage::Depth => self.geometry.checked,
+            RequiredCoverage::Elevation => self.geometry.elevation,
+            RequiredCoverage::Semantic => self.semantic.checked,
+            RequiredCoverage::Vlm => self.vlm,
+            RequiredCoverage::Motion => self.motion,
+        }
     }
 }
 
@@ -215,6 +245,9 @@ pub enum WarningCode {
     SemanticUnchecked,
     /// No hazard source ran at all: no zones and no pad verdict are given.
     NothingChecked,
+    /// The run did not look with a kind its `require` option names (the message names
+    /// them): no zones, no candidates and no pad verdict are given.
+    CoverageBelowRequired,
     /// The run's `preference` was not used (ranking by preference needs agent 2).
     PreferenceIgnored,
     /// Elevation hazards need the `camera` option: only depth gradients judged the ground.
@@ -228,4 +261,76 @@ pub enum WarningCode {
     ClosedVocabulary,
     /// A prompt (or the pad) is not in the detector's closed vocabulary: it was not looked for.
     OutsideVocabulary,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A run that looked with geometry (`elevation` too, when asked), semantic, the VLM
+    /// and motion as given.
+    fn coverage(geometry: bool, elevation: bool, semantic: bool, vlm: bool, motion: bool) -> Coverage {
+        Coverage {
+            geometry: GeometryCoverage {
+                checked: geometry,
+                elevation,
+                depth: geometry.then_some(DepthSource::Client),
+            },
+            semantic: SemanticCoverage {
+                checked: semantic,
+                source: semantic.then_some(SemanticSource::Detector),
+                vocabulary: None,
+            },
+            vlm,
+            motion,
+            unseen: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn each_required_kind_is_met_by_its_own_coverage_and_missing_without_it() {
+        let everything = coverage(true, true, true, true, true);
+        for kind in RequiredCoverage::ALL {
+            assert!(everything.missing(&[kind]).is_empty(), "{kind}");
+            let without = match kind {
+                // No heights without depth either.
+                RequiredCoverage::Depth => coverage(false, false, true, true, true),
+                RequiredCoverage::Elevation => coverage(true, false, true, true, true),
+                RequiredCoverage::Semantic => coverage(true, true, false, true, true),
+                RequiredCoverage::Vlm => coverage(true, true, true, false, true),
+                RequiredCoverage::Motion => coverage(true, true, true, true, false),
+            };
+            assert_eq!(without.missing(&[kind]), [kind]);
+            assert!(!without.answers(&[kind]) && without.answers(&[]), "{kind}");
+        }
+    }
+
+    #[test]
+    fn the_missing_kinds_come_in_the_order_asked() {
+        let gradient_only = coverage(true, false, false, false, false);
+        let asked = [
+            RequiredCoverage::Vlm,
+            RequiredCoverage::Depth,
+            RequiredCoverage::Semantic,
+        ];
+        assert_eq!(
+            gradient_only.missing(&asked),
+            [RequiredCoverage::Vlm, RequiredCoverage::Semantic]
+        );
+    }
+
+    #[test]
+    fn a_run_that_checked_nothing_never_answers_whatever_it_requires() {
+        let nothing = coverage(false, false, false, true, true);
+        assert!(!nothing.answers(&[]));
+        assert!(!nothing.answers(&[RequiredCoverage::Vlm]));
+    }
+
+    #[test]
+    fn a_result_stored_before_motion_was_recorded_reads_as_not_looked_for() {
+        let mut stored = serde_json::to_value(coverage(true, false, false, false, true)).unwrap();
+        stored.as_object_mut().unwrap().remove("motion");
+        let read: Coverage = serde_json::from_value(stored).unwrap();
+        assert!(!read.motion);
+    }
 }

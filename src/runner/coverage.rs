@@ -3,7 +3,7 @@
 //! not read "safe" where nothing was looked at.
 
 use crate::backends::Backends;
-use crate::pipeline::options::{Method, RunOptions};
+use crate::pipeline::options::{Method, RequiredCoverage, RunOptions};
 use crate::pipeline::result::{
     Coverage, DepthSource, GeometryCoverage, SemanticCoverage, SemanticSource, Warning, WarningCode,
 };
@@ -30,6 +30,8 @@ pub struct Looked {
     pub outside_vocabulary: Vec<String>,
     /// Agent 1 answered.
     pub vlm: bool,
+    /// The motion stage compared the batch's last frames.
+    pub motion: bool,
 }
 
 /// The coverage of a run.
@@ -64,12 +66,14 @@ pub fn of_run(looked: Looked) -> Coverage {
             vocabulary: looked.semantic.and(looked.vocabulary),
         },
         vlm: looked.vlm,
+        motion: looked.motion,
         unseen,
     }
 }
 
-/// What the coverage leaves to say: nothing checked, semantic hazards not checked, a
-/// preference that was not used. (A missing depth is said by the depth stage.)
+/// What the coverage leaves to say: nothing checked, a kind the options `require` not
+/// looked with, semantic hazards not checked, a preference that was not used. (A missing
+/// depth is said by the depth stage.)
 /// `planned` is where the run's method looks for semantic hazards.
 pub fn warnings(
     coverage: &Coverage,
@@ -103,6 +107,20 @@ pub fn warnings(
             ),
         ));
     }
+    let missing = coverage.missing(&options.require);
+    if !missing.is_empty() {
+        let names: Vec<&str> = missing.iter().map(|kind| kind.name()).collect();
+        let remedies: Vec<&str> = missing.iter().map(|kind| remedy(*kind)).collect();
+        warnings.push(Warning::new(
+            WarningCode::CoverageBelowRequired,
+            format!(
+                "the run did not look with {}, which its options require ({}); no zone, no candidate and no pad \
+                 verdict are given",
+                names.join(", "),
+                remedies.join("; ")
+            ),
+        ));
+    }
     if let Some(preference) = options.preference.as_deref().map(str::trim).filter(|p| !p.is_empty()) {
         if !ranked_by_agent {
             warnings.push(Warning::new(
@@ -115,6 +133,22 @@ pub fn warnings(
         }
     }
     warnings
+}
+
+/// What a run needs to look with `kind`, in the words of the `coverage_below_required` warning.
+fn remedy(kind: RequiredCoverage) -> &'static str {
+    match kind {
+        RequiredCoverage::Depth => "depth: send a depth map with each frame, or configure a depth model",
+        RequiredCoverage::Elevation => {
+            "elevation: send depth and the camera option, with a method that measures heights (geometry, \
+             detector+geometry, seesay); a weak ground fit skips it"
+        }
+        RequiredCoverage::Semantic => {
+            "semantic: configure a detector (methods detector+geometry, seesay), or send a hazard mask"
+        }
+        RequiredCoverage::Vlm => "vlm: configure a VLM and run method seesay; agent 1 must answer",
+        RequiredCoverage::Motion => "motion: set motion.enabled and send at least 2 frames",
+    }
 }
 
 /// One line for the pictures: the method and what the run could not see.
@@ -184,6 +218,7 @@ mod tests {
             vocabulary: Some(vec!["person".into()]),
             outside_vocabulary: Vec::new(),
             vlm: false,
+            motion: false,
         }
     }
 
@@ -234,6 +269,45 @@ mod tests {
         .map(|w| w.code)
         .collect();
         assert_eq!(codes, [WarningCode::SemanticUnchecked]);
+    }
+
+    #[test]
+    fn a_kind_required_and_not_looked_with_is_named_with_what_gives_it() {
+        let coverage = of_run(looked(true, None));
+        let options = RunOptions {
+            require: vec![
+                RequiredCoverage::Depth,
+                RequiredCoverage::Semantic,
+                RequiredCoverage::Motion,
+            ],
+            ..RunOptions::default()
+        };
+        let found = warnings(&coverage, &Backends::default(), Semantic::None, &options, false);
+        let below: Vec<&Warning> = found
+            .iter()
+            .filter(|w| w.code == WarningCode::CoverageBelowRequired)
+            .collect();
+        assert_eq!(below.len(), 1, "{found:?}");
+        let message = &below[0].message;
+        assert!(
+            message.contains("did not look with semantic, motion, which"),
+            "{message}"
+        );
+        assert!(
+            message.contains("detector") && message.contains("motion.enabled"),
+            "{message}"
+        );
+        assert!(!message.contains("depth map"), "depth was looked with: {message}");
+
+        let met = RunOptions {
+            require: vec![RequiredCoverage::Depth],
+            ..RunOptions::default()
+        };
+        let found = warnings(&coverage, &Backends::default(), Semantic::None, &met, false);
+        assert!(
+            found.iter().all(|w| w.code != WarningCode::CoverageBelowRequired),
+            "{found:?}"
+        );
     }
 
     #[test]

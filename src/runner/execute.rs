@@ -296,6 +296,7 @@ impl Runner {
                 None => semantic.outside_vocabulary.clone(),
             },
             vlm: refined.assessment.is_some(),
+            motion: motion.is_some(),
         });
         run.warnings.extend(coverage::warnings(
             &coverage,
@@ -305,6 +306,9 @@ impl Runner {
             plan.agent_ranking,
         ));
         let checked = coverage.checked_anything();
+        // Zones and a pad verdict only from a run that looked with something, and with
+        // every kind its options require.
+        let answers = coverage.answers(&options.require);
 
         // A pad a moving object is about to reach is unsafe.
         if let Some(motion) = &mut motion {
@@ -313,7 +317,7 @@ impl Runner {
         let moving = motion.as_ref().filter(|m| !m.tracks.is_empty());
 
         // 7. Final fusion, the pad verdict (an unsafe pad joins the hazards), and the
-        // candidates; none where nothing was looked at.
+        // candidates; none where the run may not answer.
         let fused = match &refined.unsafe_mask {
             Some(refined_unsafe) => {
                 let fuse = stages::fusing(geometric_unsafe.clone(), Some(refined_unsafe.clone()), width, height);
@@ -321,14 +325,14 @@ impl Runner {
             }
             None => run.timed(Stage::Fuse, async { initial_unsafe.clone() }).await,
         };
-        let pad_bbox = refined.pad_bbox.filter(|_| checked);
+        let pad_bbox = refined.pad_bbox.filter(|_| answers);
         let pad_ground = camera
             .zip(pad_bbox)
             .and_then(|(camera, bbox)| ground_candidates::pad_ground(&camera, bbox));
         // The pad is judged on what stands in the frame; where walkers will be is motion's say.
         let pad = zones::pad_verdict(
             pad_bbox,
-            refined.assessment.as_ref(),
+            refined.assessment.as_ref().filter(|_| answers),
             moving.is_some_and(|m| m.tracks.iter().any(|t| t.reaches_pad)),
             &fused,
             options.eta,
@@ -350,7 +354,7 @@ impl Runner {
                 pad_bbox: refined.pad_bbox,
                 camera,
                 pad_ground: pad_ground.as_ref(),
-                top_k: if checked { options.top_k } else { 0 },
+                top_k: if answers { options.top_k } else { 0 },
             },
             options,
             &mut run,

@@ -12,7 +12,10 @@ use crate::pipeline::options::RunOptions;
 
 /// Runs one batch offline and writes `result.json` and the pictures.
 pub async fn run_command(args: RunArgs) -> anyhow::Result<()> {
-    let options = load_options(args.options.as_deref())?;
+    let mut options = load_options(args.options.as_deref())?;
+    if let Some(require) = args.require {
+        options.require = require;
+    }
     let read = |path: &Path| -> anyhow::Result<Bytes> {
         Ok(Bytes::from(
             std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?,

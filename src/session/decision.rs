@@ -166,6 +166,9 @@ pub struct Observation<'a> {
     /// The last VLM round's pad verdict, standing until the next round (batches between
     /// rounds run without the VLM): an unsafe one holds over the batch's own.
     pub vlm_pad: Option<&'a DecisionPad>,
+    /// The run looked with something, and with every kind its options `require`: else it
+    /// proposed no zone, and its mask cannot vouch for the zone held either.
+    pub answered: bool,
 }
 
 impl Observation<'_> {
@@ -299,6 +302,11 @@ fn ratio(value: f64) -> String {
     format!("{:.2}", (value * 100.0).floor() / 100.0)
 }
 
+/// Why a batch whose run may not answer (its coverage below `require`, or nothing
+/// checked) leaves the session without a zone.
+const UNANSWERED: &str = "the batch did not look with every kind its options require (or with nothing): no zone \
+                          can be judged; see its run's warnings";
+
 /// The decision after `observation`, from the decision before it (None for a session's
 /// first batch). `evidence` holds the batches before this one.
 pub fn decide(
@@ -344,6 +352,7 @@ pub fn decide(
     let mut challenger = None;
     // The zone kept, or why it cannot be (None: it holds).
     let (zone, change_reason) = match held {
+        Some(_) if !observation.answered => (None, Some(UNANSWERED.to_string())),
         Some(current) => {
             let check = assess(current.at, current.radius, observation, evidence);
             let threat = threats(current.at, current.radius, observation);
@@ -436,6 +445,7 @@ pub fn decide(
             let why = match (&chosen, previous, held) {
                 (Some(_), None, _) => "the session's first batch".to_string(),
                 (Some(_), Some(_), None) => "a safe zone appeared".to_string(),
+                (None, _, _) if !observation.answered => UNANSWERED.to_string(),
                 (None, _, _) => "no zone is safe".to_string(),
                 (Some(_), Some(_), Some(_)) => reason.unwrap_or_default(),
             };
@@ -455,7 +465,11 @@ pub fn decide(
         ),
         (None, _) if previous.is_none() || held.is_some() => alert(
             AlertKind::NoZone,
-            "no zone is safe in this batch".to_string(),
+            if observation.answered {
+                "no zone is safe in this batch".to_string()
+            } else {
+                UNANSWERED.to_string()
+            },
             AlertEvidence::default(),
         ),
         _ => {}
@@ -617,6 +631,7 @@ mod tests {
         zones: Vec<RankedZone>,
         pad: PadVerdict,
         tracks: Vec<Track>,
+        answered: bool,
     }
 
     impl Batch {
@@ -626,6 +641,7 @@ mod tests {
                 zones,
                 pad: pad(Some(false)),
                 tracks: Vec::new(),
+                answered: true,
             }
         }
     }
@@ -646,6 +662,7 @@ mod tests {
                 tracks: &batch.tracks,
                 eta: 0.95,
                 vlm_pad: None,
+                answered: batch.answered,
             };
             let step = decide(
                 steps.last().map(|s| &s.decision),
@@ -755,6 +772,7 @@ mod tests {
                 tracks: &batch.tracks,
                 eta: 0.5,
                 vlm_pad: None,
+                answered: true,
             };
             let step = decide(eta_ok.last().map(|s| &s.decision), &evidence, &observation, &hysteresis);
             evidence.remember(Sighting::new(i as f64, view, &batch.mask));
@@ -790,6 +808,29 @@ mod tests {
         assert!(steps[2].decision.zone.is_none());
         // The hazard is still remembered one second after it was last seen.
         assert!(steps[3].decision.zone.is_none());
+    }
+
+    #[test]
+    fn a_batch_that_may_not_answer_drops_the_held_zone_with_a_no_zone_alert() {
+        let zones = vec![zone(1, 40.0, 40.0, 10.0)];
+        let mut batches: Vec<Batch> = (0..3).map(|_| Batch::quiet(zones.clone())).collect();
+        // Its run looked without a required kind: no zones, and a mask clear of what it
+        // did not look for.
+        batches[1] = Batch {
+            answered: false,
+            ..Batch::quiet(Vec::new())
+        };
+        let steps = session(&batches);
+        assert!(steps[0].decision.zone.is_some());
+        let unanswered = &steps[1];
+        assert_eq!(kinds(unanswered), vec![AlertKind::NoZone]);
+        assert_eq!(unanswered.alerts[0].detail, UNANSWERED);
+        assert_eq!(
+            (unanswered.decision.zone.as_ref(), unanswered.decision.aim),
+            (None, Aim::None)
+        );
+        assert_eq!(unanswered.decision.reason, UNANSWERED);
+        assert_eq!(steps[2].decision.reason, "a safe zone appeared");
     }
 
     #[test]

@@ -81,6 +81,7 @@ impl Tracker {
             tracks,
             eta: options.eta,
             vlm_pad: self.vlm_pad.as_ref(),
+            answered: result.coverage.answers(&options.require),
         };
         let step = decide(
             self.decision.as_ref(),
