@@ -70,6 +70,7 @@ fn options() -> impl Strategy<Value = Value> {
         "drop_radius_m",
         "refine_rounds",
         "elevation",
+        "require",
         "unknown",
     ]);
     let value = prop_oneof![
@@ -80,6 +81,7 @@ fn options() -> impl Strategy<Value = Value> {
         proptest::sample::select(vec!["gradient", "geometry", "seesay", "detector", "x", ""]).prop_map(Value::from),
         Just(json!([0, 0, 10, 10])),
         Just(json!(["person", "car"])),
+        Just(json!(["depth", "semantic"])),
         Just(json!({"sigma": 1.0, "window": 4})),
         Just(json!({"altitude_m": 5.0, "fx": 20.0})),
         Just(json!({"drone": "d1"})),

@@ -376,15 +376,12 @@ async fn a_run_below_the_coverage_it_requires_answers_no_zone_and_no_pad_verdict
     assert!(below[0]["message"].as_str().unwrap().contains("semantic"), "{below:?}");
     assert_eq!(result["coverage"]["motion"], false);
 
-    // Depth was required and given: zones, and the pad judged.
-    let (_, _, run) = post_batch(
-        &server,
-        "?wait=60",
-        &batch_parts(1, 64, 48, &looked_with_depth(json!(["depth"]))),
-        None,
-    )
-    .await;
+    // Depth and motion were required and looked with: zones, and the pad judged.
+    let mut options = looked_with_depth(json!(["depth", "motion"]));
+    options["motion"] = json!({"enabled": true, "frames": 3});
+    let (_, _, run) = post_batch(&server, "?wait=60", &batch_parts(3, 64, 48, &options), None).await;
     let result = &run["result"];
+    assert_eq!(result["coverage"]["motion"], true, "{result}");
     assert!(!result["zones"].as_array().unwrap().is_empty(), "{result}");
     assert_eq!(result["pad"]["source"], "geometry", "{result}");
     assert!(
