@@ -439,3 +439,67 @@ async fn the_vlm_runs_at_the_sessions_cadence_and_amends_the_fast_decision() {
     let kinds = alert_kinds(&session);
     assert!(kinds.contains(&"pad_unsafe"), "{kinds:?}");
 }
+
+/// Metric depth (millimetres) of flat ground seen from `altitude` m at `pitch_deg`
+/// through an 80° lens, with a raised block in the middle.
+fn metric_ground(altitude: f64, pitch_deg: f64) -> Vec<u8> {
+    let focal = W as f64 / (2.0 * 40f64.to_radians().tan());
+    let (cx, cy) = ((W as f64 - 1.0) / 2.0, (H as f64 - 1.0) / 2.0);
+    let (sin, cos) = pitch_deg.to_radians().sin_cos();
+    let image: ImageBuffer<Luma<u16>, Vec<u16>> = ImageBuffer::from_fn(W, H, |x, y| {
+        let down = sin + (y as f64 - cy) / focal * cos;
+        let raised = (x as f64 - cx).abs() < 12.0 && (y as f64 - cy).abs() < 12.0;
+        let z = (altitude - if raised { 0.5 } else { 0.0 }) / down;
+        Luma([(z * 1000.0).round().clamp(0.0, 65_535.0) as u16])
+    });
+    let mut out = std::io::Cursor::new(Vec::new());
+    image::DynamicImage::ImageLuma16(image)
+        .write_to(&mut out, image::ImageFormat::Png)
+        .unwrap();
+    out.into_inner()
+}
+
+#[tokio::test]
+async fn a_session_learns_its_pose_and_keeps_it_over_a_restart() {
+    let dir = tempfile::tempdir().unwrap();
+    // The gimbal says 64°, the camera looks down at 60°.
+    let options = json!({
+        "method": "geometry",
+        "depth_convention": "millimetres",
+        "camera": {"altitude_m": 4.0, "pitch_deg": 64.0, "hfov_deg": 80.0},
+    });
+    let parts = || -> Vec<Part> {
+        let mut parts: Vec<Part> = (0..3).map(|_| Part::png("frame", frame_png(W, H, 0))).collect();
+        parts.extend((0..3).map(|_| Part::png("depth", metric_ground(4.0, 60.0))));
+        parts
+    };
+    let believed = |session: &Value| session["pose"]["pitch_deg"].as_f64();
+    let id;
+    {
+        let server = Server::start_in(dir.path(), &[], &[]);
+        let (status, _, session) = post_json(&server, "/v1/sessions", &json!({ "options": options })).await;
+        assert_eq!(status, 201, "{session}");
+        assert!(session["pose"].is_null(), "no batch yet: {session}");
+        id = session["id"].as_str().unwrap().to_string();
+        for number in 1..=3 {
+            let (status, run) = post(&server, &format!("/v1/sessions/{id}/batches?wait=30"), &parts()).await;
+            assert_eq!((status, run["status"].as_str()), (200, Some("succeeded")), "{run}");
+            let found = &run["result"]["ground_fit"]["pose_correction"];
+            if number > 1 {
+                // Seeded with what the session believes: little is left to find.
+                assert!(found["pitch_deg"].as_f64().unwrap().abs() < 0.5, "batch {number}: {found}");
+            }
+        }
+        let (_, session) = get_json(&server, &format!("/v1/sessions/{id}")).await;
+        let pitch = believed(&session).unwrap_or(f64::NAN);
+        assert!((pitch + 4.0).abs() < 1.0, "{}", session["pose"]);
+        assert!(session["pose"]["pitch_sd_deg"].as_f64().is_some() && session["pose"]["batches"] == 3);
+    }
+    let server = Server::start_in(dir.path(), &[], &[]);
+    let (_, session) = get_json(&server, &format!("/v1/sessions/{id}")).await;
+    assert!((believed(&session).unwrap_or(f64::NAN) + 4.0).abs() < 1.0, "{}", session["pose"]);
+    let (status, run) = post(&server, &format!("/v1/sessions/{id}/batches?wait=30"), &parts()).await;
+    assert_eq!(status, 200, "{run}");
+    let found = &run["result"]["ground_fit"]["pose_correction"]["pitch_deg"];
+    assert!(found.as_f64().unwrap().abs() < 0.5, "after the restart: {found}");
+}

@@ -19,7 +19,7 @@ use super::listing;
 use super::runs::{accept_posted, WaitParams};
 use super::{ApiError, AppState, Problem};
 use crate::pipeline::options::{RunOptions, MAX_LABELS, MAX_LABEL_LEN};
-use crate::session::{Alert, Decision, EvidenceParams, Hysteresis, SessionSettings, SessionStatus};
+use crate::session::{Alert, Decision, EvidenceParams, Hysteresis, SessionPose, SessionSettings, SessionStatus};
 use crate::store::{NewSession, SessionFilter, SessionRecord, Store};
 
 /// The body of `POST /v1/sessions`.
@@ -74,6 +74,9 @@ pub struct Session {
     pub evidence: EvidenceParams,
     /// The refined prompts of the last VLM round, used by the batches between rounds.
     pub prompts: Option<Vec<String>>,
+    /// The pose the session believes: what its batches' ground fits found, smoothed,
+    /// and added to each next batch's stated camera; null until a batch found any.
+    pub pose: Option<SessionPose>,
 }
 
 impl From<SessionRecord> for Session {
@@ -94,6 +97,7 @@ impl From<SessionRecord> for Session {
             hysteresis: record.settings.hysteresis,
             evidence: record.settings.evidence,
             prompts: record.prompts,
+            pose: record.pose.filter(|p| p.batches > 0),
         }
     }
 }

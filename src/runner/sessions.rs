@@ -27,7 +27,7 @@ use crate::pipeline::camera::GeoPosition;
 use crate::pipeline::options::{Method, RunOptions};
 use crate::pipeline::result::PadSource;
 use crate::session::evidence::MAX_REMEMBERED;
-use crate::session::{amend, Alert, AlertKind, Decision, SessionBatch, SessionSettings, Step, Tracker};
+use crate::session::{amend, Alert, AlertKind, Decision, SessionBatch, SessionPose, SessionSettings, Step, Tracker};
 
 /// Alerts a session keeps, latest first.
 pub const MAX_ALERTS: usize = 50;
@@ -45,6 +45,8 @@ pub struct SessionWrite {
     pub prompts: Option<Vec<String>>,
     pub vlm_at_ms: Option<i64>,
     pub origin: Option<GeoPosition>,
+    /// The pose the session believes after this batch.
+    pub pose: SessionPose,
 }
 
 /// A session as the journal keeps it, to take it up again.
@@ -56,6 +58,7 @@ pub struct StoredSession {
     pub prompts: Option<Vec<String>>,
     pub vlm_at_ms: Option<i64>,
     pub origin: Option<GeoPosition>,
+    pub pose: SessionPose,
     /// Its last decided batches, oldest first, with their final unsafe masks.
     pub recent: Vec<RecentBatch>,
 }
@@ -106,6 +109,7 @@ impl Live {
             prompts: self.prompts.clone(),
             vlm_at_ms: self.vlm_at_ms,
             origin: self.tracker.origin,
+            pose: self.tracker.pose,
         })
     }
 }
@@ -196,6 +200,7 @@ impl SessionKeeper {
             };
             let mut tracker = Tracker::new(stored.settings);
             tracker.origin = stored.origin;
+            tracker.pose = stored.pose;
             for batch in &stored.recent {
                 tracker.remember(batch.at_ms, &batch.options, &batch.unsafe_mask);
             }
@@ -228,7 +233,7 @@ impl SessionKeeper {
     pub async fn plan(&self, id: Uuid, options: &RunOptions, now_ms: i64) -> BatchPlan {
         let planned = self
             .with_live(id, |live| {
-                let mut fast = options.clone();
+                let mut fast = live.tracker.seeded(options);
                 if fast.prompts.is_none() {
                     fast.prompts = live.prompts.clone();
                 }

@@ -2,13 +2,14 @@
 //! decision it carries. Pure like the pipeline (no I/O, no async): each
 //! batch's run result goes in with where its frame lies ([`view`]), the
 //! hazards of the recent batches are remembered ([`evidence`]), and the
-//! decision moves only for a reason ([`decision`]); [`tracker`] carries them
-//! from batch to batch.
+//! decision moves only for a reason ([`decision`]), the pose its batches
+//! found is learned ([`pose`]); [`tracker`] carries them from batch to batch.
 
 pub mod alert;
 pub mod decision;
 pub mod evidence;
 mod judge;
+pub mod pose;
 pub mod tracker;
 pub mod view;
 
@@ -20,6 +21,7 @@ use utoipa::ToSchema;
 
 pub use decision::{amend, decide, Aim, Alert, AlertKind, Decision, Hysteresis, Observation, Step};
 pub use evidence::{Evidence, EvidenceParams, Sighting};
+pub use pose::SessionPose;
 pub use tracker::Tracker;
 pub use view::{Plane, View};
 

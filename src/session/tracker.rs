@@ -6,6 +6,7 @@ use uuid::Uuid;
 
 use super::decision::{decide, Decision, DecisionPad, Observation, Step};
 use super::evidence::{Evidence, Sighting};
+use super::pose::SessionPose;
 use super::view::View;
 use super::SessionSettings;
 use crate::pipeline::buffers::Mask;
@@ -23,6 +24,8 @@ pub struct Tracker {
     pub origin: Option<GeoPosition>,
     /// The last VLM round's pad verdict.
     pub vlm_pad: Option<DecisionPad>,
+    /// The pose its batches found: the next batch's stated camera is corrected by it.
+    pub pose: SessionPose,
 }
 
 impl Tracker {
@@ -33,6 +36,7 @@ impl Tracker {
             evidence: Evidence::new(settings.evidence),
             origin: None,
             vlm_pad: None,
+            pose: SessionPose::default(),
         }
     }
 
@@ -42,6 +46,14 @@ impl Tracker {
             Some(camera) => View::camera(width, height, camera.model(width, height), self.origin),
             None => View::pixels(width, height, [0.0, 0.0]),
         }
+    }
+
+    /// The options a batch with `options` runs with: its camera seeded with the pose the
+    /// session believes.
+    pub fn seeded(&self, options: &RunOptions) -> RunOptions {
+        let mut seeded = options.clone();
+        seeded.camera = options.camera.as_ref().map(|c| self.pose.seed(c));
+        seeded
     }
 
     /// Remembers a batch's hazards without deciding on it (taking a session up again).
@@ -69,7 +81,14 @@ impl Tracker {
         unsafe_mask: &Mask,
     ) -> Step {
         self.take_origin(options);
-        let view = self.view(options, unsafe_mask.width(), unsafe_mask.height());
+        // The frame lies where the pose its run found puts it, and the session learns that pose.
+        let correction = result.ground_fit.as_ref().and_then(|f| f.pose_correction.as_ref());
+        let mut ran = options.clone();
+        if let (Some(camera), Some(correction)) = (&mut ran.camera, correction) {
+            *camera = camera.corrected(correction);
+            self.pose.learn(correction);
+        }
+        let view = self.view(&ran, unsafe_mask.width(), unsafe_mask.height());
         let tracks = result.motion.as_ref().map(|m| m.tracks.as_slice()).unwrap_or(&[]);
         let observation = Observation {
             batch,

@@ -669,6 +669,7 @@ impl SessionJournal for Journal {
             prompts: session.prompts,
             vlm_at_ms: session.vlm_at_ms,
             origin: session.origin,
+            pose: session.pose.unwrap_or_default(),
             recent: batches,
         }))
     }

@@ -11,7 +11,7 @@ use crate::pipeline::camera::GeoPosition;
 use crate::pipeline::options::RunOptions;
 use crate::pipeline::result::RunResult;
 use crate::runner::pool::JournalError;
-use crate::session::{Alert, Decision, SessionBatch, SessionSettings, SessionStatus};
+use crate::session::{Alert, Decision, SessionBatch, SessionPose, SessionSettings, SessionStatus};
 
 pub use crate::runner::ARTIFACT_NAMES;
 
@@ -242,6 +242,8 @@ pub struct SessionRecord {
     pub vlm_at_ms: Option<i64>,
     /// The origin of the session's ground plane.
     pub origin: Option<GeoPosition>,
+    /// The pose its batches found (none before this was kept).
+    pub pose: Option<SessionPose>,
 }
 
 /// A session about to be stored.

@@ -598,7 +598,7 @@ impl Database {
                         .await?;
                     sqlx::query(
                         "UPDATE sessions SET decision = $1, decided_batch = $2, alerts = $3, prompts = $4, \
-                         vlm_at_ms = $5, origin = COALESCE(origin, $6) WHERE id = $7 AND decided_batch <= $2",
+                         vlm_at_ms = $5, origin = COALESCE(origin, $6), pose = $8 WHERE id = $7 AND decided_batch <= $2",
                     )
                     .bind(&write.decision)
                     .bind(write.batch)
@@ -607,6 +607,7 @@ impl Database {
                     .bind(write.vlm_at_ms)
                     .bind(&write.origin)
                     .bind(&write.session)
+                    .bind(&write.pose)
                     .execute(&mut *tx)
                     .await?;
                 }
@@ -652,6 +653,7 @@ struct DecisionColumns {
     prompts: Option<String>,
     vlm_at_ms: Option<i64>,
     origin: Option<String>,
+    pose: String,
 }
 
 impl DecisionColumns {
@@ -664,6 +666,7 @@ impl DecisionColumns {
             prompts: write.prompts.as_ref().map(serde_json::to_string).transpose()?,
             vlm_at_ms: write.vlm_at_ms,
             origin: write.origin.as_ref().map(serde_json::to_string).transpose()?,
+            pose: serde_json::to_string(&write.pose)?,
         })
     }
 }

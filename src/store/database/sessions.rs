@@ -28,12 +28,13 @@ struct SessionRow {
     prompts: Option<String>,
     vlm_at_ms: Option<i64>,
     origin: Option<String>,
+    pose: Option<String>,
 }
 
 macro_rules! session_columns {
     () => {
         "seq, id, status, created_at_ms, last_batch_at_ms, closed_at_ms, close_reason, batches, options, \
-         settings, decision, decided_batch, alerts, prompts, vlm_at_ms, origin"
+         settings, decision, decided_batch, alerts, prompts, vlm_at_ms, origin, pose"
     };
 }
 const SELECT_SESSION: &str = concat!("SELECT ", session_columns!(), " FROM sessions WHERE id = $1");
@@ -60,6 +61,7 @@ impl SessionRow {
             prompts: json_column(self.prompts, || format!("prompts of session {id}"))?,
             vlm_at_ms: self.vlm_at_ms,
             origin: json_column(self.origin, || format!("origin of session {id}"))?,
+            pose: json_column(self.pose, || format!("pose of session {id}"))?,
         })
     }
 }

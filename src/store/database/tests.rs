@@ -316,6 +316,7 @@ async fn a_session_numbers_its_batches_keeps_its_latest_decision_and_takes_none_
                 prompts: Some(vec!["person".into()]),
                 vlm_at_ms: Some(5),
                 origin: None,
+                pose: Default::default(),
             };
             let result = gradient_result();
             let ending = Ending::Succeeded {
