@@ -466,5 +466,12 @@ mod tests {
         assert!(cam.check().unwrap_err().contains("not both"));
         cam.hfov_deg = None;
         assert!(cam.check().is_ok());
+        cam.attitude_prior_deg = Some(20.0);
+        assert!(cam.check().unwrap_err().contains("attitude_prior_deg"));
+        cam.attitude_prior_deg = Some(0.0);
+        cam.altitude_prior = Some(0.6);
+        assert!(cam.check().unwrap_err().contains("altitude_prior"));
+        cam.altitude_prior = Some(0.5);
+        assert!(cam.check().is_ok());
     }
 }

@@ -205,23 +205,28 @@ pub fn fit_ground(raw: &Plane, convention: DepthConvention, camera: &CameraModel
         &posed.on_ground,
         posed.outside_priors.clone(),
     );
-    let with_stated = surfaced(&samples, found.depth_in(convention), stated, &found.on_ground, None);
-    // A pose beyond the priors is a weak fit, unless what the stated pose leaves is a bend
-    // of the ground rather than a tilt.
-    let tilt_beyond_priors = posed.outside_priors.is_some() && bending(&samples, &with_stated.surface) < BEND_M;
-    let stated_better = with_stated.reason.is_none()
-        && !tilt_beyond_priors
-        && (with_pose.reason.is_some() || with_stated.inlier_fraction > with_pose.inlier_fraction + PREFER_POSE);
-    let (chosen, correction) = if stated_better {
-        let why = format!(
+    // Where the ground is flat under the pose found, nothing is left for a bend to explain.
+    let bent = with_pose.reason.is_some() || with_pose.departure_m > BEND_M;
+    let with_stated = bent.then(|| surfaced(&samples, found.depth_in(convention), stated, &found.on_ground, None));
+    let stated_better = with_stated.as_ref().is_some_and(|with_stated| {
+        // A pose beyond the priors is a weak fit, unless what the stated pose leaves is a
+        // bend of the ground rather than a tilt.
+        let tilt_beyond_priors = posed.outside_priors.is_some() && bending(&samples, &with_stated.surface) < BEND_M;
+        with_stated.reason.is_none()
+            && !tilt_beyond_priors
+            && (with_pose.reason.is_some() || with_stated.inlier_fraction > with_pose.inlier_fraction + PREFER_POSE)
+    });
+    let (chosen, correction) = match with_stated.filter(|_| stated_better) {
+        Some(with_stated) => {
+            let why = format!(
             "the depth bends the ground beyond a tilt: {:.0}% of the frame lies on the ground with the stated pose, \
              {:.0}% with the pose found, so the stated pose was kept",
             with_stated.inlier_fraction * 100.0,
             with_pose.inlier_fraction * 100.0
         );
-        (with_stated, PoseCorrection::kept(&why))
-    } else {
-        (with_pose, posed.correction)
+            (with_stated, PoseCorrection::kept(&why))
+        }
+        None => (with_pose, posed.correction),
     };
     let fit = GroundFit {
         convention,
@@ -288,10 +293,11 @@ fn surfaced(
     seeds: &[bool],
     outside_priors: Option<String>,
 ) -> Surfaced {
+    let rays = pose.rays();
     let samples: Vec<Sample> = samples
         .iter()
         .map(|s| Sample {
-            down: pose.down(s.a, s.b),
+            down: rays.down(s.a, s.b),
             ..*s
         })
         .collect();

@@ -30,10 +30,12 @@ use super::options::DepthConvention;
 pub(super) const INLIER_M: f64 = 0.05;
 /// Reweighting rounds of the pose fit, and after which the tolerance narrows.
 /// The first rounds weigh the seed's ground pixels alone, until the pose has settled on them.
-const ROUNDS: usize = 14;
+const ROUNDS: usize = 10;
 const SEEDED_ROUNDS: usize = 3;
 const NARROW_FROM: usize = 5;
 const NARROWING: f64 = 0.6;
+/// The pose is fitted on every `THIN`-th sample of the ground fit's.
+const THIN: usize = 3;
 /// Blocks on a side of the jackknife's grid.
 pub(super) const BLOCKS: usize = 4;
 /// A correction whose standard deviation is above this is not determined by the
@@ -171,11 +173,36 @@ pub(super) struct Pose {
 }
 
 impl Pose {
+    /// The pose's sines and cosines, once for all the rays seen with it.
+    #[inline]
+    pub fn rays(&self) -> Rays {
+        let (sin_pitch, cos_pitch) = self.pitch.sin_cos();
+        let (sin_roll, cos_roll) = self.roll.sin_cos();
+        Rays {
+            sin_pitch,
+            cos_pitch,
+            sin_roll,
+            cos_roll,
+            altitude_m: self.altitude_m,
+        }
+    }
+}
+
+/// A [`Pose`] ready to turn rays into heights.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct Rays {
+    sin_pitch: f64,
+    cos_pitch: f64,
+    sin_roll: f64,
+    cos_roll: f64,
+    altitude_m: f64,
+}
+
+impl Rays {
     /// The downward component of the ray `(a, b, 1)`, and its slopes by pitch and roll.
     #[inline]
     fn down_and_slopes(&self, a: f64, b: f64) -> (f64, f64, f64) {
-        let (sp, cp) = self.pitch.sin_cos();
-        let (sr, cr) = self.roll.sin_cos();
+        let (sp, cp, sr, cr) = (self.sin_pitch, self.cos_pitch, self.sin_roll, self.cos_roll);
         let (a_rolled, b_rolled) = (a * cr - b * sr, a * sr + b * cr);
         (sp + cp * b_rolled, cp - sp * b_rolled, cp * a_rolled)
     }
@@ -255,8 +282,12 @@ pub(super) fn fit_pose(
                 .to_string(),
         );
     }
+    // A third of the samples pins the pose as well as all of them, at a third of the work.
+    let thin: Vec<Sample> = samples.iter().step_by(THIN).copied().collect();
+    let thin_ground: Vec<bool> = seed_ground.iter().step_by(THIN).copied().collect();
+    let seed_ground = thin_ground.as_slice();
     let solver = Solver {
-        samples,
+        samples: &thin,
         stated,
         priors,
     };
@@ -326,10 +357,27 @@ pub(super) fn fit_pose(
             altitude_scale_sd: sd(ALTITUDE, altitude_scale),
             not_observable,
         },
-        on_ground: found.on_ground,
+        on_ground: Solver::on_ground(samples, &found),
         outside_priors,
     }
 }
+
+/// The rounds of one solve: the first tolerance, how many rounds, how many of them
+/// weigh the seed's ground alone.
+#[derive(Debug, Clone, Copy)]
+struct Schedule {
+    tolerance: f64,
+    rounds: usize,
+    seeded: usize,
+}
+
+/// A quadrant's fit again, from the whole frame's solution: a few rounds at the
+/// inlier band settle it.
+const REFIT: Schedule = Schedule {
+    tolerance: 2.0 * INLIER_M,
+    rounds: 3,
+    seeded: 0,
+};
 
 /// One solution of the fit.
 struct Found {
@@ -376,7 +424,7 @@ impl Normal {
 impl Solver<'_> {
     /// The height over the flat ground of `pose` of sample `s` and its slopes by the parameters.
     #[inline]
-    fn residual(s: &Sample, depth: &DepthScale, pose: &Pose) -> Option<(f64, [f64; PARAMS])> {
+    fn residual(s: &Sample, depth: &DepthScale, pose: &Rays) -> Option<(f64, [f64; PARAMS])> {
         let (z, z_by_scale, z_by_offset) = depth.z_and_slopes(s.value);
         let (down, down_by_pitch, down_by_roll) = pose.down_and_slopes(s.a, s.b);
         if !z.is_finite() || down <= 0.0 {
@@ -433,12 +481,13 @@ impl Solver<'_> {
     /// The weighted squares and the prior's penalty of `depth`, `pose` under `weights`
     /// (the weights of the round, one per sample, 0 for those left out).
     fn cost(&self, depth: &DepthScale, pose: &Pose, weights: &[f64], variance: f64) -> f64 {
+        let rays = pose.rays();
         let data: f64 = self
             .samples
             .iter()
             .zip(weights)
             .filter(|(_, &w)| w > 0.0)
-            .map(|(s, &w)| match Self::residual(s, depth, pose) {
+            .map(|(s, &w)| match Self::residual(s, depth, &rays) {
                 Some((r, _)) => w * r * r,
                 None => w * variance * 100.0,
             })
@@ -452,7 +501,12 @@ impl Solver<'_> {
     /// each round weighs the samples by their height over the current ground, then takes
     /// the damped Gauss-Newton step that lowers the cost under those weights.
     fn solve(&self, seed: DepthScale, seed_ground: &[bool], free: [bool; PARAMS]) -> Found {
-        self.solve_from(seed, self.stated, seed_ground, free, None)
+        let schedule = Schedule {
+            tolerance: (0.04 * self.stated.altitude_m).max(0.1),
+            rounds: ROUNDS,
+            seeded: SEEDED_ROUNDS,
+        };
+        self.solve_from(seed, self.stated, seed_ground, free, None, schedule)
     }
 
     /// [`Solver::solve`] from `start`, leaving out the samples of quadrant `skip`.
@@ -463,25 +517,27 @@ impl Solver<'_> {
         seed_ground: &[bool],
         free: [bool; PARAMS],
         skip: Option<u8>,
+        schedule: Schedule,
     ) -> Found {
         let mut depth = seed;
         let mut pose = start;
-        let mut tolerance = (0.04 * pose.altitude_m).max(0.1);
+        let mut tolerance = schedule.tolerance;
         let mut sigma = tolerance;
         let mut damping = 1e-3;
         let precision = self.prior_precision();
         let mut weights = vec![0.0; self.samples.len()];
-        for round in 0..ROUNDS {
+        for round in 0..schedule.rounds {
             let mut normal = Normal::default();
+            let rays = pose.rays();
             for ((s, &seeded), weight) in self.samples.iter().zip(seed_ground).zip(weights.iter_mut()) {
                 *weight = 0.0;
                 if skip == Some(quadrant(s.block)) {
                     continue;
                 }
-                let Some((r, j)) = Self::residual(s, &depth, &pose) else {
+                let Some((r, j)) = Self::residual(s, &depth, &rays) else {
                     continue;
                 };
-                let w = if round < SEEDED_ROUNDS {
+                let w = if round < schedule.seeded {
                     f64::from(u8::from(seeded))
                 } else {
                     ground_weight(r, tolerance)
@@ -531,22 +587,28 @@ impl Solver<'_> {
                 }
                 damping *= 10.0;
             }
-            if round >= NARROW_FROM {
+            if round >= NARROW_FROM.min(schedule.seeded + 2) {
                 tolerance = (tolerance * NARROWING).max(INLIER_M);
             }
         }
-        let on_ground = self
-            .samples
-            .iter()
-            .map(|s| Self::residual(s, &depth, &pose).is_some_and(|(r, _)| r.abs() <= tolerance))
-            .collect();
-        Found {
+        let mut found = Found {
             depth,
             pose,
-            on_ground,
+            on_ground: Vec::new(),
             tolerance,
             sigma,
-        }
+        };
+        found.on_ground = Self::on_ground(self.samples, &found);
+        found
+    }
+
+    /// Which of `samples` lie within the last round's tolerance of the ground `found`.
+    fn on_ground(samples: &[Sample], found: &Found) -> Vec<bool> {
+        let rays = found.pose.rays();
+        samples
+            .iter()
+            .map(|s| Self::residual(s, &found.depth, &rays).is_some_and(|(r, _)| r.abs() <= found.tolerance))
+            .collect()
     }
 
     /// Standard deviation of each parameter of `found`: the larger of the block
@@ -554,8 +616,9 @@ impl Solver<'_> {
     fn spread(&self, found: &Found, free: [bool; PARAMS]) -> [f64; PARAMS] {
         let mut blocks = [Normal::default(); BLOCKS * BLOCKS];
         let mut total = Normal::default();
+        let rays = found.pose.rays();
         for s in self.samples {
-            let Some((r, j)) = Self::residual(s, &found.depth, &found.pose) else {
+            let Some((r, j)) = Self::residual(s, &found.depth, &rays) else {
                 continue;
             };
             let w = ground_weight(r, found.tolerance);
@@ -604,7 +667,7 @@ impl Solver<'_> {
             .filter_map(|q| {
                 let kept = self.samples.iter().filter(|s| quadrant(s.block) != q).count();
                 (kept * 2 >= self.samples.len()).then(|| {
-                    let again = self.solve_from(found.depth, found.pose, &found.on_ground, free, Some(q));
+                    let again = self.solve_from(found.depth, found.pose, &found.on_ground, free, Some(q), REFIT);
                     let step = |a: f64, b: f64| a - b;
                     [
                         step(again.depth.scale, found.depth.scale),
