@@ -20,6 +20,7 @@ use seesay::pipeline::flatness::{
     close, flat_by_window, gaussian_smooth, geometric_hazards, open, remove_small_flat_components, sub_threshold_mask,
 };
 use seesay::pipeline::ground_candidates::{feasible_ground_candidates, pad_ground};
+use seesay::pipeline::motion::registration::register;
 use seesay::pipeline::motion::{find_motion, MotionParams};
 use seesay::pipeline::options::{DepthConvention, ElevationParams, GradientParams};
 use seesay::pipeline::ranking::heuristic_zones;
@@ -348,6 +349,10 @@ fn bench_motion<M: Measurement>(c: &mut Criterion<M>) {
         assert_eq!(find_motion(&refs, &params, None).tracks.len(), 1, "the walker is found");
         group.bench_function(BenchmarkId::new("five_frames", format!("{w}x{h}")), |b| {
             b.iter(|| find_motion(&refs, &params, None))
+        });
+        // Registration alone: the drift of each frame and its colours read through it.
+        group.bench_function(BenchmarkId::new("registration", format!("{w}x{h}")), |b| {
+            b.iter(|| register(&refs))
         });
     }
     group.finish();

@@ -2,9 +2,10 @@
 //! where it is going, and the ground it will cover over the next seconds.
 //!
 //! 1. **Registration** ([`registration`]): a hover drifts; each earlier frame's
-//!    translation onto the decision frame, and its colours read over `CELL × CELL` pixel
-//!    cells through it, brightness matched (sensor noise averages out in the cells, and
-//!    the rest works on 1/16 of the pixels).
+//!    translation onto the decision frame, found coarse to fine on a pyramid of block
+//!    means, and its colours read over `CELL × CELL` pixel cells through it, brightness
+//!    matched (sensor noise averages out in the cells, and the rest works on 1/16 of the
+//!    pixels).
 //! 2. **Foreground** ([`foreground`]): cells that differ from the frames' median by
 //!    more than noise and texture explain, as 8-connected objects.
 //! 3. **Tracks** (here): each object of the decision frame is followed back, frame by
@@ -19,7 +20,7 @@
 //!    of the object's box) in metres, with speed and heading there.
 
 mod foreground;
-mod registration;
+pub mod registration;
 
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
@@ -36,9 +37,9 @@ pub const MAX_STEP_CELLS: f64 = 60.0;
 pub const MIN_TRAVEL_CELLS: f64 = 2.0;
 
 /// Bytes per pixel one compared frame holds while motion runs, beside the frame itself:
-/// its channel sums over 2×2 pixels (3 B), their luma (1 B) and 4×4 grid (¼ B), its
-/// moved colours (¾ B), and the brightness-matched copies registration makes (≤ 1¼ B).
-/// The memory budget counts it (a bound, not a measure).
+/// its 16-bit channel sums over 2×2 pixels (1½ B), their luma (1 B) and coarser grids
+/// (⅓ B), its moved colours (¾ B), and the foreground's sorted copies of them (¾ B).
+/// The memory budget counts it (a bound, not a measure, with room to spare).
 pub const MOTION_BYTES_PER_PIXEL: u64 = 7;
 
 /// The `motion` run options.
