@@ -1,6 +1,7 @@
 //! Motion within a batch over HTTP: a walker heading for the pad makes the pad unsafe
 //! with `pad.source` `motion`, and `result.motion` says where it is going; a still batch
-//! has no track; on the defaults (motion off) each frame stands on its own, as in the paper.
+//! has no track; on the defaults, motion runs for the methods beyond the paper, and the
+//! paper's baselines judge each frame on its own, exactly as they did before.
 
 mod service_support;
 
@@ -37,14 +38,36 @@ fn encode(image: image::DynamicImage) -> Vec<u8> {
     out.into_inner()
 }
 
-async fn run(server: &Server, walker: [Option<u32>; 3], options: Value) -> Value {
+/// The finished run of a batch whose walker stands at each of `walker` (None: nobody).
+async fn post(server: &Server, walker: &[Option<u32>], options: Value) -> Value {
     let mut parts: Vec<Part> = walker.iter().map(|x| Part::png("frame", frame(*x))).collect();
-    parts.extend((0..3).map(|_| Part::png("depth", flat_depth())));
+    parts.extend(walker.iter().map(|_| Part::png("depth", flat_depth())));
     parts.push(Part::json("options", &options));
     let (status, _, run) = post_batch(server, "?wait=30", &parts, None).await;
     assert_eq!(status, 200, "{run}");
     assert_eq!(run["status"], "succeeded", "{run}");
-    run["result"].clone()
+    run
+}
+
+async fn run(server: &Server, walker: [Option<u32>; 3], options: Value) -> Value {
+    post(server, &walker, options).await["result"].clone()
+}
+
+/// A result without what differs from one run of a batch to the next: its timings and
+/// the run's id in its pictures' addresses (their names stay).
+fn without_timings(result: &Value) -> Value {
+    let mut result = result.clone();
+    let object = result.as_object_mut().unwrap();
+    object.remove("timings_ms");
+    let artifacts = object.remove("artifacts").unwrap();
+    let names: Vec<Value> = artifacts
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|a| a["name"].clone())
+        .collect();
+    object.insert("artifact_names".into(), Value::Array(names));
+    result
 }
 
 /// Where the run's picture `name` is fetched, if the run has it.
@@ -102,6 +125,50 @@ async fn a_walker_heading_for_the_pad_makes_it_unsafe_by_motion() {
     let still = run(&server, [None, None, None], options).await;
     assert_eq!(still["motion"]["tracks"], json!([]), "{}", still["motion"]);
     assert_eq!(still["pad"]["safe"], true);
+}
+
+#[tokio::test]
+async fn on_the_defaults_a_walker_onto_the_pad_makes_it_unsafe_beyond_the_paper_only() {
+    let server = Server::start(&[], &[]);
+    // Five frames, no motion key: the walker goes 20 px a second to the right and is
+    // 44 px short of the pad's box in the decision frame.
+    let walker = [Some(10), Some(30), Some(50), Some(70), Some(90)];
+    let options = |method: &str| json!({"method": method, "radius_px": 10, "pad_bbox": [150, 60, 30, 30]});
+    let geometry = post(&server, &walker, options("geometry")).await;
+    assert_eq!(
+        geometry["options"]["motion"]["enabled"], true,
+        "the effective options say so"
+    );
+    let result = &geometry["result"];
+    assert_eq!(result["motion"]["frames"], 5, "{}", result["motion"]);
+    let tracks = result["motion"]["tracks"].as_array().unwrap();
+    assert_eq!(tracks.len(), 1, "{}", result["motion"]);
+    assert_eq!(tracks[0]["reaches_pad"], true, "{}", tracks[0]);
+    assert_eq!(result["pad"]["safe"], false, "{}", result["pad"]);
+    assert_eq!(result["pad"]["source"], "motion");
+
+    // The paper's baseline on the same batch: no motion looked for, and its result is
+    // the one it gave when motion was off by default.
+    let paper = post(&server, &walker, options("gradient")).await;
+    assert_eq!(paper["options"]["motion"]["enabled"], false);
+    let mut asked_off = options("gradient");
+    asked_off["motion"] = json!({"enabled": false});
+    let before = post(&server, &walker, asked_off).await;
+    assert!(paper["result"].get("motion").is_none(), "{}", paper["result"]);
+    assert_eq!(paper["result"]["pad"]["safe"], true);
+    assert_eq!(without_timings(&paper["result"]), without_timings(&before["result"]));
+    assert_eq!(paper["options"], before["options"]);
+
+    // Asked for, a baseline looks for motion too; asked not to, geometry does not.
+    let mut asked_on = options("gradient");
+    asked_on["motion"] = json!({"enabled": true});
+    let baseline_with_motion = post(&server, &walker, asked_on).await;
+    assert_eq!(baseline_with_motion["result"]["pad"]["source"], "motion");
+    let mut geometry_off = options("geometry");
+    geometry_off["motion"] = json!({"enabled": false});
+    let still = post(&server, &walker, geometry_off).await;
+    assert!(still["result"].get("motion").is_none());
+    assert_eq!(still["result"]["pad"]["safe"], true);
 }
 
 #[tokio::test]

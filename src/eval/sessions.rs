@@ -207,7 +207,7 @@ async fn evaluate_sequence(
     for (k, files) in sequence.batches.iter().enumerate() {
         let mut options = base.clone();
         options.method = Some(method);
-        options.motion.enabled = true;
+        options.motion.enabled = Some(true);
         options.pad_bbox = files.scene.pad_bbox.or(options.pad_bbox);
         options.camera = files.scene.camera.clone().or(options.camera);
         options.depth_convention = files.scene.depth_convention.unwrap_or(options.depth_convention);

@@ -35,7 +35,8 @@ pub struct Run {
     #[schema(format = DateTime)]
     pub finished_at: Option<String>,
     pub labels: BTreeMap<String, String>,
-    /// The effective options: what the client gave, defaults filled in, `method` chosen.
+    /// The effective options: what the client gave, defaults filled in, `method` chosen
+    /// and `motion.enabled` decided.
     pub options: RunOptions,
     pub frames: FrameInfo,
     pub progress: Progress,

@@ -228,10 +228,10 @@ pub(super) async fn submit(
     state: &AppState,
     mut lease: Lease,
     batch: EncodedBatch,
-    mut options: RunOptions,
+    options: RunOptions,
     session: Option<(Uuid, Instant)>,
 ) -> Result<Run, ApiError> {
-    options.method = Some(options.method.unwrap_or_else(|| state.runner.default_method()));
+    let options = options.effective(state.runner.default_method(), batch.frames.len());
     let permit = state.pool.admission().try_reserve().map_err(queue_full)?;
     // What decoding and running it will hold, from the headers; a batch whose headers do
     // not read is refused by the decode, before it allocates.

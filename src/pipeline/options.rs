@@ -94,6 +94,13 @@ impl Method {
         matches!(self, Method::Seesay | Method::Geometry | Method::DetectorGeometry)
     }
 
+    /// True for the methods that go beyond the paper and look for motion unless told
+    /// not to ([`MotionParams::looks_for_motion`]); the paper's baselines judge each
+    /// frame on its own, as the paper does.
+    pub fn looks_for_motion_by_default(self) -> bool {
+        matches!(self, Method::Seesay | Method::Geometry | Method::DetectorGeometry)
+    }
+
     /// Parses a method name as written in options.
     pub fn parse(name: &str) -> Option<Method> {
         Method::ALL.into_iter().find(|m| m.name() == name)
@@ -341,6 +348,18 @@ impl RunOptions {
             .map_err(|e| PipelineError::InvalidOptions(describe_error(Some(&value), &e)))?;
         options.validate()?;
         Ok(options)
+    }
+
+    /// These options as a run of `frame_count` frames takes them, its choices filled in:
+    /// the method (`default_method` when none was asked for) and whether motion is
+    /// looked for (see [`MotionParams::enabled`]).
+    pub fn effective(mut self, default_method: Method, frame_count: usize) -> RunOptions {
+        let method = *self.method.get_or_insert(default_method);
+        let looks_for_motion = self
+            .motion
+            .looks_for_motion(method.looks_for_motion_by_default(), frame_count);
+        self.motion.enabled = Some(looks_for_motion);
+        self
     }
 
     /// The initial prompt list in effect.
@@ -621,6 +640,28 @@ mod tests {
         assert_eq!(o, RunOptions::default());
         assert_eq!(o.initial_prompts().len(), 10);
         assert_eq!(o.gradient.min_flat_area(1280, 720), 922);
+    }
+
+    #[test]
+    fn the_effective_options_say_the_method_and_whether_motion_is_looked_for() {
+        let absent = RunOptions::from_json("{}").unwrap();
+        assert_eq!(absent.motion.enabled, None);
+        let effective = absent.clone().effective(Method::Geometry, 5);
+        assert_eq!(
+            (effective.method, effective.motion.enabled),
+            (Some(Method::Geometry), Some(true))
+        );
+        assert_eq!(
+            absent.clone().effective(Method::Geometry, 2).motion.enabled,
+            Some(false)
+        );
+        let paper = RunOptions::from_json(r#"{"method": "gradient", "motion": {"enabled": null}}"#).unwrap();
+        assert_eq!(paper.effective(Method::Geometry, 5).motion.enabled, Some(false));
+        // An explicit choice stands, for the paper's baselines too.
+        let asked = RunOptions::from_json(r#"{"method": "gradient", "motion": {"enabled": true}}"#).unwrap();
+        assert_eq!(asked.effective(Method::Geometry, 5).motion.enabled, Some(true));
+        let off = RunOptions::from_json(r#"{"motion": {"enabled": false}}"#).unwrap();
+        assert_eq!(off.effective(Method::Seesay, 5).motion.enabled, Some(false));
     }
 
     #[test]

@@ -95,8 +95,11 @@ impl Plan {
             Method::Gradient | Method::Geometry => Semantic::None,
         };
         let refine_rounds = if agents { options.refine_rounds } else { 0 };
+        let looks_for_motion = options
+            .motion
+            .looks_for_motion(method.looks_for_motion_by_default(), frame_count);
         let motion_frames = match options.motion.frames.min(frame_count) {
-            n if options.motion.enabled && n >= 2 => n,
+            n if looks_for_motion && n >= 2 => n,
             _ => 0,
         };
         // A VLM sees every frame; motion the last few.
@@ -197,7 +200,7 @@ mod tests {
         let moving = RunOptions {
             method: Some(Method::Gradient),
             motion: crate::pipeline::motion::MotionParams {
-                enabled: true,
+                enabled: Some(true),
                 ..Default::default()
             },
             ..RunOptions::default()
@@ -211,12 +214,21 @@ mod tests {
     fn a_batch_keeps_the_frames_its_method_could_read_with_every_backend() {
         let options = RunOptions::default();
         assert_eq!(Plan::stored_frames(Method::Gradient, &options, 5), 1);
-        assert_eq!(Plan::stored_frames(Method::DetectorGeometry, &options, 5), 1);
+        // Motion is on by default beyond the paper: its frames are kept.
+        assert_eq!(Plan::stored_frames(Method::DetectorGeometry, &options, 5), 5);
+        let still = RunOptions {
+            motion: crate::pipeline::motion::MotionParams {
+                enabled: Some(false),
+                ..Default::default()
+            },
+            ..RunOptions::default()
+        };
+        assert_eq!(Plan::stored_frames(Method::DetectorGeometry, &still, 5), 1);
         // Seesay falls back without its backends, but a restart may find them.
         assert_eq!(Plan::stored_frames(Method::Seesay, &options, 5), 5);
         let moving = RunOptions {
             motion: crate::pipeline::motion::MotionParams {
-                enabled: true,
+                enabled: Some(true),
                 frames: 3,
                 ..Default::default()
             },
@@ -235,6 +247,66 @@ mod tests {
             let kept = Plan::stored_frames(method, &asked, 5);
             assert!(reads.recent_frames <= kept, "{method}");
             assert!(reads.depth_of.iter().all(|&i| i >= 5 - kept), "{method}");
+        }
+    }
+
+    #[test]
+    fn motion_is_on_by_default_beyond_the_paper_in_batches_of_three_frames_or_more() {
+        for method in Method::ALL {
+            let beyond = method.looks_for_motion_by_default();
+            let expected = if beyond { 5 } else { 0 };
+            assert_eq!(plan(method, 5).0.motion_frames, expected, "{method}");
+            assert_eq!(plan(method, 3).0.motion_frames, if beyond { 3 } else { 0 }, "{method}");
+            assert_eq!(plan(method, 2).0.motion_frames, 0, "{method}: two frames");
+            assert_eq!(plan(method, 1).0.motion_frames, 0, "{method}: one frame");
+        }
+        assert!(!Method::Gradient.looks_for_motion_by_default());
+        assert!(Method::Geometry.looks_for_motion_by_default());
+    }
+
+    #[test]
+    fn an_explicit_motion_choice_holds_for_every_method() {
+        let with = |enabled: bool, method: Method, frames: usize| {
+            let options = RunOptions {
+                method: Some(method),
+                motion: crate::pipeline::motion::MotionParams {
+                    enabled: Some(enabled),
+                    ..Default::default()
+                },
+                ..RunOptions::default()
+            };
+            Plan::resolve(&options, &Backends::default(), frames).0.motion_frames
+        };
+        for method in Method::ALL {
+            assert_eq!(with(false, method, 5), 0, "{method}");
+            assert_eq!(with(true, method, 5), 5, "{method}");
+            assert_eq!(with(true, method, 2), 2, "{method}: asked for, two frames do");
+            assert_eq!(with(true, method, 1), 0, "{method}: one frame has no motion");
+        }
+    }
+
+    #[test]
+    fn a_fallback_keeps_the_motion_default_of_the_method_asked_for() {
+        // The effective options decide motion from the method asked for; the method
+        // that runs in its place must decide alike.
+        for method in Method::ALL {
+            let (ran, _) = runnable(method, &Backends::default());
+            assert_eq!(
+                ran.looks_for_motion_by_default(),
+                method.looks_for_motion_by_default(),
+                "{method} ran {ran}"
+            );
+            let effective = RunOptions {
+                method: Some(method),
+                ..RunOptions::default()
+            }
+            .effective(Method::Geometry, 5);
+            let (plan, _) = Plan::resolve(&effective, &Backends::default(), 5);
+            assert_eq!(
+                plan.motion_frames > 0,
+                effective.motion.enabled == Some(true),
+                "{method}"
+            );
         }
     }
 

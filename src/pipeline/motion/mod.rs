@@ -35,6 +35,10 @@ pub const CELL: usize = 4;
 pub const MAX_STEP_CELLS: f64 = 60.0;
 /// How far a track's centroid must have gone over the batch, cells.
 pub const MIN_TRAVEL_CELLS: f64 = 2.0;
+/// The fewest frames of a batch that motion is on for by default: with two, the
+/// background (the median of the frames) is their mean, and a walker leaves a ghost
+/// where it stood.
+pub const DEFAULT_MIN_FRAMES: usize = 3;
 
 /// Bytes per pixel one compared frame holds while motion runs, beside the frame itself:
 /// its 16-bit channel sums over 2×2 pixels (1½ B), their luma (1 B) and coarser grids
@@ -46,10 +50,13 @@ pub const MOTION_BYTES_PER_PIXEL: u64 = 7;
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct MotionParams {
-    /// Look for motion. Off by default: it decodes `frames` frames where a lean run
-    /// decodes one, and compares them (~29 ms of CPU at 1280×720, against a core of
-    /// 4-11 ms); off, each frame stands alone, as in the paper.
-    pub enabled: bool,
+    /// Look for motion. Absent (or null): on for the methods that go beyond the paper
+    /// (`seesay`, `geometry`, `detector+geometry`) in batches of 3 frames or more, off
+    /// for the paper's baselines, which judge each frame on its own as the paper does.
+    /// `true` turns it on for any method and batches of 2 frames or more (a baseline
+    /// with motion is no longer the paper's); `false` turns it off. A run's effective
+    /// options say which was used.
+    pub enabled: Option<bool>,
     /// How many of the batch's last frames are compared (2 to 16; the decision frame is
     /// the last). Each costs a decode; with fewer than 5, a walker slower than its own
     /// width a frame leaves ghosts where it stood in two of three frames.
@@ -66,7 +73,7 @@ pub struct MotionParams {
 impl Default for MotionParams {
     fn default() -> Self {
         Self {
-            enabled: false,
+            enabled: None,
             frames: 5,
             frame_interval_s: 1.0,
             horizon_s: 3.0,
@@ -75,6 +82,13 @@ impl Default for MotionParams {
 }
 
 impl MotionParams {
+    /// Whether a batch of `frame_count` frames is looked at for motion: as `enabled`
+    /// says, else when its method looks for motion `by_default` and the batch has
+    /// [`DEFAULT_MIN_FRAMES`] frames or more.
+    pub fn looks_for_motion(&self, by_default: bool, frame_count: usize) -> bool {
+        self.enabled.unwrap_or(by_default && frame_count >= DEFAULT_MIN_FRAMES)
+    }
+
     /// Checks every key; the message names the key and what is allowed.
     pub fn check(&self) -> Result<(), String> {
         if !(2..=16).contains(&self.frames) {
