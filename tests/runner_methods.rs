@@ -393,7 +393,17 @@ async fn two_refine_rounds_ask_agent_1_twice_with_the_previous_list() {
         "{}",
         prompt_text(0)
     );
-    assert_eq!(prompt_text(1), r#"Current prompt list: ["person","grey raised box"]"#);
+    // The previous round's list, then (motion being on by default for seesay) the dark
+    // patch walking right, as figures.
+    let second = prompt_text(1);
+    let mut lines = second.lines();
+    assert_eq!(lines.next(), Some(r#"Current prompt list: ["person","grey raised box"]"#));
+    assert_eq!(
+        lines.next(),
+        Some("Moving objects tracked over the frames (pixels of the most recent frame):"),
+        "{second}"
+    );
+    assert!(lines.next().is_some_and(|l| l.starts_with("- object 1: ")), "{second}");
     assert_eq!(
         dinox_prompts(&detector),
         vec![
