@@ -397,7 +397,10 @@ async fn two_refine_rounds_ask_agent_1_twice_with_the_previous_list() {
     // patch walking right, as figures.
     let second = prompt_text(1);
     let mut lines = second.lines();
-    assert_eq!(lines.next(), Some(r#"Current prompt list: ["person","grey raised box"]"#));
+    assert_eq!(
+        lines.next(),
+        Some(r#"Current prompt list: ["person","grey raised box"]"#)
+    );
     assert_eq!(
         lines.next(),
         Some("Moving objects tracked over the frames (pixels of the most recent frame):"),
