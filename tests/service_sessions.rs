@@ -487,7 +487,10 @@ async fn a_session_learns_its_pose_and_keeps_it_over_a_restart() {
             let found = &run["result"]["ground_fit"]["pose_correction"];
             if number > 1 {
                 // Seeded with what the session believes: little is left to find.
-                assert!(found["pitch_deg"].as_f64().unwrap().abs() < 0.5, "batch {number}: {found}");
+                assert!(
+                    found["pitch_deg"].as_f64().unwrap().abs() < 0.5,
+                    "batch {number}: {found}"
+                );
             }
         }
         let (_, session) = get_json(&server, &format!("/v1/sessions/{id}")).await;
@@ -497,7 +500,11 @@ async fn a_session_learns_its_pose_and_keeps_it_over_a_restart() {
     }
     let server = Server::start_in(dir.path(), &[], &[]);
     let (_, session) = get_json(&server, &format!("/v1/sessions/{id}")).await;
-    assert!((believed(&session).unwrap_or(f64::NAN) + 4.0).abs() < 1.0, "{}", session["pose"]);
+    assert!(
+        (believed(&session).unwrap_or(f64::NAN) + 4.0).abs() < 1.0,
+        "{}",
+        session["pose"]
+    );
     let (status, run) = post(&server, &format!("/v1/sessions/{id}/batches?wait=30"), &parts()).await;
     assert_eq!(status, 200, "{run}");
     let found = &run["result"]["ground_fit"]["pose_correction"]["pitch_deg"];
