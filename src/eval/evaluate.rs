@@ -33,7 +33,9 @@ use futures_util::stream::{self, StreamExt};
 use super::dataset::{self, BatchFiles, Dataset};
 use super::metrics::{safe_labels, SafetyMapMetrics, ZoneMetrics, ETAS};
 use super::plot::{self, Curve, CurveKind, Panel};
-use super::pose_error::{true_disk, CorrectionSummary as PoseCorrectionSummary, PoseError, PoseFigures, PoseSummary};
+use super::pose_error::{
+    run_altitude_m, true_disk, CorrectionSummary as PoseCorrectionSummary, PoseError, PoseFigures, PoseSummary,
+};
 use super::report::{self, FrameEval, MethodOutcome, ReportContext, SkippedMethod};
 use crate::pipeline::candidates::{circle_safe_ratio, score_lattice};
 use crate::pipeline::decode::DecodeLimits;
@@ -199,14 +201,7 @@ async fn evaluate_batch(
         }
         // A zone's footprint is the ground disk where its pixel truly is, measured in the
         // run's metres (see `PoseFigures`).
-        let run_altitude = options.camera.as_ref().map(|c| {
-            let fit = output
-                .result
-                .ground_fit
-                .as_ref()
-                .and_then(|f| f.pose_correction.as_ref());
-            c.altitude_m * fit.map_or(1.0, |p| p.altitude_scale)
-        });
+        let run_altitude = options.camera.as_ref().map(|c| run_altitude_m(&output.result, c));
         for zone in &output.result.zones {
             let disk = match (&zone.ground, &camera, run_altitude) {
                 (Some(g), Some(camera), Some(altitude)) => true_disk(camera, zone.cx, zone.cy, g.radius_m, altitude),

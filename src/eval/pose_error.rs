@@ -84,8 +84,7 @@ impl PoseFigures {
     /// The figures of `result`, a run told `stated` of a frame truly seen by `truth`.
     pub fn of_run(result: &RunResult, stated: &Camera, truth: &Camera, (width, height): (usize, usize)) -> Self {
         let correction = result.ground_fit.as_ref().and_then(|f| f.pose_correction.clone());
-        let found_altitude = stated.altitude_m * correction.as_ref().map_or(1.0, |c| c.altitude_scale);
-        let scale = found_altitude / truth.altitude_m;
+        let scale = run_altitude_m(result, stated) / truth.altitude_m;
         let true_model = truth.model(width, height);
         let zone_errors_m = result
             .zones
@@ -121,6 +120,13 @@ impl PoseFigures {
                 }),
         }
     }
+}
+
+/// The altitude a run told `stated` measured its metres with: the stated one, scaled by
+/// what its ground fit found.
+pub fn run_altitude_m(result: &RunResult, stated: &Camera) -> f64 {
+    let correction = result.ground_fit.as_ref().and_then(|f| f.pose_correction.as_ref());
+    stated.altitude_m * correction.map_or(1.0, |c| c.altitude_scale)
 }
 
 /// The true footprint of a zone for the ground truth: the disk at where its pixel truly

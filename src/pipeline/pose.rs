@@ -553,19 +553,9 @@ impl Solver<'_> {
             sigma = (normal.squares / normal.weight).sqrt().max(MIN_RESIDUAL_M);
             let variance = sigma * sigma;
             let departure = self.departure(&pose);
-            let mut system = [[0.0; PARAMS]; PARAMS];
+            let system = system_of(&normal.matrix, variance, &precision, free);
             let mut rhs = [0.0; PARAMS];
-            for i in 0..PARAMS {
-                if !free[i] {
-                    system[i][i] = 1.0;
-                    continue;
-                }
-                for k in 0..PARAMS {
-                    if free[k] {
-                        system[i][k] = normal.matrix[i][k] / variance;
-                    }
-                }
-                system[i][i] += precision[i];
+            for i in (0..PARAMS).filter(|&i| free[i]) {
                 rhs[i] = -normal.gradient[i] / variance - precision[i] * departure[i];
             }
             let before = self.cost(&depth, &pose, &weights, variance);
@@ -631,20 +621,15 @@ impl Solver<'_> {
         let precision = self.prior_precision();
         // The system without block `skip` (none: all), with the prior.
         let system_without = |skip: Option<&Normal>| {
-            let mut system = [[0.0; PARAMS]; PARAMS];
-            for i in 0..PARAMS {
-                if !free[i] {
-                    system[i][i] = 1.0;
-                    continue;
-                }
-                for k in 0..PARAMS {
-                    if free[k] {
-                        system[i][k] = (total.matrix[i][k] - skip.map_or(0.0, |b| b.matrix[i][k])) / variance;
+            let mut matrix = total.matrix;
+            if let Some(block) = skip {
+                for (row, block_row) in matrix.iter_mut().zip(&block.matrix) {
+                    for (cell, b) in row.iter_mut().zip(block_row) {
+                        *cell -= b;
                     }
                 }
-                system[i][i] += precision[i];
             }
-            system
+            system_of(&matrix, variance, &precision, free)
         };
         let mut out = [f64::INFINITY; PARAMS];
         let Some(covariance) = invert(system_without(None)) else {
@@ -707,6 +692,28 @@ fn quadrant(block: u8) -> u8 {
     let blocks = BLOCKS as u8;
     let (column, row) = (block / blocks, block % blocks);
     (column * 2 / blocks) * 2 + row * 2 / blocks
+}
+
+/// The normal system of the free parameters: the data's `matrix` over their `variance`,
+/// the prior's `precision` on the diagonal; a fixed parameter's row is the identity.
+fn system_of(
+    matrix: &[[f64; PARAMS]; PARAMS],
+    variance: f64,
+    precision: &[f64; PARAMS],
+    free: [bool; PARAMS],
+) -> [[f64; PARAMS]; PARAMS] {
+    let mut system = [[0.0; PARAMS]; PARAMS];
+    for i in 0..PARAMS {
+        if !free[i] {
+            system[i][i] = 1.0;
+            continue;
+        }
+        for k in (0..PARAMS).filter(|&k| free[k]) {
+            system[i][k] = matrix[i][k] / variance;
+        }
+        system[i][i] += precision[i];
+    }
+    system
 }
 
 /// The depth scale and pose after `step`.

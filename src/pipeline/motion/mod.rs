@@ -333,7 +333,7 @@ mod tests {
     use image::Rgb;
 
     /// A yard-like texture: smooth stripes and blobs, moved by `(dx, dy)` pixels.
-    fn texture(width: u32, height: u32, (dx, dy): (f64, f64)) -> RgbImage {
+    pub(super) fn texture(width: u32, height: u32, (dx, dy): (f64, f64)) -> RgbImage {
         RgbImage::from_fn(width, height, |x, y| {
             let (u, v) = (x as f64 - dx, y as f64 - dy);
             let g = 120.0 + 40.0 * (u / 13.0).sin() * (v / 17.0).cos() + 20.0 * ((u + v) / 7.0).sin();

@@ -441,17 +441,8 @@ fn abs_difference_sum_portable(a: &[f32], b: &[f32], gain: f32) -> f32 {
 
 #[cfg(test)]
 mod tests {
+    use super::super::tests::texture;
     use super::*;
-    use image::Rgb;
-
-    /// A yard-like texture: smooth stripes and blobs, moved by `(dx, dy)` pixels.
-    fn texture(width: u32, height: u32, (dx, dy): (f64, f64)) -> RgbImage {
-        RgbImage::from_fn(width, height, |x, y| {
-            let (u, v) = (x as f64 - dx, y as f64 - dy);
-            let g = 120.0 + 40.0 * (u / 13.0).sin() * (v / 17.0).cos() + 20.0 * ((u + v) / 7.0).sin();
-            Rgb([(g * 0.6) as u8, g as u8, (g * 0.4) as u8])
-        })
-    }
 
     #[test]
     fn the_pyramid_halves_the_blocks_level_by_level() {
