@@ -765,3 +765,48 @@ fn invert(a: [[f64; PARAMS]; PARAMS]) -> Option<[[f64; PARAMS]; PARAMS]> {
     }
     Some(out)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_ground_weight_is_blind_above_and_bounded_below() {
+        assert_eq!(ground_weight(0.0, 0.1), 1.0);
+        assert!(ground_weight(0.05, 0.1) > 0.0 && ground_weight(0.05, 0.1) < 1.0);
+        assert_eq!(ground_weight(0.2, 0.1), 0.0);
+        assert_eq!(ground_weight(-0.05, 0.1), 1.0);
+        assert!((ground_weight(-1.0, 0.1) - 0.1).abs() < 1e-12);
+    }
+
+    #[test]
+    fn each_quadrant_holds_four_blocks() {
+        let mut counts = [0; 4];
+        for block in 0..(BLOCKS * BLOCKS) as u8 {
+            counts[usize::from(quadrant(block))] += 1;
+        }
+        assert_eq!(counts, [4; 4]);
+        // Column-major: block 1 is below block 0, in the same (top-left) quadrant.
+        assert_eq!((quadrant(0), quadrant(1), quadrant(2), quadrant(8)), (0, 0, 1, 2));
+    }
+
+    #[test]
+    fn a_fixed_parameter_keeps_an_identity_row_and_no_prior() {
+        let matrix = [[2.0; PARAMS]; PARAMS];
+        let precision = [0.0, 0.0, 5.0, 5.0, 5.0];
+        let free = [true, true, true, false, false];
+        let system = system_of(&matrix, 2.0, &precision, free);
+        assert_eq!(system[0], [1.0, 1.0, 1.0, 0.0, 0.0]);
+        assert_eq!(system[2][2], 6.0);
+        assert_eq!(system[3], [0.0, 0.0, 0.0, 1.0, 0.0]);
+        assert_eq!(system[4][4], 1.0);
+    }
+
+    #[test]
+    fn a_kept_pose_names_every_correction() {
+        let kept = PoseCorrection::kept("why");
+        assert_eq!(kept.not_observable.len(), 3);
+        assert!(!kept.pitch_observed());
+        assert_eq!((kept.pitch_deg, kept.altitude_scale), (0.0, 1.0));
+    }
+}
